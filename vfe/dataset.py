@@ -1,0 +1,206 @@
+"""The voxel dataset container: what ``python -m vfe.data build`` writes and training reads.
+
+One ``.npz`` file (uncompressed, so it loads fast) holds every sample of both splits:
+
+=====================  ============  ==========================================================
+key                    dtype, shape  meaning
+=====================  ============  ==========================================================
+``single_view``        u1 (N, B)     s°, bit-packed (``np.packbits`` of the C-order (G, G, G) grid)
+``full_shape``         u1 (M, B)     s^f, bit-packed; the noisy copy of a sample shares its s^f
+``full_index``         i4 (N,)       row of ``full_shape`` for each sample
+``label_class``        i2 (N,)       l^c, index into ``meta["classes"]``
+``label_instance``     i4 (N,)       l^i, index into ``meta["instances"]`` (train models), -1 for test
+``label_viewpoint``    i2 (N,)       l^v in [0, views)
+``label_translation``  i2 (N,)       l^t in [0, n_translations), see :func:`vfe.voxel.translation_offset`
+``noisy``              ?  (N,)       True for the noisy copy of a sample
+``split``              u1 (N,)       0 = train, 1 = test
+``model_index``        i4 (N,)       index into ``meta["models"]``
+``meta``               str ()        JSON: grid, views, classes, models, instances, source, config
+=====================  ============  ==========================================================
+
+B = G³ / 8. Grid axes are (x, y, z) of the grid frame documented in :mod:`vfe.voxel`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = 1
+SPLITS = ("train", "test")
+
+_ARRAYS = {
+    "single_view": np.uint8,
+    "full_shape": np.uint8,
+    "full_index": np.int32,
+    "label_class": np.int16,
+    "label_instance": np.int32,
+    "label_viewpoint": np.int16,
+    "label_translation": np.int16,
+    "noisy": np.bool_,
+    "split": np.uint8,
+    "model_index": np.int32,
+}
+_PER_SAMPLE = [k for k in _ARRAYS if k not in ("full_shape",)]
+
+
+def pack_grids(grids: np.ndarray) -> np.ndarray:
+    """(N, G, G, G) bool -> (N, G³/8) uint8."""
+    grids = np.asarray(grids, dtype=bool)
+    return np.packbits(grids.reshape(len(grids), -1), axis=1)
+
+
+def unpack_grids(packed: np.ndarray, grid: int) -> np.ndarray:
+    """(N, G³/8) uint8 -> (N, G, G, G) bool."""
+    n = len(packed)
+    return np.unpackbits(packed, axis=1, count=grid**3).reshape(n, grid, grid, grid).view(bool)
+
+
+def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
+    """Write ``arrays`` to ``path`` via a temporary file in the same folder and ``os.replace``, so
+    that a reader never sees a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@dataclass
+class VoxelDataset:
+    """Samples (s°, s^f, labels) of one dataset file. See the module docstring for the fields."""
+
+    single_view: np.ndarray
+    full_shape: np.ndarray
+    full_index: np.ndarray
+    label_class: np.ndarray
+    label_instance: np.ndarray
+    label_viewpoint: np.ndarray
+    label_translation: np.ndarray
+    noisy: np.ndarray
+    split: np.ndarray
+    model_index: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    # -- properties -------------------------------------------------------------------------------
+    @property
+    def grid(self) -> int:
+        return int(self.meta["grid"])
+
+    @property
+    def classes(self) -> list[str]:
+        return list(self.meta["classes"])
+
+    @property
+    def views(self) -> int:
+        return int(self.meta["views"])
+
+    @property
+    def n_translations(self) -> int:
+        return int(self.meta["n_translations"])
+
+    @property
+    def n_instances(self) -> int:
+        return len(self.meta["instances"])
+
+    def __len__(self) -> int:
+        return len(self.label_class)
+
+    # -- access -----------------------------------------------------------------------------------
+    def indices(self, split: str) -> np.ndarray:
+        """Sample indices of ``split`` ("train" or "test")."""
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        return np.flatnonzero(self.split == SPLITS.index(split))
+
+    def single_views(self, idx) -> np.ndarray:
+        """(n, G, G, G) bool single views s° of samples ``idx``."""
+        return unpack_grids(self.single_view[idx], self.grid)
+
+    def full_shapes(self, idx) -> np.ndarray:
+        """(n, G, G, G) bool full shapes s^f of samples ``idx``."""
+        return unpack_grids(self.full_shape[self.full_index[idx]], self.grid)
+
+    def labels(self, idx) -> dict[str, np.ndarray]:
+        """Labels of samples ``idx``: class, instance, viewpoint, translation."""
+        return {
+            "class": self.label_class[idx].astype(np.int64),
+            "instance": self.label_instance[idx].astype(np.int64),
+            "viewpoint": self.label_viewpoint[idx].astype(np.int64),
+            "translation": self.label_translation[idx].astype(np.int64),
+        }
+
+    def summary(self) -> dict:
+        out = {
+            "source": self.meta.get("source"),
+            "grid": self.grid,
+            "views": self.views,
+            "classes": len(self.classes),
+            "models": len(self.meta["models"]),
+            "samples": len(self),
+        }
+        for s in SPLITS:
+            idx = self.indices(s)
+            out[f"{s}_samples"] = int(len(idx))
+            out[f"{s}_models"] = int(len(np.unique(self.model_index[idx])))
+        return out
+
+    # -- I/O --------------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> None:
+        """Atomic write of the whole dataset to ``path`` (.npz)."""
+        self.validate("<in memory>")
+        meta = dict(self.meta, format_version=FORMAT_VERSION)
+        arrays = {k: np.asarray(getattr(self, k), dtype=t) for k, t in _ARRAYS.items()}
+        atomic_save_npz(path, meta=np.array(json.dumps(meta)), **arrays)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "VoxelDataset":
+        """Read a dataset file; a clear error names the file and what is wrong with it."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"dataset file {path} does not exist; build one with "
+                                    f"`python -m vfe.data build --out {path}`")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = [k for k in list(_ARRAYS) + ["meta"] if k not in z.files]
+                if missing:
+                    raise ValueError(f"dataset file {path} lacks the arrays {missing}")
+                meta = json.loads(str(z["meta"]))
+                arrays = {k: z[k] for k in _ARRAYS}
+        except (OSError, ValueError, EOFError) as err:
+            if isinstance(err, ValueError) and str(err).startswith("dataset file"):
+                raise
+            raise ValueError(f"dataset file {path} is not a readable VFE dataset (.npz): {err}") from err
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"dataset file {path} has format_version {meta.get('format_version')!r}, "
+                             f"expected {FORMAT_VERSION}; rebuild it with `python -m vfe.data build`")
+        ds = cls(meta=meta, **arrays)
+        ds.validate(str(path))
+        return ds
+
+    def validate(self, where: str) -> None:
+        for key in ("grid", "views", "n_translations", "classes", "models", "instances"):
+            if key not in self.meta:
+                raise ValueError(f"dataset {where}: meta lacks {key!r}")
+        n = len(self.label_class)
+        for k in _PER_SAMPLE:
+            if len(getattr(self, k)) != n:
+                raise ValueError(f"dataset {where}: {k} has {len(getattr(self, k))} rows, expected {n}")
+        nbytes = self.grid**3 // 8
+        for k in ("single_view", "full_shape"):
+            a = getattr(self, k)
+            if a.ndim != 2 or a.shape[1] != nbytes:
+                raise ValueError(f"dataset {where}: {k} has shape {a.shape}, expected (*, {nbytes}) "
+                                 f"for a {self.grid}³ grid")
+        if n and (self.full_index.min() < 0 or self.full_index.max() >= len(self.full_shape)):
+            raise ValueError(f"dataset {where}: full_index out of range [0, {len(self.full_shape)})")

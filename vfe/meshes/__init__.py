@@ -1,0 +1,59 @@
+"""Mesh sources. Both give :class:`MeshItem` records with the same interface.
+
+* :mod:`vfe.meshes.modelnet` reads a ModelNet10/40 root in the official layout;
+* :mod:`vfe.meshes.procedural` builds seeded furniture from primitives (the embedded default).
+
+``item.load()`` always returns a :class:`trimesh.Trimesh` in the object frame of
+:mod:`vfe.catalogue` (metres, z up, standing on z = 0, footprint centred).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import trimesh
+
+
+@dataclass(frozen=True)
+class MeshItem:
+    """One object model of a mesh source.
+
+    Attributes:
+        source: ``"modelnet"`` or ``"procedural"``.
+        class_name: catalogue class, e.g. ``"chair"``.
+        split: ``"train"`` or ``"test"`` (the official split for ModelNet, a seeded instance split
+            for procedural shapes).
+        name: unique model name, e.g. ``"chair_0001"`` or ``"chair_p0042"``.
+        path: the OFF file (ModelNet) or ``None``.
+        seed: the generator seed (procedural) or ``None``.
+    """
+
+    source: str
+    class_name: str
+    split: str
+    name: str
+    path: Path | None = None
+    seed: int | None = None
+
+    def load(self) -> trimesh.Trimesh:
+        """The mesh in the object frame (metres, z up, on z = 0, footprint centred)."""
+        if self.source == "modelnet":
+            from vfe.meshes.modelnet import load_item
+
+            return load_item(self)
+        if self.source == "procedural":
+            from vfe.meshes.procedural import load_item
+
+            return load_item(self)
+        raise ValueError(f"MeshItem {self.name!r}: unknown source {self.source!r}")
+
+    def cache_key(self) -> str:
+        """A string that changes whenever the mesh this item loads could change."""
+        if self.path is not None:
+            st = Path(self.path).stat()
+            return f"{self.source}:{self.path}:{st.st_size}:{st.st_mtime_ns}"
+        return f"{self.source}:{self.class_name}:{self.name}:{self.seed}"
+
+
+__all__ = ["MeshItem"]
