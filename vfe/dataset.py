@@ -19,6 +19,10 @@ key                    dtype, shape  meaning
 =====================  ============  ==========================================================
 
 B = G³ / 8. Grid axes are (x, y, z) of the grid frame documented in :mod:`vfe.voxel`.
+
+Grids are stored *untranslated*; :meth:`VoxelDataset.single_views` and :meth:`VoxelDataset.full_shapes`
+apply each sample's translation label l^t (``meta["translation_max"]`` = k voxels) when they unpack,
+so a noisy copy and its clean twin share one stored s^f, and a training loop may redraw l^t.
 """
 
 from __future__ import annotations
@@ -110,6 +114,10 @@ class VoxelDataset:
         return int(self.meta["n_translations"])
 
     @property
+    def translation_max(self) -> int:
+        return int(self.meta.get("translation_max", 0))
+
+    @property
     def n_instances(self) -> int:
         return len(self.meta["instances"])
 
@@ -123,13 +131,25 @@ class VoxelDataset:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         return np.flatnonzero(self.split == SPLITS.index(split))
 
-    def single_views(self, idx) -> np.ndarray:
-        """(n, G, G, G) bool single views s° of samples ``idx``."""
-        return unpack_grids(self.single_view[idx], self.grid)
+    def single_views(self, idx, translation=None) -> np.ndarray:
+        """(n, G, G, G) bool single views s° of samples ``idx``, shifted by their translation labels
+        (or by ``translation``, an (n,) array of labels that replaces the stored ones)."""
+        idx = np.atleast_1d(np.asarray(idx))
+        return self._translated(unpack_grids(self.single_view[idx], self.grid), idx, translation)
 
-    def full_shapes(self, idx) -> np.ndarray:
-        """(n, G, G, G) bool full shapes s^f of samples ``idx``."""
-        return unpack_grids(self.full_shape[self.full_index[idx]], self.grid)
+    def full_shapes(self, idx, translation=None) -> np.ndarray:
+        """(n, G, G, G) bool full shapes s^f of samples ``idx``, shifted like :meth:`single_views`."""
+        idx = np.atleast_1d(np.asarray(idx))
+        return self._translated(unpack_grids(self.full_shape[self.full_index[idx]], self.grid), idx, translation)
+
+    def _translated(self, grids, idx, translation):
+        from vfe.voxel import translate
+
+        k = self.translation_max
+        if k == 0:
+            return grids
+        labels = self.label_translation[idx] if translation is None else np.asarray(translation)
+        return translate(grids, labels, k)
 
     def labels(self, idx) -> dict[str, np.ndarray]:
         """Labels of samples ``idx``: class, instance, viewpoint, translation."""
