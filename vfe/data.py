@@ -1,0 +1,434 @@
+"""Dataset builder: meshes -> (single view s°, full shape s^f, labels) samples, and its CLI.
+
+::
+
+    python -m vfe.data build --source procedural --views 12 --out data/procedural_12v.npz
+    python -m vfe.data build --source modelnet --root ModelNet10 --views 12 --out data/modelnet10_12v.npz
+    python -m vfe.data summary data/procedural_12v.npz
+    python -m vfe.data picture --source procedural --out docs/views.png
+
+For every model and each of V viewpoints (camera azimuth 2πv/V around the object, fixed elevation),
+the object is rendered to a depth image with PyBullet (:mod:`vfe.render`), its pixels are turned into
+s° by :func:`vfe.voxel.single_view` (the function the environment calls too) and the mesh's dense
+surface samples into s^f in the same grid frame. Augmentation as the paper: a random translation
+label l^t per sample (applied when grids are unpacked, see :mod:`vfe.dataset`), and a noisy copy of
+every sample (:func:`vfe.voxel.add_voxel_noise`); no flipping, which would change instance and
+viewpoint.
+
+Work is spread over worker processes (one PyBullet client each); each model's samples are cached
+in ``--cache-dir`` under a key of everything that determines them (mesh file identity, every build
+option, the code version), so a rebuild only does what changed. The output is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vfe.camera import Camera, look_at
+from vfe.catalogue import MODELNET10_CLASSES
+from vfe.dataset import VoxelDataset, atomic_save_npz, pack_grids
+from vfe.meshes import MeshItem
+from vfe.voxel import (
+    DEFAULT_GRID,
+    DEFAULT_PAD,
+    EmptyViewError,
+    add_voxel_noise,
+    full_shape,
+    n_translations,
+    sample_surface,
+    single_view,
+)
+
+log = logging.getLogger("vfe.data")
+
+#: Bump when the samples a given configuration produces change (invalidates the cache).
+BUILD_VERSION = 1
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything that determines the samples of a model (all of it goes into the cache key)."""
+
+    views: int = 12
+    grid: int = DEFAULT_GRID
+    pad: int = DEFAULT_PAD
+    elevation_deg: float = 15.0  # camera elevation above the object's bounding-box centre
+    image_size: int = 64  # square depth image, pixels
+    fov_deg: float = 60.0
+    fit: float = 1.1  # camera distance = fit * bounding radius / tan(fov / 2)
+    translation_max: int = 2  # l^t: shifts of -k..k voxels in x and y
+    noisy_copy: bool = True
+    noise_drop: float = 0.15
+    noise_spawn: float = 0.05
+    surface_samples: int = 100_000
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.views not in (12, 24) and not 1 <= self.views <= 360:
+            raise ValueError(f"views must be 12 or 24 (or 1..360), got {self.views}")
+        if self.grid < 8 or self.grid % 8:
+            raise ValueError(f"grid must be a multiple of 8 and >= 8, got {self.grid}")
+        if self.translation_max < 0 or 2 * (self.pad - self.translation_max) < 0:
+            raise ValueError(f"translation_max must be in [0, pad={self.pad}], got {self.translation_max}")
+
+    @property
+    def camera(self) -> Camera:
+        return Camera(self.image_size, self.image_size, self.fov_deg, near=0.02, far=50.0)
+
+
+def view_poses(mesh, cfg: BuildConfig) -> list[np.ndarray]:
+    """OpenCV camera poses of the V viewpoints around ``mesh`` (object frame, at the origin).
+
+    View v puts the camera at azimuth 2πv/V (counter-clockwise from +x), at ``elevation_deg`` above
+    the bounding-box centre, far enough that the bounding sphere fits the field of view.
+    """
+    lo, hi = mesh.bounds
+    centre = 0.5 * (lo + hi)
+    radius = 0.5 * float(np.linalg.norm(hi - lo))
+    dist = cfg.fit * radius / math.tan(math.radians(cfg.fov_deg) / 2)
+    el = math.radians(cfg.elevation_deg)
+    poses = []
+    for v in range(cfg.views):
+        az = 2 * math.pi * v / cfg.views
+        eye = centre + dist * np.array([math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)])
+        poses.append(look_at(eye, centre))
+    return poses
+
+
+def model_seed(cfg_seed: int, name: str) -> np.random.SeedSequence:
+    digest = hashlib.sha256(name.encode()).digest()
+    return np.random.SeedSequence([cfg_seed, int.from_bytes(digest[:8], "little")])
+
+
+def render_model(item: MeshItem, cfg: BuildConfig, renderer) -> dict:
+    """All samples of one model: the V views, each with its noisy copy (if enabled).
+
+    Returns packed arrays: ``single_view`` (S, B), ``full_shape`` (V, B), per-sample ``viewpoint``,
+    ``translation``, ``noisy``, ``full_row`` (row in this model's full_shape), and the depth
+    images are not kept.
+    """
+    rng = np.random.default_rng(model_seed(cfg.seed, f"{item.source}/{item.class_name}/{item.name}"))
+    mesh = item.load()
+    surface = sample_surface(mesh, cfg.surface_samples, seed=int(rng.integers(2**31)))
+    camera = cfg.camera
+    body = renderer.add(mesh)
+    sv, fs, vp, noisy, full_row = [], [], [], [], []
+    try:
+        for v, pose in enumerate(view_poses(mesh, cfg)):
+            depth, seg = renderer.render(camera, pose)
+            try:
+                view = single_view(depth, seg == body, camera, pose, grid=cfg.grid, pad=cfg.pad)
+            except EmptyViewError as err:
+                log.warning("%s view %d skipped: %s", item.name, v, err)
+                continue
+            fs.append(full_shape(surface, view.frame))
+            copies = [(view.grid, False)]
+            if cfg.noisy_copy:
+                copies.append((add_voxel_noise(view.grid, rng, cfg.noise_drop, cfg.noise_spawn), True))
+            for grid, is_noisy in copies:
+                sv.append(grid)
+                vp.append(v)
+                noisy.append(is_noisy)
+                full_row.append(len(fs) - 1)
+    finally:
+        renderer.remove(body)
+    if not sv:
+        raise EmptyViewError(f"{item.path or item.name}: no view of the model had enough pixels")
+    n = len(sv)
+    return {
+        "single_view": pack_grids(np.stack(sv)),
+        "full_shape": pack_grids(np.stack(fs)),
+        "viewpoint": np.asarray(vp, np.int16),
+        "noisy": np.asarray(noisy, bool),
+        "full_row": np.asarray(full_row, np.int32),
+        "translation": rng.integers(0, n_translations(cfg.translation_max), n).astype(np.int16),
+    }
+
+
+# -- worker processes and cache ----------------------------------------------------------------------
+_RENDERER = None
+
+
+def _init_worker():
+    global _RENDERER
+    from vfe.render import DepthRenderer
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _RENDERER = DepthRenderer()
+
+
+def cache_key(item: MeshItem, cfg: BuildConfig) -> str:
+    blob = json.dumps({"item": item.cache_key(), "cfg": asdict(cfg), "v": BUILD_VERSION}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+def _work(args):
+    index, item, cfg, cache_dir = args
+    path = Path(cache_dir) / f"{cache_key(item, cfg)}.npz" if cache_dir else None
+    if path is not None and path.is_file():
+        try:
+            with np.load(path) as z:
+                return index, {k: z[k] for k in z.files}, True, None
+        except (OSError, ValueError, EOFError):
+            log.warning("cache entry %s unreadable, rebuilding", path)
+    try:
+        out = render_model(item, cfg, _RENDERER)
+    except Exception as err:  # reported with the file name by the parent
+        return index, None, False, f"{item.path or item.name}: {type(err).__name__}: {err}"
+    if path is not None:
+        atomic_save_npz(path, **out)
+    return index, out, False, None
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("VFE_CACHE", Path.home() / ".cache" / "vfe" / "samples"))
+
+
+def build_dataset(items: list[MeshItem], cfg: BuildConfig, workers: int | None = None,
+                  cache_dir: str | Path | None = None, on_error: str = "raise", progress: bool = True,
+                  source: str = "", extra_meta: dict | None = None) -> VoxelDataset:
+    """Render, voxelize and assemble the samples of ``items`` into a :class:`VoxelDataset`.
+
+    Args:
+        items: the models (any mix of splits); train models get instance labels in this order.
+        workers: processes (default: all cores); 0 renders in this process.
+        cache_dir: per-model cache (None = no cache).
+        on_error: "raise" stops at the first bad file (named in the error); "skip" logs and skips it.
+    """
+    from tqdm import tqdm
+
+    if on_error not in ("raise", "skip"):
+        raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+    if not items:
+        raise ValueError("build_dataset: no models given")
+    workers = os.cpu_count() or 1 if workers is None else workers
+    cache_dir = str(cache_dir) if cache_dir else None
+    jobs = [(i, it, cfg, cache_dir) for i, it in enumerate(items)]
+    results: dict[int, dict] = {}
+    hits = 0
+    bar = tqdm(total=len(jobs), desc="models", unit="model", disable=not progress, file=sys.stderr)
+
+    def take(res):
+        nonlocal hits
+        index, out, hit, err = res
+        if err is not None:
+            if on_error == "raise":
+                raise RuntimeError(f"building the dataset failed on {err}")
+            log.warning("skipping %s", err)
+        else:
+            results[index] = out
+            hits += hit
+        bar.update(1)
+
+    if workers == 0:
+        _init_worker()
+        for job in jobs:
+            take(_work(job))
+    else:
+        ctx = mp.get_context("spawn")  # a fresh interpreter per worker: PyBullet and torch dislike fork
+        with ctx.Pool(workers, initializer=_init_worker) as pool:
+            for res in pool.imap_unordered(_work, jobs, chunksize=4):
+                take(res)
+    bar.close()
+    if not results:
+        raise RuntimeError("no model produced any sample")
+
+    classes = sorted({it.class_name for it in items}, key=lambda c: (c not in MODELNET10_CLASSES,
+                     MODELNET10_CLASSES.index(c) if c in MODELNET10_CLASSES else 0, c))
+    kept = [i for i in range(len(items)) if i in results]
+    train_models = [i for i in kept if items[i].split == "train"]
+    instance_of = {i: n for n, i in enumerate(train_models)}
+    cols = {k: [] for k in ("single_view", "full_shape", "full_index", "label_class", "label_instance",
+                            "label_viewpoint", "label_translation", "noisy", "split", "model_index")}
+    n_full = 0
+    for m, i in enumerate(kept):
+        out, it = results[i], items[i]
+        s = len(out["viewpoint"])
+        cols["single_view"].append(out["single_view"])
+        cols["full_shape"].append(out["full_shape"])
+        cols["full_index"].append(out["full_row"] + n_full)
+        n_full += len(out["full_shape"])
+        cols["label_class"].append(np.full(s, classes.index(it.class_name), np.int16))
+        cols["label_instance"].append(np.full(s, instance_of.get(i, -1), np.int32))
+        cols["label_viewpoint"].append(out["viewpoint"])
+        cols["label_translation"].append(out["translation"])
+        cols["noisy"].append(out["noisy"])
+        cols["split"].append(np.full(s, 0 if it.split == "train" else 1, np.uint8))
+        cols["model_index"].append(np.full(s, m, np.int32))
+    arrays = {k: np.concatenate(v) for k, v in cols.items()}
+    meta = {
+        "source": source,
+        "grid": cfg.grid,
+        "views": cfg.views,
+        "translation_max": cfg.translation_max,
+        "n_translations": n_translations(cfg.translation_max),
+        "classes": classes,
+        "models": [f"{items[i].class_name}/{items[i].split}/{items[i].name}" for i in kept],
+        "instances": [items[i].name for i in train_models],
+        "build_config": asdict(cfg),
+        "build_version": BUILD_VERSION,
+        "skipped_models": len(items) - len(kept),
+        "cache_hits": hits,
+        **(extra_meta or {}),
+    }
+    return VoxelDataset(meta=meta, **arrays)
+
+
+# -- mesh selection ----------------------------------------------------------------------------------
+def select_items(source: str, root: str | None = None, select: dict | None = None, classes=None,
+                 n_per_class: int = 120, test_per_class: int = 20, seed: int = 0,
+                 on_error: str = "raise") -> list[MeshItem]:
+    if source == "procedural":
+        from vfe.meshes.procedural import items as procedural_items
+
+        kw = {} if classes is None else {"classes": tuple(classes)}
+        return procedural_items(n_per_class=n_per_class, test_per_class=test_per_class, seed=seed, **kw)
+    if source == "modelnet":
+        if not root:
+            raise ValueError("--source modelnet needs --root DIR (a ModelNet10/40 folder in the official layout)")
+        from vfe.meshes.modelnet import modelnet_items
+
+        return modelnet_items(root, classes=classes, select=select, on_error=on_error)
+    raise ValueError(f"--source must be 'procedural' or 'modelnet', got {source!r}")
+
+
+def _parse_select(values: list[str]) -> dict:
+    out = {}
+    for v in values or []:
+        if "=" not in v:
+            raise SystemExit(f"--select expects COLUMN=VALUE (e.g. subset=dev), got {v!r}")
+        k, val = v.split("=", 1)
+        out[k] = val
+    return out
+
+
+# -- picture --------------------------------------------------------------------------------------
+def save_picture(items: list[MeshItem], cfg: BuildConfig, out: str | Path, view: int = 1) -> Path:
+    """PNG: for each item, the depth image, the single-view grid and the full-shape grid."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vfe.render import DepthRenderer
+
+    fig = plt.figure(figsize=(9, 3 * len(items)))
+    with DepthRenderer() as r:
+        for row, item in enumerate(items):
+            mesh = item.load()
+            pose = view_poses(mesh, cfg)[view % cfg.views]
+            body = r.add(mesh)
+            depth, seg = r.render(cfg.camera, pose)
+            r.remove(body)
+            sv = single_view(depth, seg == body, cfg.camera, pose, grid=cfg.grid, pad=cfg.pad)
+            fs = full_shape(sample_surface(mesh, cfg.surface_samples, seed=0), sv.frame)
+            ax = fig.add_subplot(len(items), 3, 3 * row + 1)
+            shown = np.where(np.isfinite(depth), depth, np.nan)
+            im = ax.imshow(shown, cmap="viridis")
+            fig.colorbar(im, ax=ax, fraction=0.046, label="depth (m)")
+            ax.set_title(f"{item.class_name} {item.name}: depth, view {view}")
+            ax.axis("off")
+            for col, (grid, title, colour) in enumerate(
+                [(sv.grid, f"single view s° ({int(sv.grid.sum())} voxels)", "tab:orange"),
+                 (fs, f"full shape s^f ({int(fs.sum())} voxels)", "tab:blue")]):
+                ax3 = fig.add_subplot(len(items), 3, 3 * row + 2 + col, projection="3d")
+                ax3.voxels(grid, facecolors=colour, edgecolor="k", linewidth=0.1)
+                ax3.view_init(elev=20, azim=-160)  # roughly from the camera (grid x points away from it)
+                ax3.set_title(title, fontsize=9)
+                ax3.set_xlabel("x (away)")
+                ax3.set_ylabel("y")
+                ax3.set_zlabel("z (up)")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return out
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+def _config_from_args(args) -> BuildConfig:
+    return BuildConfig(views=args.views, grid=args.grid, elevation_deg=args.elevation,
+                       image_size=args.image_size, translation_max=args.translation_max,
+                       noisy_copy=not args.no_noisy_copy, seed=args.seed)
+
+
+def _add_common(p: argparse.ArgumentParser):
+    p.add_argument("--source", choices=["procedural", "modelnet"], default="procedural")
+    p.add_argument("--root", help="ModelNet root (official layout) for --source modelnet")
+    p.add_argument("--select", action="append", metavar="COLUMN=VALUE",
+                   help="keep ModelNet files whose MANIFEST.tsv row matches (repeatable), e.g. subset=dev")
+    p.add_argument("--classes", nargs="+", help="restrict to these classes")
+    p.add_argument("--views", type=int, default=12, help="viewpoints per model (12 or 24)")
+    p.add_argument("--grid", type=int, default=DEFAULT_GRID)
+    p.add_argument("--elevation", type=float, default=15.0, help="camera elevation in degrees")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--translation-max", type=int, default=2)
+    p.add_argument("--no-noisy-copy", action="store_true")
+    p.add_argument("--n-per-class", type=int, default=120, help="procedural: models per class")
+    p.add_argument("--test-per-class", type=int, default=20, help="procedural: test models per class")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m vfe.data", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    b = sub.add_parser("build", help="build a dataset file")
+    _add_common(b)
+    b.add_argument("--out", required=True, help="output .npz file (written atomically)")
+    b.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores; 0 = none)")
+    b.add_argument("--cache-dir", default=None, help=f"per-model cache (default {default_cache_dir()})")
+    b.add_argument("--no-cache", action="store_true")
+    b.add_argument("--skip-bad", action="store_true", help="log and skip unreadable meshes instead of failing")
+    s = sub.add_parser("summary", help="print a dataset file's summary as JSON")
+    s.add_argument("path")
+    pic = sub.add_parser("picture", help="PNG of depth image, single view and full shape for a few models")
+    _add_common(pic)
+    pic.add_argument("--out", required=True)
+    pic.add_argument("--n", type=int, default=4, help="models to show (one per class, cycling)")
+    pic.add_argument("--view", type=int, default=1)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+    if args.cmd == "summary":
+        print(json.dumps(VoxelDataset.load(args.path).summary(), indent=2))
+        return 0
+    cfg = _config_from_args(args)
+    on_error = "skip" if getattr(args, "skip_bad", False) else "raise"
+    items = select_items(args.source, args.root, _parse_select(args.select), args.classes,
+                         args.n_per_class, args.test_per_class, args.seed, on_error=on_error)
+    if args.cmd == "picture":
+        seen, chosen = set(), []
+        for it in items:
+            if it.split == "test" and it.class_name not in seen:
+                seen.add(it.class_name)
+                chosen.append(it)
+        print(save_picture(chosen[: args.n], cfg, args.out, view=args.view))
+        return 0
+    cache = None if args.no_cache else (args.cache_dir or default_cache_dir())
+    t0 = time.perf_counter()
+    ds = build_dataset(items, cfg, workers=args.workers, cache_dir=cache, on_error=on_error,
+                       source=args.source, extra_meta={"root": str(args.root) if args.root else None,
+                                                       "select": _parse_select(args.select)})
+    elapsed = time.perf_counter() - t0
+    ds.save(args.out)
+    summary = dict(ds.summary(), out=str(args.out), seconds=round(elapsed, 1),
+                   cache_hits=ds.meta["cache_hits"], skipped_models=ds.meta["skipped_models"])
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
