@@ -5,8 +5,10 @@ Conventions (written once, used everywhere):
 * **World**: metres, z up (gravity).
 * **Camera** (OpenCV): x right, y down, z forward along the optical axis. A pose is the 4×4 matrix
   ``world_from_camera`` (camera coordinates -> world coordinates).
-* **Image**: row 0 at the top, column 0 at the left; pixel (row r, column c) has its centre at
-  (c + 0.5, r + 0.5) in image coordinates. Depth images hold the z-depth along the optical axis in
+* **Image**: row 0 at the top, column 0 at the left. Pixel (row r, column c) samples the scene at
+  image coordinates (c + ox, r + oy), with ``Camera.pixel_offset = (ox, oy)``. The default (0, 1)
+  is what PyBullet's TinyRenderer does (measured: it samples at integer coordinates of its bottom-up
+  framebuffer, see ``tests/test_voxel.py``); a real camera calibrated the OpenCV way uses (0.5, 0.5). Depth images hold the z-depth along the optical axis in
   metres (not the range along the ray); pixels with no surface hold ``inf`` (or NaN).
 * PyBullet's view and projection matrices (OpenGL, column-major) are derived here from the same
   numbers, so the pixels it renders are the pixels :func:`backproject` inverts.
@@ -29,6 +31,7 @@ class Camera:
 
     Args:
         width, height: image size in pixels.
+        pixel_offset: where in a pixel its depth is sampled (module docstring).
         fov_y: vertical field of view in degrees.
         near, far: clipping planes in metres (the valid depth range).
     """
@@ -38,6 +41,7 @@ class Camera:
     fov_y: float = 60.0
     near: float = 0.05
     far: float = 10.0
+    pixel_offset: tuple[float, float] = (0.0, 1.0)
 
     def __post_init__(self):
         if int(self.width) < 1 or int(self.height) < 1:
@@ -146,8 +150,9 @@ def backproject(depth: np.ndarray, camera: Camera, world_from_camera: np.ndarray
         valid &= mask
     rows, cols = np.nonzero(valid)
     z = depth[rows, cols].astype(np.float64)
-    x = (cols + 0.5 - camera.cx) / camera.fx * z
-    y = (rows + 0.5 - camera.cy) / camera.fy * z
+    ox, oy = camera.pixel_offset
+    x = (cols + ox - camera.cx) / camera.fx * z
+    y = (rows + oy - camera.cy) / camera.fy * z
     pts = np.stack([x, y, z], axis=1)
     pose = np.asarray(world_from_camera, dtype=np.float64)
     if pose.shape != (4, 4):

@@ -1,0 +1,182 @@
+import math
+
+import numpy as np
+import pybullet as p
+import pytest
+import trimesh
+from scipy import ndimage
+
+from vfe.camera import Camera, backproject, look_at, view_matrix_gl
+from vfe.data import BuildConfig, render_model, view_poses
+from vfe.dataset import unpack_grids
+from vfe.meshes import MeshItem
+from vfe.render import DepthRenderer
+from vfe.voxel import (
+    EmptyViewError,
+    add_voxel_noise,
+    frame_from_points,
+    full_shape,
+    sample_surface,
+    single_view,
+    translate,
+    translation_offset,
+    viewpoint_label,
+)
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    with DepthRenderer() as r:
+        yield r
+
+
+def _chair_like():
+    seat = trimesh.creation.box((0.5, 0.5, 0.05))
+    seat.apply_translation([0, 0, 0.45])
+    back = trimesh.creation.box((0.5, 0.05, 0.45))
+    back.apply_translation([0, 0.225, 0.7])
+    legs = []
+    for sx in (-0.22, 0.22):
+        for sy in (-0.22, 0.22):
+            leg = trimesh.creation.box((0.04, 0.04, 0.45))
+            leg.apply_translation([sx, sy, 0.225])
+            legs.append(leg)
+    return trimesh.util.concatenate([seat, back, *legs])
+
+
+def test_view_matrix_matches_pybullet():
+    pose = look_at([2.0, 0.5, 1.0], [0.0, 0.0, 0.4])
+    ours = np.array(view_matrix_gl(pose))
+    theirs = np.array(p.computeViewMatrix([2.0, 0.5, 1.0], [0.0, 0.0, 0.4], [0, 0, 1]))
+    assert np.allclose(ours, theirs, atol=1e-6)
+    cam = Camera(64, 48, 55.0, 0.1, 20.0)
+    assert np.allclose(cam.projection_matrix_gl(), p.computeProjectionMatrixFOV(55.0, 64 / 48, 0.1, 20.0), atol=1e-6)
+
+
+def test_backprojection_recovers_rendered_surface(renderer):
+    box = trimesh.creation.box((0.4, 0.4, 0.4))
+    body = renderer.add(box, position=(0.0, 0.0, 0.5))
+    try:
+        cam = Camera(64, 64, 60.0)
+        pose = look_at([2.0, 0.0, 0.5], [0.0, 0.0, 0.5])
+        depth, seg = renderer.render(cam, pose)
+        pts = backproject(depth, cam, pose, seg == body)
+    finally:
+        renderer.remove(body)
+    assert len(pts) > 100
+    # the visible face is the plane x = 0.2, within the depth buffer's precision
+    assert np.allclose(pts[:, 0], 0.2, atol=0.01)
+    assert pts[:, 2].min() > 0.3 and pts[:, 2].max() < 0.7
+    # pixel sampling convention: the silhouette spans exactly the rows/columns whose sample points
+    # (Camera.pixel_offset) fall inside the projected face
+    m = seg == body
+    rows, cols = np.nonzero(m.any(1))[0], np.nonzero(m.any(0))[0]
+    half = 0.2 / 1.8 * cam.fy
+    ox, oy = cam.pixel_offset
+    assert rows.min() == math.ceil(cam.cy - half - oy) and rows.max() == math.floor(cam.cy + half - oy)
+    assert cols.min() == math.ceil(cam.cx - half - ox) and cols.max() == math.floor(cam.cx + half - ox)
+
+
+def test_single_view_inside_full_shape(renderer):
+    mesh = _chair_like()
+    cfg = BuildConfig()
+    surface = sample_surface(mesh, 60_000, seed=0)
+    body = renderer.add(mesh)
+    try:
+        for pose in view_poses(mesh, cfg)[::3]:
+            depth, seg = renderer.render(cfg.camera, pose)
+            sv = single_view(depth, seg == body, cfg.camera, pose)
+            fs = full_shape(surface, sv.frame)
+            near = ndimage.binary_dilation(fs, iterations=1)
+            outside = (sv.grid & ~near).sum() / sv.grid.sum()
+            assert sv.grid.sum() > 50
+            assert outside < 0.01, outside
+            assert fs.sum() > 2 * sv.grid.sum()  # the full shape holds what the view cannot see
+    finally:
+        renderer.remove(body)
+
+
+def test_modelnet_views_differ_and_stay_inside(modelnet_root, renderer):
+    from vfe.meshes.modelnet import modelnet_items
+
+    item = modelnet_items(modelnet_root, classes=["chair"], splits=("test",), select={"mini": "1"})[0]
+    cfg = BuildConfig(views=12, surface_samples=50_000)
+    out = render_model(item, cfg, renderer)
+    sv = unpack_grids(out["single_view"], cfg.grid)
+    fs = unpack_grids(out["full_shape"], cfg.grid)
+    clean = np.flatnonzero(~out["noisy"])
+    assert len(clean) == 12 and len(out["noisy"]) == 24 and len(fs) == 12
+    assert out["viewpoint"][clean].tolist() == list(range(12))
+    grids = sv[clean]
+    for a in range(12):
+        assert (grids[a] != grids[(a + 1) % 12]).sum() > 20, "neighbouring viewpoints gave the same grid"
+        near = ndimage.binary_dilation(fs[out["full_row"][clean[a]]], iterations=1)
+        assert (grids[a] & ~near).sum() <= 0.01 * grids[a].sum()
+
+
+def test_grid_frame_orientation_and_scale():
+    # points of a 1 m wide wall facing a camera on the -x side
+    ys, zs = np.meshgrid(np.linspace(-0.5, 0.5, 30), np.linspace(0.0, 1.0, 30))
+    pts = np.stack([np.full(ys.size, 3.0), ys.ravel(), zs.ravel()], axis=1)
+    frame = frame_from_points(pts, camera_position=[0.0, 0.0, 1.0], grid=32, pad=3)
+    assert frame.yaw == pytest.approx(0.0, abs=1e-9)  # x axis points away from the camera
+    assert frame.voxel_size == pytest.approx(1.0 / 26)
+    g = frame.world_to_grid(pts)
+    assert g[:, 0].min() == pytest.approx(3.0)  # nearest visible point `pad` voxels from the front
+    assert g[:, 1].min() == pytest.approx(3.0) and g[:, 1].max() == pytest.approx(29.0)
+    assert np.allclose(frame.grid_to_world(g), pts)
+    # a camera on the +y side turns the frame by -90°
+    frame2 = frame_from_points(pts, camera_position=[3.0, 5.0, 1.0])
+    assert frame2.yaw == pytest.approx(-math.pi / 2)
+
+
+def test_translations_move_by_label():
+    rng = np.random.default_rng(0)
+    grid = np.zeros((1, 32, 32, 32), bool)
+    grid[0, 10:14, 12:20, 5:9] = rng.random((4, 8, 4)) > 0.3
+    k = 2
+    for label in range(25):
+        dx, dy = translation_offset(label, k)
+        moved = translate(grid, [label], k)[0]
+        assert moved.sum() == grid.sum()
+        assert np.array_equal(np.argwhere(moved), np.argwhere(grid[0]) + [int(dx), int(dy), 0])
+    assert translation_offset(12, 2) == (0, 0)
+    with pytest.raises(ValueError, match="out of range"):
+        translate(grid, [25], k)
+
+
+def test_bad_input_errors():
+    cam = Camera(16, 16)
+    depth = np.full((16, 16), 2.0, np.float32)
+    mask = np.zeros((16, 16), bool)
+    mask[:2, :2] = True
+    with pytest.raises(EmptyViewError, match="only 4 valid object pixels"):
+        single_view(depth, mask, cam, np.eye(4))
+    nan_depth = depth.copy()
+    nan_depth[:] = np.nan
+    with pytest.raises(EmptyViewError):
+        single_view(nan_depth, np.ones((16, 16), bool), cam, np.eye(4))
+    with pytest.raises(ValueError, match="expected \\(height, width\\)"):
+        single_view(np.zeros((8, 8)), mask, cam, np.eye(4))
+    with pytest.raises(ValueError, match="mask has shape"):
+        single_view(depth, np.ones((4, 4), bool), cam, np.eye(4))
+    with pytest.raises(ValueError, match="fov_y"):
+        Camera(16, 16, fov_y=0.0)
+    with pytest.raises(ValueError, match="views"):
+        BuildConfig(views=0)
+    with pytest.raises(ValueError, match="unknown source"):
+        MeshItem("shapenet", "chair", "train", "x").load()
+
+
+def test_noise_and_viewpoint_label():
+    rng = np.random.default_rng(1)
+    grid = np.zeros((32, 32, 32), bool)
+    grid[8:24, 8:24, 16] = True
+    noisy = add_voxel_noise(grid, rng, drop=0.2, spawn=0.1)
+    assert 0 < (noisy != grid).sum() < grid.sum()
+    assert np.array_equal(add_voxel_noise(grid, np.random.default_rng(1), 0.2, 0.1), noisy)
+    views = 12
+    for v in range(views):
+        rel = -(2 * math.pi * v / views + math.pi)
+        assert viewpoint_label(rel, views) == v
+        assert viewpoint_label(rel + 2 * math.pi, views) == v
