@@ -1,0 +1,221 @@
+"""The encoder API: what a SLAM system (or the environment) calls, with no training code around it.
+
+>>> import numpy as np, vfe
+>>> enc = vfe.load_encoder()                     # the bundled default checkpoint (procedural shapes)
+>>> grids = np.zeros((2, 32, 32, 32), bool); grids[:, 10:20, 10:20, 5:25] = True
+>>> enc.class_log_likelihood(grids).shape        # log p_ψ(μ^{sC} | l^c), (N, C)
+(2, 10)
+>>> enc.classify(grids).shape
+(2,)
+
+Everything is batched and runs under ``torch.inference_mode``; inputs are (N, G, G, G) or
+(N, 1, G, G, G) arrays or tensors of bool / integer / float occupancy in [0, 1] (a single (G, G, G)
+grid is accepted too); outputs are NumPy arrays.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vfe.checkpoint import CheckpointError, load_model
+from vfe.model import FACTORS
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+#: Name of the bundled checkpoint ``load_encoder()`` uses by default.
+DEFAULT_CHECKPOINT = "procedural"
+
+
+@dataclass
+class Encoding:
+    """q_φ(z | s°) of a batch: μ and σ per factor ω, each (N, Z_ω) float32."""
+
+    mu: dict[str, np.ndarray]
+    sigma: dict[str, np.ndarray]
+
+    @property
+    def mu_class(self) -> np.ndarray:
+        """μ^{sc}, the class part of the feature."""
+        return self.mu["class"]
+
+    @property
+    def mu_C(self) -> np.ndarray:
+        """μ^{sC} = (μ^{sc}, μ^{si}), the semantic feature of the paper's EM formulation."""
+        return np.concatenate([self.mu["class"], self.mu["instance"]], axis=1)
+
+
+def bundled_checkpoints() -> dict[str, Path]:
+    """Names and paths of the checkpoints shipped with the package."""
+    return {d.name: d / "model.pt" for d in sorted(CHECKPOINT_DIR.iterdir()) if (d / "model.pt").is_file()} \
+        if CHECKPOINT_DIR.is_dir() else {}
+
+
+def resolve_checkpoint(path: str | os.PathLike | None) -> Path:
+    """``None`` -> the default bundled checkpoint; a bundled name ("procedural", "modelnet10") -> its
+    file; anything else is a path."""
+    bundled = bundled_checkpoints()
+    if path is None:
+        path = DEFAULT_CHECKPOINT
+    if str(path) in bundled:
+        return bundled[str(path)]
+    p = Path(path)
+    if not p.is_file():
+        names = ", ".join(bundled) or "none"
+        raise FileNotFoundError(f"checkpoint {p} does not exist (bundled checkpoints: {names})")
+    return p
+
+
+class VFEEncoder:
+    """A trained VFE model behind a NumPy-friendly, batched inference interface.
+
+    Attributes:
+        classes: class names, index = class label l^c.
+        grid: the grid size G it was trained on.
+        views: the number of viewpoint labels.
+    """
+
+    def __init__(self, model, checkpoint: dict, device: str | torch.device = "cpu", batch_size: int = 256,
+                 source: str | Path | None = None):
+        self.model = model.to(device).eval()
+        self.device = torch.device(device)
+        self.batch_size = int(batch_size)
+        self.meta = dict(checkpoint.get("meta") or {})
+        self.metrics = dict(checkpoint.get("metrics") or {})
+        self.cfg = model.cfg
+        self.grid = int(self.cfg.grid)
+        self.views = int(self.cfg.n_viewpoints)
+        self.classes = list(self.meta.get("classes") or [str(i) for i in range(self.cfg.n_classes)])
+        self.source = source
+        with torch.inference_mode():
+            self._prior_class = self.model.prior_means("class").float()  # (C, Z_c)
+            self._prior_view = self.model.prior_means("viewpoint").float()  # (V, Z_v)
+
+    # -- input checking ------------------------------------------------------------------------------
+    def _as_batch(self, grids) -> torch.Tensor:
+        g = self.grid
+        t = grids if isinstance(grids, torch.Tensor) else torch.from_numpy(np.asarray(grids))
+        if t.dim() == 3:
+            t = t[None]
+        if t.dim() == 4:
+            t = t[:, None]
+        if t.dim() != 5 or tuple(t.shape[1:]) != (1, g, g, g):
+            raise ValueError(f"grids must have shape (N, {g}, {g}, {g}) or (N, 1, {g}, {g}, {g}) for this "
+                             f"checkpoint (grid {g}), got {tuple(np.shape(grids))}")
+        if t.dtype == torch.bool or not t.is_floating_point():
+            t = t.to(torch.float32)
+        else:
+            t = t.float()
+            if not torch.isfinite(t).all() or t.min() < 0 or t.max() > 1:
+                raise ValueError("float grids must hold occupancy values in [0, 1] (no NaN)")
+        return t
+
+    def _batches(self, grids):
+        t = self._as_batch(grids)
+        for i in range(0, len(t), self.batch_size):
+            yield t[i:i + self.batch_size].to(self.device)
+
+    # -- the API -------------------------------------------------------------------------------------
+    def encode(self, grids) -> Encoding:
+        """q_φ(z | s°): μ and σ per factor of single-view grids (N, G, G, G)."""
+        mus = {f: [] for f in FACTORS}
+        sigmas = {f: [] for f in FACTORS}
+        with torch.inference_mode():
+            for x in self._batches(grids):
+                out = self.model.encoder(x)
+                for f in FACTORS:
+                    mus[f].append(out["mu"][f].float().cpu())
+                    sigmas[f].append(out["sigma"][f].float().cpu())
+        cat = lambda d: {f: torch.cat(v).numpy() if v else np.zeros((0, self.cfg.latent_sizes[f]), np.float32)
+                         for f, v in d.items()}
+        return Encoding(mu=cat(mus), sigma=cat(sigmas))
+
+    def class_log_likelihood(self, grids_or_mu) -> np.ndarray:
+        """log p_ψ(μ^{sc} | l^c) = log N(μ^{sc}; μ^c_ψ, I) for every class: (N, C).
+
+        Takes single-view grids, an :class:`Encoding`, or μ^{sc} itself as an (N, Z_c) array.
+        """
+        from vfe.losses import gaussian_class_loglik
+
+        mu = self._class_mu(grids_or_mu)
+        return gaussian_class_loglik(torch.from_numpy(mu), self._prior_class).numpy()
+
+    def _class_mu(self, x) -> np.ndarray:
+        if isinstance(x, Encoding):
+            return x.mu_class
+        a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+        zc = self.cfg.latent_sizes["class"]
+        if a.ndim == 2 and a.shape[1] == zc:
+            if not np.all(np.isfinite(a)):
+                raise ValueError("mu contains NaN or inf")
+            return a.astype(np.float32)
+        if a.ndim == 2:
+            raise ValueError(f"mu must have shape (N, {zc}) (the class latent size), got {a.shape}")
+        return self.encode(a).mu_class
+
+    def classify(self, grids_or_mu) -> np.ndarray:
+        """MLE class labels argmax_c p_ψ(μ^{sc} | c): (N,) int64."""
+        return self.class_log_likelihood(grids_or_mu).argmax(axis=1)
+
+    def class_names(self, labels) -> list[str]:
+        return [self.classes[int(i)] for i in np.asarray(labels).reshape(-1)]
+
+    def reconstruct(self, grids) -> np.ndarray:
+        """p_θ(s^f | z = μ): full-shape occupancy probabilities (N, G, G, G) float32."""
+        outs = []
+        with torch.inference_mode():
+            for x in self._batches(grids):
+                enc = self.model.encoder(x)
+                z = torch.cat([enc["mu"][f] for f in FACTORS], dim=1)
+                outs.append(torch.sigmoid(self.model.decoder(z).float())[:, 0].cpu())
+        g = self.grid
+        return torch.cat(outs).numpy() if outs else np.zeros((0, g, g, g), np.float32)
+
+    def viewpoint(self, grids_or_encoding) -> np.ndarray:
+        """MLE viewpoint labels argmax_v log N(μ^{sv}; μ^v_ψ, I): (N,) int64, v in [0, views)."""
+        from vfe.losses import gaussian_class_loglik
+
+        enc = grids_or_encoding if isinstance(grids_or_encoding, Encoding) else self.encode(grids_or_encoding)
+        mu_v = torch.from_numpy(enc.mu["viewpoint"])
+        return gaussian_class_loglik(mu_v, self._prior_view).numpy().argmax(axis=1)
+
+    def viewpoint_yaw(self, grids_or_encoding) -> np.ndarray:
+        """The object's yaw relative to the grid frame implied by :meth:`viewpoint` (radians)."""
+        v = self.viewpoint(grids_or_encoding)
+        return np.array([math.remainder(-(2 * math.pi * int(k) / self.views + math.pi), 2 * math.pi) for k in v])
+
+    def encode_depth(self, depth, mask, camera, world_from_camera) -> dict:
+        """Depth image + object mask + camera -> single view (:func:`vfe.voxel.single_view`) and
+        everything the other methods give: ``{"single_view", "encoding", "class_log_likelihood",
+        "label", "class_name", "viewpoint"}``. Raises :class:`vfe.voxel.EmptyViewError` for too few
+        valid pixels."""
+        from vfe.voxel import single_view
+
+        sv = single_view(depth, mask, camera, world_from_camera, grid=self.grid)
+        enc = self.encode(sv.grid[None])
+        ll = self.class_log_likelihood(enc)
+        label = int(ll[0].argmax())
+        return {"single_view": sv, "encoding": enc, "class_log_likelihood": ll[0], "label": label,
+                "class_name": self.classes[label], "viewpoint": int(self.viewpoint(enc)[0])}
+
+
+def load_encoder(path: str | os.PathLike | None = None, device: str | torch.device = "cpu",
+                 batch_size: int = 256) -> VFEEncoder:
+    """Load a trained VFE encoder.
+
+    Args:
+        path: a checkpoint file, the name of a bundled checkpoint ("procedural", "modelnet10"), or
+            None for the default bundled one (:data:`DEFAULT_CHECKPOINT`).
+        device: torch device to run on ("cpu", "cuda", ...).
+        batch_size: the largest batch sent through the network at once.
+    """
+    file = resolve_checkpoint(path)
+    try:
+        model, state = load_model(file, device=device)
+    except CheckpointError:
+        raise
+    return VFEEncoder(model, state, device=device, batch_size=batch_size, source=file)

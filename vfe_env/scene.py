@@ -1,0 +1,228 @@
+"""The room: walls, floor and furniture at real metric scale, in one PyBullet client.
+
+PyBullet renders the scene (``p.DIRECT``, TinyRenderer, via :mod:`vfe.render`). Collisions of the
+planar robot are computed on a 2D occupancy grid of the room, not by the physics engine: every object
+is its **footprint rectangle** (the oriented bounding box of its mesh in x-y), walls are the room
+border, and the robot is a disc. That is exact for the kinematic base the task uses, deterministic,
+and avoids PyBullet colliding concave meshes as their convex hulls. The same grid gives geodesic
+distances (Dijkstra over 8-connected free cells, :func:`scipy.sparse.csgraph.dijkstra`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from vfe.render import add_visual_mesh
+
+# colours of the furniture in RGB renders (the depth camera does not see them)
+_PALETTE = [(0.85, 0.45, 0.35), (0.35, 0.55, 0.85), (0.45, 0.75, 0.45), (0.85, 0.75, 0.35),
+            (0.65, 0.45, 0.75), (0.40, 0.75, 0.75), (0.80, 0.55, 0.65), (0.60, 0.60, 0.60)]
+
+
+@dataclass
+class SceneObject:
+    """A piece of furniture in the room."""
+
+    body: int  # PyBullet body id = its value in segmentation images
+    class_name: str
+    class_id: int
+    name: str  # model name (MeshItem.name)
+    position: np.ndarray  # (2,) footprint centre in the world
+    yaw: float
+    half_extents: np.ndarray  # (2,) footprint half-length along its own x and y
+    height: float
+
+    def corners(self) -> np.ndarray:
+        """(4, 2) footprint corners in the world."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        r = np.array([[c, -s], [s, c]])
+        hx, hy = self.half_extents
+        local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+        return local @ r.T + self.position
+
+    def distance_to_footprint(self, points: np.ndarray) -> np.ndarray:
+        """Euclidean distance (n,) from world points (n, 2) to the footprint rectangle (0 inside)."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        local = (np.atleast_2d(points) - self.position) @ np.array([[c, -s], [s, c]])
+        d = np.maximum(np.abs(local) - self.half_extents, 0.0)
+        return np.hypot(d[:, 0], d[:, 1])
+
+
+def rectangles_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Separating-axis test of two convex quadrilaterals given as (4, 2) corners."""
+    for poly in (a, b):
+        for i in range(4):
+            edge = poly[(i + 1) % 4] - poly[i]
+            axis = np.array([-edge[1], edge[0]])
+            pa, pb = a @ axis, b @ axis
+            if pa.max() < pb.min() or pb.max() < pa.min():
+                return False
+    return True
+
+
+def _grow(corners: np.ndarray, margin: float) -> np.ndarray:
+    centre = corners.mean(axis=0)
+    out = corners - centre
+    # move each corner outward along both edge normals: equivalent to growing the half extents
+    e1 = corners[0] - corners[1]
+    e2 = corners[0] - corners[3]
+    u1, u2 = e1 / np.linalg.norm(e1), e2 / np.linalg.norm(e2)
+    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]])
+    return centre + out + margin * (signs[:, :1] * u1 + signs[:, 1:] * u2)
+
+
+class Room:
+    """A rectangular room [0, W] × [0, D] with walls, a floor and static furniture.
+
+    Args:
+        client: the PyBullet client that renders it.
+        size: (W, D) in metres.
+        wall_height: metres.
+        cell: occupancy-grid resolution in metres.
+        robot_radius: the robot's disc radius (free space is the grid eroded by it).
+    """
+
+    def __init__(self, client: int, size=(6.0, 6.0), wall_height: float = 1.2, cell: float = 0.05,
+                 robot_radius: float = 0.2):
+        if min(size) < 2.0:
+            raise ValueError(f"room size must be at least 2 m × 2 m, got {size}")
+        self.client = client
+        self.size = (float(size[0]), float(size[1]))
+        self.cell = float(cell)
+        self.robot_radius = float(robot_radius)
+        self.objects: list[SceneObject] = []
+        self._static: list[int] = []
+        self._build_shell(wall_height)
+        self.shape = (int(round(self.size[0] / cell)), int(round(self.size[1] / cell)))
+        self.occupied = np.zeros(self.shape, bool)
+        self.free = self._free_space()
+
+    # -- shell ---------------------------------------------------------------------------------------
+    def _build_shell(self, wall_height: float) -> None:
+        w, d = self.size
+        t = 0.05
+        floor = p.createVisualShape(p.GEOM_BOX, halfExtents=[w / 2, d / 2, 0.005], rgbaColor=[0.75, 0.72, 0.68, 1],
+                                    physicsClientId=self.client)
+        self._static.append(p.createMultiBody(0, -1, floor, [w / 2, d / 2, -0.005], physicsClientId=self.client))
+        for pos, half in [([w / 2, -t, wall_height / 2], [w / 2 + t, t, wall_height / 2]),
+                          ([w / 2, d + t, wall_height / 2], [w / 2 + t, t, wall_height / 2]),
+                          ([-t, d / 2, wall_height / 2], [t, d / 2 + t, wall_height / 2]),
+                          ([w + t, d / 2, wall_height / 2], [t, d / 2 + t, wall_height / 2])]:
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.9, 0.9, 0.88, 1],
+                                      physicsClientId=self.client)
+            self._static.append(p.createMultiBody(0, -1, vis, pos, physicsClientId=self.client))
+
+    @property
+    def static_bodies(self) -> set[int]:
+        return set(self._static)
+
+    # -- furniture -----------------------------------------------------------------------------------
+    def clear_objects(self) -> None:
+        for obj in self.objects:
+            p.removeBody(obj.body, physicsClientId=self.client)
+        self.objects = []
+        self.occupied[:] = False
+        self.free = self._free_space()
+
+    def can_place(self, corners: np.ndarray, clearance: float) -> bool:
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        if lo.min() < clearance or hi[0] > self.size[0] - clearance or hi[1] > self.size[1] - clearance:
+            return False
+        grown = _grow(corners, clearance)
+        return not any(rectangles_overlap(grown, o.corners()) for o in self.objects)
+
+    def add_object(self, mesh, class_name: str, class_id: int, name: str, position, yaw: float,
+                   colour_index: int = 0) -> SceneObject:
+        """Place ``mesh`` (object frame of :mod:`vfe.catalogue`) with its footprint centre at
+        ``position`` (2,) and heading ``yaw``."""
+        lo, hi = mesh.bounds
+        body = add_visual_mesh(self.client, mesh, position=(position[0], position[1], 0.0), yaw=yaw,
+                               rgba=(*_PALETTE[colour_index % len(_PALETTE)], 1.0))
+        obj = SceneObject(body=body, class_name=class_name, class_id=class_id, name=name,
+                          position=np.asarray(position, float), yaw=float(yaw),
+                          half_extents=0.5 * (hi[:2] - lo[:2]), height=float(hi[2]))
+        self.objects.append(obj)
+        self._rasterise(obj)
+        self.free = self._free_space()
+        return obj
+
+    def _cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        xs = (np.arange(self.shape[0]) + 0.5) * self.cell
+        ys = (np.arange(self.shape[1]) + 0.5) * self.cell
+        return xs, ys
+
+    def _rasterise(self, obj: SceneObject) -> None:
+        xs, ys = self._cell_centres()
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        d = obj.distance_to_footprint(np.stack([gx.ravel(), gy.ravel()], axis=1)).reshape(self.shape)
+        self.occupied |= d <= 0.5 * self.cell
+
+    def _free_space(self) -> np.ndarray:
+        """Cells where the robot's centre may be: away from walls and furniture by its radius."""
+        r = int(math.ceil(self.robot_radius / self.cell))
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        disc = xx**2 + yy**2 <= (self.robot_radius / self.cell) ** 2
+        blocked = ndimage.binary_dilation(self.occupied, structure=disc) if self.occupied.any() else self.occupied.copy()
+        blocked[:r, :] = blocked[-r:, :] = True
+        blocked[:, :r] = blocked[:, -r:] = True
+        return ~blocked
+
+    # -- queries -------------------------------------------------------------------------------------
+    def to_cell(self, xy) -> tuple[int, int]:
+        i = int(np.clip(math.floor(xy[0] / self.cell), 0, self.shape[0] - 1))
+        j = int(np.clip(math.floor(xy[1] / self.cell), 0, self.shape[1] - 1))
+        return i, j
+
+    def is_free(self, xy) -> bool:
+        if not (0.0 <= xy[0] < self.size[0] and 0.0 <= xy[1] < self.size[1]):
+            return False
+        return bool(self.free[self.to_cell(xy)])
+
+    def segment_free(self, a, b) -> bool:
+        """True if the robot's centre can move on the straight segment a -> b."""
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        n = max(2, int(math.ceil(np.linalg.norm(b - a) / (0.5 * self.cell))) + 1)
+        return all(self.is_free(a + (b - a) * t) for t in np.linspace(0.0, 1.0, n))
+
+    def distance_field(self, goal_mask: np.ndarray) -> np.ndarray:
+        """Geodesic distance (m) from every free cell to the nearest cell of ``goal_mask`` moving
+        through free cells (8-connected, diagonal steps √2 cells); inf where unreachable."""
+        free = self.free
+        idx = -np.ones(self.shape, np.int64)
+        idx[free] = np.arange(int(free.sum()))
+        rows, cols, w = [], [], []
+        n0, n1 = self.shape
+        for di, dj, cost in [(1, 0, 1.0), (0, 1, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2))]:
+            j0, j1 = max(0, -dj), n1 - max(0, dj)  # columns j whose neighbour j + dj exists
+            a = idx[0:n0 - di, j0:j1]
+            b = idx[di:n0, j0 + dj:j1 + dj]
+            ok = (a >= 0) & (b >= 0)
+            rows.append(a[ok])
+            cols.append(b[ok])
+            w.append(np.full(int(ok.sum()), cost * self.cell))
+        n = int(free.sum())
+        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+        sources = idx[goal_mask & free]
+        out = np.full(self.shape, np.inf)
+        if len(sources) == 0:
+            return out
+        dist = dijkstra(graph, directed=False, indices=sources, min_only=True)
+        out[free] = dist
+        return out
+
+    def goal_mask(self, objects: list[SceneObject], success_distance: float) -> np.ndarray:
+        """Cells whose centre lies within ``success_distance`` of any of ``objects``' footprints."""
+        xs, ys = self._cell_centres()
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        mask = np.zeros(self.shape, bool)
+        for obj in objects:
+            mask |= (obj.distance_to_footprint(pts) <= success_distance).reshape(self.shape)
+        return mask
