@@ -53,6 +53,10 @@ class MeshItem:
         if self.path is not None:
             st = Path(self.path).stat()
             return f"{self.source}:{self.path}:{st.st_size}:{st.st_mtime_ns}"
+        if self.source == "procedural":
+            from vfe.meshes.procedural import GENERATOR_VERSION
+
+            return f"{self.source}:v{GENERATOR_VERSION}:{self.class_name}:{self.name}:{self.seed}"
         return f"{self.source}:{self.class_name}:{self.name}:{self.seed}"
 
 
