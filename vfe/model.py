@@ -182,7 +182,8 @@ class Encoder(nn.Module):
             single_view = single_view.float()
         h = self.convs(single_view)                      # (N, C, g', g', g')
         h = self.hidden(h.flatten(1))                    # (N, enc_hidden)
-        out = self.out(h).float()                        # (N, 2Z)
+        with torch.autocast(h.device.type, enabled=False):  # μ, σ in fp32 (they are the features)
+            out = self.out(h.float())                    # (N, 2Z)
         mu, a = out.chunk(2, dim=1)
         sigma = F.softplus(a) + SIGMA_MIN
         mus = dict(zip(FACTORS, mu.split(self._splits, dim=1)))

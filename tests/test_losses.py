@@ -1,0 +1,112 @@
+"""The loss terms against hand-computed values and a Monte-Carlo KL estimate."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import multivariate_normal
+
+from vfe.losses import (
+    LossConfig,
+    gaussian_class_loglik,
+    kl_diag_gauss,
+    prior_separation_loss,
+    reconstruction_loss,
+    vfe_loss,
+)
+from vfe.model import FACTORS
+
+
+def test_kl_hand_case_and_zero():
+    # log(σp/σq) + (σq² + (μq − μp)²)/(2σp²) − ½ with μq=1, σq=2, μp=0, σp=1
+    kl = kl_diag_gauss(torch.tensor([[1.0]]), torch.tensor([[2.0]]), 0.0, 1.0)
+    assert kl.item() == pytest.approx(math.log(0.5) + 2.5 - 0.5, abs=1e-6)
+    mu, s = torch.randn(3, 5), torch.rand(3, 5) + 0.1
+    assert torch.allclose(kl_diag_gauss(mu, s, mu, s), torch.zeros(3), atol=1e-6)
+
+
+def test_kl_matches_monte_carlo():
+    g = torch.Generator().manual_seed(0)
+    mu_q, s_q = torch.tensor([0.3, -1.0, 2.0]), torch.tensor([0.5, 1.5, 0.8])
+    mu_p, s_p = torch.tensor([0.0, 0.5, 1.0]), torch.tensor([1.0, 1.2, 0.6])
+    z = mu_q + s_q * torch.randn(400_000, 3, generator=g, dtype=torch.float64)
+    q = torch.distributions.Normal(mu_q.double(), s_q.double())
+    p = torch.distributions.Normal(mu_p.double(), s_p.double())
+    mc = (q.log_prob(z) - p.log_prob(z)).sum(1).mean().item()
+    assert kl_diag_gauss(mu_q, s_q, mu_p, s_p).item() == pytest.approx(mc, abs=0.02)
+
+
+def test_reconstruction_loss_hand_case():
+    # p = sigmoid(0) = 1/2 with target 1: −2 log ½ + log ½ = log 2
+    # p = sigmoid(ln 3) = 3/4 with target 0: log ¾ − 2 log ¼ = log 12
+    logits = torch.tensor([[0.0, math.log(3.0)], [0.0, 0.0]])
+    target = torch.tensor([[1, 0], [0, 0]])
+    # sample 2: two empty voxels at p = ½: 2 (log ½ − 2 log ½) = 2 log 2
+    expected = (math.log(2) + math.log(12) + 2 * math.log(2)) / 2  # mean over the batch
+    assert reconstruction_loss(logits, target).item() == pytest.approx(expected, rel=1e-6)
+    assert reconstruction_loss(logits, target.bool()).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_reconstruction_loss_equals_bce_with_moved_targets():
+    x = torch.randn(4, 1, 3, 3, 3)
+    t = torch.rand(4, 1, 3, 3, 3) < 0.3
+    t2 = 3.0 * t.float() - 1.0
+    ref = -(t2 * torch.log(torch.sigmoid(x)) + (1 - t2) * torch.log(1 - torch.sigmoid(x)))
+    assert reconstruction_loss(x, t).item() == pytest.approx(ref.flatten(1).sum(1).mean().item(), rel=1e-5)
+
+
+def test_reconstruction_loss_clip_is_one_sided():
+    x = torch.tensor([[10.0, -10.0, 10.0, -10.0]], requires_grad=True)
+    t = torch.tensor([[1, 1, 0, 0]])
+    loss = reconstruction_loss(x, t, logit_clip=7.0)
+    clipped = torch.tensor([[7.0, -10.0, 10.0, -7.0]])
+    assert loss.item() == pytest.approx(reconstruction_loss(clipped, t).item(), rel=1e-6)
+    loss.backward()
+    g = x.grad[0]
+    assert g[0] == 0 and g[3] == 0  # confidently right: no more push
+    assert g[1] < 0 and g[2] > 0    # confidently wrong: full gradient
+
+
+def test_prior_separation_hand_case():
+    m = torch.tensor([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]])  # distances 3, 4, 5
+    # δ = 4: only the pair at 3 (< 4), (3 − 4)² = 1, counted for (0,1) and (1,0)
+    assert prior_separation_loss(m, 4.0).item() == pytest.approx(2.0)
+    # δ = 5.5: 2.5² + 1.5² + 0.5² = 8.75, ordered pairs: 17.5
+    assert prior_separation_loss(m, 5.5).item() == pytest.approx(17.5)
+    assert prior_separation_loss(m[:1], 5.5).item() == 0.0
+    # coincident means: finite gradient
+    mm = torch.zeros(2, 3, requires_grad=True)
+    prior_separation_loss(mm, 1.0).backward()
+    assert torch.isfinite(mm.grad).all()
+
+
+def test_gaussian_class_loglik_matches_scipy():
+    rng = np.random.default_rng(0)
+    mu, pm = rng.normal(size=(5, 4)), rng.normal(size=(3, 4)) * 3
+    got = gaussian_class_loglik(torch.tensor(mu), torch.tensor(pm)).numpy()
+    ref = np.stack([multivariate_normal(pm[j], np.eye(4)).logpdf(mu) for j in range(3)], 1)
+    np.testing.assert_allclose(got, ref, rtol=1e-5)
+    with pytest.raises(ValueError, match="agree in D"):
+        gaussian_class_loglik(torch.zeros(2, 4), torch.zeros(3, 5))
+
+
+def test_vfe_loss_terms_and_weights():
+    sizes = {"class": 3, "instance": 2, "viewpoint": 2, "translation": 1}
+    out = {"mu": {f: torch.randn(2, z) for f, z in sizes.items()},
+           "sigma": {f: torch.rand(2, z) + 0.5 for f, z in sizes.items()},
+           "prior_mu": {f: torch.randn(2, z) for f, z in sizes.items()},
+           "logits": torch.randn(2, 1, 4, 4, 4)}
+    target = torch.rand(2, 1, 4, 4, 4) < 0.5
+    tables = {f: torch.randn(4, z) for f, z in sizes.items()}
+    cfg = LossConfig(kl_weight=0.5, rc_weight=2.0, rg_weight=3.0)
+    t = vfe_loss(out, target, tables, cfg)
+    for f in FACTORS:
+        assert f"kl_{f}" in t and f"rg_{f}" in t
+    assert t["kl"].item() == pytest.approx(sum(t[f"kl_{f}"].item() for f in FACTORS), rel=1e-5)
+    assert t["loss"].item() == pytest.approx(0.5 * t["kl"].item() + 2 * t["rc"].item() + 3 * t["rg"].item(),
+                                             rel=1e-5)
+    with pytest.raises(ValueError, match="unknown loss config keys"):
+        LossConfig.from_dict({"kl_wieght": 1.0})

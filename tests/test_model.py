@@ -1,0 +1,128 @@
+"""Shapes, config round trip, bad inputs, and overfitting a handful of samples."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from vfe.losses import LossConfig, gaussian_class_loglik, vfe_loss, voxel_iou
+from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _synthetic import make_synthetic_dataset  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = yaml.safe_load(open(REPO / "configs/vae/tiny.yaml"))["model"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # 2 OpenMP threads on a 2-core machine shared with other jobs can run 10x slower than 1
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _labels(n, cfg):
+    return {f: torch.arange(n) % cfg.n_labels[f] for f in FACTORS}
+
+
+def test_default_model_shapes_and_size():
+    torch.manual_seed(0)
+    cfg = VFEConfig(n_classes=10, n_instances=30, n_viewpoints=12, n_translations=5)
+    model = VFE(cfg).eval()
+    assert count_parameters(model) < 3_000_000
+    out = model(torch.zeros(2, 1, 32, 32, 32), _labels(2, cfg))
+    for f, z in cfg.latent_sizes.items():
+        assert out["mu"][f].shape == (2, z) and out["sigma"][f].shape == (2, z)
+        assert (out["sigma"][f] > 0).all()
+        assert out["prior_mu"][f].shape == (2, z)
+        assert model.prior_means(f).shape == (cfg.n_labels[f], z)
+    assert out["z"].shape == (2, cfg.z_dim)
+    assert out["logits"].shape == (2, 1, 32, 32, 32)
+    assert model.class_log_likelihood(out["mu"]["class"]).shape == (2, 10)
+    assert torch.equal(out["z"], torch.cat([out["mu"][f] for f in FACTORS], 1))  # eval: z = μ
+
+
+def test_training_mode_samples_z():
+    torch.manual_seed(0)
+    model = VFE(VFEConfig(**TINY)).train()
+    out = model(torch.zeros(3, 1, 32, 32, 32))
+    mu = torch.cat([out["mu"][f] for f in FACTORS], 1)
+    assert not torch.equal(out["z"], mu)
+
+
+def test_config_round_trip_and_errors():
+    cfg = VFEConfig(**TINY, n_instances=7)
+    assert VFEConfig.from_dict(cfg.to_dict()) == cfg
+    yaml.safe_dump(cfg.to_dict())  # plain types
+    with pytest.raises(ValueError, match="unknown VFEConfig keys.*z_clas"):
+        VFEConfig.from_dict({"z_clas": 3})
+    with pytest.raises(ValueError, match="9 entries"):
+        VFEConfig(enc_channels=(4, 4))
+    with pytest.raises(ValueError, match="divisible"):
+        VFEConfig(grid=24)
+    with pytest.raises(ValueError, match="positive int"):
+        VFEConfig(n_classes=0)
+
+
+def test_prior_lookup_equals_one_hot_product():
+    torch.manual_seed(0)
+    model = VFE(VFEConfig(**TINY, n_instances=9))
+    net = model.priors.nets["instance"]
+    labels = torch.tensor([0, 4, 8, 4])
+    one_hot = torch.nn.functional.one_hot(labels, 9).float()
+    ref = net.fc2(torch.nn.functional.elu(net.fc1(one_hot)))
+    assert torch.allclose(model.priors("instance", labels), ref, atol=1e-6)
+    assert torch.allclose(model.prior_means("instance")[labels], ref, atol=1e-6)
+    with pytest.raises(ValueError, match=r"labels must lie in \[0, 9\)"):
+        model.priors("instance", torch.tensor([9]))
+    mu = torch.randn(4, model.cfg.z_class)
+    assert torch.allclose(model.class_log_likelihood(mu), gaussian_class_loglik(mu, model.prior_means("class")))
+
+
+def test_bad_input_shapes():
+    model = VFE(VFEConfig(**TINY)).eval()
+    with pytest.raises(ValueError, match=r"\(N, 1, 32, 32, 32\)"):
+        model(torch.zeros(2, 1, 16, 16, 16))
+    with pytest.raises(ValueError, match=r"\(N, 1, 32, 32, 32\)"):
+        model(torch.zeros(2, 32, 32, 32))
+    with pytest.raises(ValueError, match="latents of shape"):
+        model.decoder(torch.zeros(2, 5))
+    out = model(torch.zeros(1, 1, 32, 32, 32, dtype=torch.bool))  # bool input is converted
+    assert out["logits"].dtype == torch.float32
+
+
+def test_overfits_a_handful_of_samples():
+    torch.manual_seed(0)
+    ds = make_synthetic_dataset(n_classes=2, models_per_class=2, test_per_class=0, views=2, noisy=False)
+    idx = ds.indices("train")[:6]
+    x = torch.from_numpy(ds.single_views(idx)).unsqueeze(1).float()
+    target = torch.from_numpy(ds.full_shapes(idx)).unsqueeze(1)
+    labels = {k: torch.from_numpy(v) for k, v in ds.labels(idx).items()}
+    cfg = VFEConfig(**{**TINY, "n_classes": 2, "n_instances": 4, "n_viewpoints": 2, "n_translations": 3})
+    model = VFE(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    lcfg = LossConfig(delta={"class": 3.0, "instance": 2.0, "viewpoint": 2.0, "translation": 2.0})
+    losses = []
+    for _ in range(150):
+        out = model(x, labels)
+        tables = {f: model.prior_means(f) for f in FACTORS}
+        t = vfe_loss(out, target, tables, lcfg)
+        opt.zero_grad()
+        t["loss"].backward()
+        opt.step()
+        losses.append(t["bce"].item())
+    model.eval()
+    with torch.no_grad():
+        out = model(x)
+    iou = voxel_iou(out["logits"], target).item()
+    assert losses[-1] < 0.05 * losses[0], losses[::10]
+    assert iou > 0.8, iou
+    acc = (model.class_log_likelihood(out["mu"]["class"]).argmax(1) == labels["class"]).float().mean()
+    assert acc.item() == 1.0
