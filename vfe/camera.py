@@ -8,8 +8,9 @@ Conventions (written once, used everywhere):
 * **Image**: row 0 at the top, column 0 at the left. Pixel (row r, column c) samples the scene at
   image coordinates (c + ox, r + oy), with ``Camera.pixel_offset = (ox, oy)``. The default (0, 1)
   is what PyBullet's TinyRenderer does (measured: it samples at integer coordinates of its bottom-up
-  framebuffer, see ``tests/test_voxel.py``); a real camera calibrated the OpenCV way uses (0.5, 0.5). Depth images hold the z-depth along the optical axis in
-  metres (not the range along the ray); pixels with no surface hold ``inf`` (or NaN).
+  framebuffer, see ``tests/test_voxel.py``); a real camera calibrated the OpenCV way uses (0.5, 0.5).
+  Depth images hold the z-depth along the optical axis in metres (not the range along the ray);
+  pixels with no surface hold ``inf`` (or NaN).
 * PyBullet's view and projection matrices (OpenGL, column-major) are derived here from the same
   numbers, so the pixels it renders are the pixels :func:`backproject` inverts.
 """

@@ -74,6 +74,9 @@ def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
     os.close(fd)
     try:
         np.savez(tmp, **arrays)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -184,7 +187,7 @@ class VoxelDataset:
         atomic_save_npz(path, meta=np.array(json.dumps(meta)), **arrays)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "VoxelDataset":
+    def load(cls, path: str | os.PathLike) -> VoxelDataset:
         """Read a dataset file; a clear error names the file and what is wrong with it."""
         path = Path(path)
         if not path.is_file():

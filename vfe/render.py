@@ -15,35 +15,31 @@ import trimesh
 from vfe.camera import Camera, view_matrix_gl
 
 
-def add_visual_mesh(client: int, mesh: trimesh.Trimesh, position=(0.0, 0.0, 0.0), yaw: float = 0.0,
-                    rgba=(0.8, 0.8, 0.8, 1.0), collision: bool = False) -> int:
-    """Add ``mesh`` (object frame) to PyBullet ``client`` as a static body at ``position`` rotated by
-    ``yaw`` about z; returns the body id (= its value in segmentation images).
+def create_visual_mesh(client: int, mesh: trimesh.Trimesh, rgba=(0.8, 0.8, 0.8, 1.0)) -> int:
+    """A PyBullet visual shape of ``mesh``; reusable by many bodies (see :func:`add_visual_mesh`).
 
     Faces are added with both windings: ModelNet meshes are not consistently oriented, and a
     back-face-culled triangle would vanish from the depth image.
     """
     faces = np.asarray(mesh.faces, dtype=np.int32)
     both = np.concatenate([faces, faces[:, ::-1]], axis=0)
-    vis = p.createVisualShape(
+    return p.createVisualShape(
         p.GEOM_MESH,
         vertices=np.asarray(mesh.vertices, dtype=np.float64).tolist(),
         indices=both.reshape(-1).tolist(),
         rgbaColor=list(rgba),
         physicsClientId=client,
     )
-    col = -1
-    if collision:
-        # Static bodies may collide as the exact (concave) triangle mesh.
-        col = p.createCollisionShape(
-            p.GEOM_MESH,
-            vertices=np.asarray(mesh.vertices, dtype=np.float64).tolist(),
-            indices=faces.reshape(-1).tolist(),
-            flags=p.GEOM_FORCE_CONCAVE_TRIMESH,
-            physicsClientId=client,
-        )
+
+
+def add_visual_mesh(client: int, mesh: trimesh.Trimesh, position=(0.0, 0.0, 0.0), yaw: float = 0.0,
+                    rgba=(0.8, 0.8, 0.8, 1.0), visual_shape: int | None = None) -> int:
+    """Add ``mesh`` (object frame) to PyBullet ``client`` as a static body at ``position`` rotated by
+    ``yaw`` about z; returns the body id (= its value in segmentation images). Pass a
+    ``visual_shape`` made by :func:`create_visual_mesh` to reuse it instead of creating one."""
+    vis = create_visual_mesh(client, mesh, rgba) if visual_shape is None else visual_shape
     orn = p.getQuaternionFromEuler([0.0, 0.0, float(yaw)])
-    return p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+    return p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=vis,
                              basePosition=list(map(float, position)), baseOrientation=orn,
                              physicsClientId=client)
 
@@ -51,7 +47,13 @@ def add_visual_mesh(client: int, mesh: trimesh.Trimesh, position=(0.0, 0.0, 0.0)
 def render_depth(client: int, camera: Camera, world_from_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Render ``client``'s scene: returns (depth (H, W) float32 metres, inf = nothing;
     segmentation (H, W) int32 body ids, -1 = nothing)."""
-    _, _, _, depth_buf, seg = p.getCameraImage(
+    _, depth, seg = render_rgbd(client, camera, world_from_camera)
+    return depth, seg
+
+
+def render_rgbd(client: int, camera: Camera, world_from_camera: np.ndarray):
+    """Like :func:`render_depth`, plus the colour image (H, W, 3) uint8 the same call produces."""
+    _, _, rgba, depth_buf, seg = p.getCameraImage(
         camera.width,
         camera.height,
         viewMatrix=view_matrix_gl(world_from_camera),
@@ -65,7 +67,8 @@ def render_depth(client: int, camera: Camera, world_from_camera: np.ndarray) -> 
     # Segmentation values pack link indices in the high bits; keep the body id.
     seg = np.where(seg >= 0, seg & ((1 << 24) - 1), -1).astype(np.int32)
     depth[seg < 0] = np.inf
-    return depth, seg
+    rgb = np.asarray(rgba, dtype=np.uint8).reshape(camera.height, camera.width, 4)[..., :3]
+    return rgb, depth, seg
 
 
 class DepthRenderer:

@@ -19,11 +19,8 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from vfe.render import add_visual_mesh
-
-# colours of the furniture in RGB renders (the depth camera does not see them)
-_PALETTE = [(0.85, 0.45, 0.35), (0.35, 0.55, 0.85), (0.45, 0.75, 0.45), (0.85, 0.75, 0.35),
-            (0.65, 0.45, 0.75), (0.40, 0.75, 0.75), (0.80, 0.55, 0.65), (0.60, 0.60, 0.60)]
+from vfe.render import add_visual_mesh, create_visual_mesh
+from vfe_env.colours import class_colour
 
 
 @dataclass
@@ -99,6 +96,7 @@ class Room:
         self.robot_radius = float(robot_radius)
         self.objects: list[SceneObject] = []
         self._static: list[int] = []
+        self._visuals: dict[str, int] = {}  # visual shapes by model name, reused across resets
         self._build_shell(wall_height)
         self.shape = (int(round(self.size[0] / cell)), int(round(self.size[1] / cell)))
         self.occupied = np.zeros(self.shape, bool)
@@ -143,8 +141,11 @@ class Room:
         """Place ``mesh`` (object frame of :mod:`vfe.catalogue`) with its footprint centre at
         ``position`` (2,) and heading ``yaw``."""
         lo, hi = mesh.bounds
+        if name not in self._visuals:
+            rgb = tuple(c / 255 for c in class_colour(colour_index))
+            self._visuals[name] = create_visual_mesh(self.client, mesh, rgba=(*rgb, 1.0))
         body = add_visual_mesh(self.client, mesh, position=(position[0], position[1], 0.0), yaw=yaw,
-                               rgba=(*_PALETTE[colour_index % len(_PALETTE)], 1.0))
+                               visual_shape=self._visuals[name])
         obj = SceneObject(body=body, class_name=class_name, class_id=class_id, name=name,
                           position=np.asarray(position, float), yaw=float(yaw),
                           half_extents=0.5 * (hi[:2] - lo[:2]), height=float(hi[2]))
@@ -169,7 +170,9 @@ class Room:
         r = int(math.ceil(self.robot_radius / self.cell))
         yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
         disc = xx**2 + yy**2 <= (self.robot_radius / self.cell) ** 2
-        blocked = ndimage.binary_dilation(self.occupied, structure=disc) if self.occupied.any() else self.occupied.copy()
+        blocked = self.occupied.copy()
+        if blocked.any():
+            blocked = ndimage.binary_dilation(blocked, structure=disc)
         blocked[:r, :] = blocked[-r:, :] = True
         blocked[:, :r] = blocked[:, -r:] = True
         return ~blocked

@@ -1,0 +1,455 @@
+"""VFEObjectSearch-v0: find an object of a target class in a room, seeing it through VFE features."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+from gymnasium import spaces
+
+from vfe.catalogue import MODELNET10_CLASSES
+from vfe.render import render_rgbd
+from vfe.slam import EMConfig, SemanticEMMapper
+from vfe.slam.geometry import world_to_robot
+from vfe_env.perception import FEATURE_MODES, Perception
+from vfe_env.robot import ACTION_NAMES, STOP, RobotConfig, camera_pose, motion, noisy_odometry, wrap
+from vfe_env.scene import Room
+
+_ENCODERS: dict = {}  # one encoder per process and checkpoint: loaded once, not per reset
+
+
+def _encoder(checkpoint, device="cpu"):
+    key = (str(checkpoint), str(device))
+    if key not in _ENCODERS:
+        from vfe.api import load_encoder
+
+        _ENCODERS[key] = load_encoder(checkpoint, device=device)
+    return _ENCODERS[key]
+
+
+@dataclass
+class EnvConfig:
+    """Every parameter of the environment (``gym.make("VFEObjectSearch-v0", **overrides)``)."""
+
+    room_size: tuple[float, float] = (6.0, 6.0)
+    n_objects: int = 5
+    classes: tuple[str, ...] = MODELNET10_CLASSES
+    split: str = "train"  # "train" or "eval": disjoint object instances
+    modelnet_root: str | None = None  # None = procedural shapes (the embedded default)
+    procedural_per_class: int = 120
+    procedural_test_per_class: int = 20
+    features: str = "vfe"  # "vfe" | "oracle" | "geometry"
+    checkpoint: str | None = None  # encoder checkpoint (None = bundled default for the source)
+    device: str = "cpu"
+    n_slots: int = 8
+    max_steps: int = 500
+    success_distance: float = 1.0
+    success_reward: float = 10.0
+    step_penalty: float = 0.01
+    shaping_weight: float = 1.0  # reward += w · (previous − current geodesic distance); 0 = off
+    collision_penalty: float = 0.0
+    include_depth: bool = False
+    depth_obs_size: tuple[int, int] = (24, 32)
+    min_pixels: int = 60
+    loglik_clip: float = 30.0
+    placement_clearance: float = 0.45
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    mapper: EMConfig = field(default_factory=EMConfig)
+
+    def __post_init__(self):
+        if self.features not in FEATURE_MODES:
+            raise ValueError(f"features must be one of {FEATURE_MODES}, got {self.features!r}")
+        if self.split not in ("train", "eval"):
+            raise ValueError(f"split must be 'train' or 'eval', got {self.split!r}")
+        if self.n_objects < 1:
+            raise ValueError(f"n_objects must be >= 1, got {self.n_objects}")
+        if self.n_slots < 1:
+            raise ValueError(f"n_slots must be >= 1, got {self.n_slots}")
+        if isinstance(self.robot, dict):
+            self.robot = RobotConfig(**self.robot)
+        if isinstance(self.mapper, dict):
+            self.mapper = EMConfig(**self.mapper)
+
+
+class VFEObjectSearchEnv(gym.Env):
+    """
+    ## Description
+    A robot with a depth camera stands in a room with furniture at real metric scale (procedural
+    shapes by default, ModelNet meshes with ``modelnet_root=``) and must find an object of a target
+    class (ObjectNav). Each step it renders depth and segmentation with PyBullet's TinyRenderer;
+    every object seen by at least ``min_pixels`` valid pixels becomes a single-view voxel grid
+    (:func:`vfe.voxel.single_view`, the function that made the VAE's training data) and is encoded
+    by the VFE encoder into μ^{sc} and class log-likelihoods log p_ψ(μ^{sc} | c). An EM
+    probabilistic data association (:class:`vfe.slam.SemanticEMMapper`) tracks landmarks across
+    steps from those detections and the noisy odometry; the agent observes the landmark map.
+
+    ## Action Space
+    ``Discrete(4)``: 0 STOP, 1 MOVE_FORWARD (0.25 m), 2 TURN_LEFT (30°), 3 TURN_RIGHT (30°)
+    (ObjectNav defaults, see :class:`vfe_env.robot.RobotConfig`). A move into a wall or an object
+    leaves the robot where it is (``info["collided"]``).
+
+    ## Observation Space
+    A ``Dict`` of float32 boxes; K = ``n_slots`` (8), C = number of classes (10), Z = the encoder's
+    class latent size (16). Landmarks fill the slots nearest first; unused slots are zero with mask 0.
+
+    | key                   | shape      | range          | meaning                                                  |
+    |-----------------------|------------|----------------|----------------------------------------------------------|
+    | ``target``            | (C,)       | {0, 1}         | one-hot of the target class                              |
+    | ``landmark_position`` | (K, 2)     | [-20, 20] m    | landmark position in the robot frame (x forward, y left) |
+    | ``landmark_logbelief``| (K, C)     | [-clip, 0]     | log b_j(c), the landmark's normalised class belief       |
+    | ``landmark_target``   | (K,)       | [0, 1]         | b_j(target): belief that the landmark is the target      |
+    | ``landmark_feature``  | (K, Z)     | [-50, 50]      | running mean of the landmark's μ^{sc} (0 for "geometry") |
+    | ``landmark_confidence``| (K,)      | [0, 1]         | 1 − exp(−n_obs / 3), n_obs = summed association weights   |
+    | ``landmark_mask``     | (K,)       | {0, 1}         | 1 where the slot holds a landmark                        |
+    | ``pose``              | (4,)       | [-20, 20]      | estimated (x, y, cos yaw, sin yaw) in the start frame     |
+    | ``depth`` (optional)  | (1, h, w)  | [0, 1]         | depth / depth_max, downsampled (``include_depth=True``)  |
+
+    ``features="oracle"`` replaces the encoded evidence by the true class of each detection
+    (log-likelihood 0 for it, −20 for the others; feature = that class's prior mean), and
+    ``features="geometry"`` drops semantics (beliefs uniform, features 0, mapper without the
+    semantic term) — the ablations of ``benchmarks/bench_ablations.py``.
+
+    ## Rewards
+    ``success_reward`` (10) when the agent calls STOP within ``success_distance`` (1 m) of a target
+    object; −``step_penalty`` (0.01) every step; with ``shaping_weight`` w > 0 (default 1),
+    w · (d_{t−1} − d_t) where d is the geodesic distance to the goal region; −``collision_penalty``
+    for a blocked move (0 by default). ``info`` carries every term (``reward_success``,
+    ``reward_step``, ``reward_shaping``, ``reward_collision``).
+
+    Distances are measured from the robot's centre to the target object's **footprint** (the
+    rectangle of its mesh's bounding box on the floor), so "within 1 m" means within 1 m of the
+    object's surface as seen from above. Geodesic distances come from an occupancy grid of the room
+    (5 cm cells, objects' footprints inflated by the robot radius, 8-connected Dijkstra).
+    SPL = S · L* / max(L*, L) with L* the geodesic start distance to the goal region and L the path
+    length; SoftSPL = (1 − d_T / d_0) · L* / max(L*, L).
+
+    ## Starting State
+    ``reset(seed=...)`` draws, from ``self.np_random`` only: the target class, ``n_objects`` objects
+    (one of the target class, the others uniformly from all classes) from the split's instances,
+    their non-overlapping placements and yaws, and the robot's start pose (free, with the goal
+    reachable and at least 1 m beyond the success distance).
+
+    ## Episode End
+    Terminated when the agent calls STOP (success or not); truncated after ``max_steps`` (500).
+
+    ## Arguments
+    Any field of :class:`EnvConfig`, e.g. ``features``, ``split``, ``modelnet_root``, ``n_objects``,
+    ``room_size``, ``include_depth``, ``checkpoint``, ``robot`` (a dict of
+    :class:`vfe_env.robot.RobotConfig` fields) and ``mapper`` (of :class:`vfe.slam.EMConfig`), plus
+    ``render_mode="rgb_array"``.
+
+    >>> import gymnasium as gym, vfe_env
+    >>> env = gym.make("VFEObjectSearch-v0", features="oracle")
+    >>> obs, info = env.reset(seed=0)
+    >>> sorted(obs)[:3]
+    ['landmark_confidence', 'landmark_feature', 'landmark_logbelief']
+    >>> obs["landmark_position"].shape
+    (8, 2)
+    >>> env.close()
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(self, render_mode: str | None = None, **overrides):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        unknown = set(overrides) - set(EnvConfig.__dataclass_fields__)
+        if unknown:
+            raise TypeError(f"unknown VFEObjectSearch-v0 arguments {sorted(unknown)}; "
+                            f"valid: {sorted(EnvConfig.__dataclass_fields__)}")
+        self.cfg = EnvConfig(**overrides)
+        self.render_mode = render_mode
+        cfg = self.cfg
+        self.classes = list(cfg.classes)
+        self.n_classes = len(self.classes)
+        self._items = self._mesh_items()
+        self._meshes: dict[str, object] = {}
+
+        self.encoder = None
+        if cfg.features != "geometry":
+            ckpt = cfg.checkpoint if cfg.checkpoint is not None else (
+                "procedural" if cfg.modelnet_root is None else "modelnet10")
+            self.encoder = _encoder(ckpt, cfg.device)
+            if list(self.encoder.classes) != self.classes:
+                raise ValueError(f"encoder checkpoint {ckpt!r} knows classes {self.encoder.classes}, the env "
+                                 f"uses {self.classes}")
+        self.feature_dim = self.encoder.cfg.latent_sizes["class"] if self.encoder is not None else 16
+        self.camera = cfg.robot.camera
+        self.perception = Perception(self.encoder, self.camera, features=cfg.features,
+                                     min_pixels=cfg.min_pixels, n_classes=self.n_classes)
+        mapper_cfg = replace(cfg.mapper, use_semantics=cfg.features != "geometry",
+                             sensor_range=cfg.mapper.sensor_range or cfg.robot.depth_max,
+                             sensor_fov=cfg.mapper.sensor_fov or math.radians(self.camera.fov_x))
+        self.mapper = SemanticEMMapper(mapper_cfg)
+
+        self.client = p.connect(p.DIRECT)
+        self.room = Room(self.client, cfg.room_size, robot_radius=cfg.robot.radius)
+
+        k, c, z = cfg.n_slots, self.n_classes, self.feature_dim
+        box = lambda lo, hi, shape: spaces.Box(lo, hi, shape=shape, dtype=np.float32)
+        obs = {
+            "target": box(0.0, 1.0, (c,)),
+            "landmark_position": box(-20.0, 20.0, (k, 2)),
+            "landmark_logbelief": box(-cfg.loglik_clip, 0.0, (k, c)),
+            "landmark_target": box(0.0, 1.0, (k,)),
+            "landmark_feature": box(-50.0, 50.0, (k, z)),
+            "landmark_confidence": box(0.0, 1.0, (k,)),
+            "landmark_mask": box(0.0, 1.0, (k,)),
+            "pose": box(-20.0, 20.0, (4,)),
+        }
+        if cfg.include_depth:
+            obs["depth"] = box(0.0, 1.0, (1, *cfg.depth_obs_size))
+        self.observation_space = spaces.Dict(obs)
+        self.action_space = spaces.Discrete(4)
+        self._rgb = None
+        self.timings: dict[str, float] = {}
+
+    # -- objects ---------------------------------------------------------------------------------------
+    def _mesh_items(self):
+        cfg = self.cfg
+        split = "train" if cfg.split == "train" else "test"
+        if cfg.modelnet_root is None:
+            from vfe.meshes.procedural import items
+
+            all_items = items(n_per_class=cfg.procedural_per_class, test_per_class=cfg.procedural_test_per_class,
+                              classes=tuple(self.classes))
+        else:
+            from vfe.meshes.modelnet import modelnet_items
+
+            all_items = modelnet_items(cfg.modelnet_root, classes=list(self.classes), splits=(split,))
+        by_class = {c: [it for it in all_items if it.class_name == c and it.split == split] for c in self.classes}
+        empty = [c for c, v in by_class.items() if not v]
+        if empty:
+            raise ValueError(f"no {split} models of classes {empty} in the mesh source")
+        return by_class
+
+    def _mesh(self, item):
+        if item.name not in self._meshes:
+            self._meshes[item.name] = item.load()
+        return self._meshes[item.name]
+
+    # -- gymnasium API ---------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        for _ in range(20):
+            if self._populate(rng):
+                break
+        else:
+            raise RuntimeError("could not lay out a room with a reachable target in 20 tries; "
+                               "use fewer objects or a larger room")
+        self._steps = 0
+        self._path_length = 0.0
+        self._path = [self._pose[:2].copy()]
+        self._pose_start = self._pose.copy()
+        self.mapper.reset((0.0, 0.0, 0.0))
+        self._d0 = self._geodesic(self._pose)
+        self._d_prev = self._d0
+        self._last_detections = []
+        self._perceive(np.zeros(3))
+        return self._observation(), self._info(reward_terms={}, collided=False)
+
+    def _populate(self, rng) -> bool:
+        cfg = self.cfg
+        self.room.clear_objects()
+        self.target = int(rng.integers(self.n_classes))
+        classes = [self.target] + [int(rng.integers(self.n_classes)) for _ in range(cfg.n_objects - 1)]
+        w, d = self.room.size
+        for n, cls in enumerate(classes):
+            pool = self._items[self.classes[cls]]
+            item = pool[int(rng.integers(len(pool)))]
+            mesh = self._mesh(item)
+            lo, hi = mesh.bounds
+            half = 0.5 * (hi[:2] - lo[:2])
+            for _ in range(50):
+                pos = rng.uniform([0.3, 0.3], [w - 0.3, d - 0.3])
+                yaw = float(rng.uniform(-math.pi, math.pi))
+                c, s = math.cos(yaw), math.sin(yaw)
+                corners = np.array([[half[0], half[1]], [-half[0], half[1]], [-half[0], -half[1]],
+                                    [half[0], -half[1]]]) @ np.array([[c, -s], [s, c]]).T + pos
+                if self.room.can_place(corners, cfg.placement_clearance):
+                    self.room.add_object(mesh, self.classes[cls], cls, item.name, pos, yaw, colour_index=cls)
+                    break
+            else:
+                if n == 0:
+                    return False  # the target itself does not fit
+        targets = [o for o in self.room.objects if o.class_id == self.target]
+        self._goal = self.room.goal_mask(targets, cfg.success_distance)
+        self._dist = self.room.distance_field(self._goal)
+        free = np.argwhere(self.room.free & np.isfinite(self._dist) &
+                           (self._dist >= 1.0) & ~self._goal)
+        if len(free) == 0:
+            return False
+        i, j = free[int(rng.integers(len(free)))]
+        cell = self.room.cell
+        self._pose = np.array([(i + 0.5) * cell, (j + 0.5) * cell, float(rng.uniform(-math.pi, math.pi))])
+        return True
+
+    def _geodesic(self, pose) -> float:
+        return float(self._dist[self.room.to_cell(pose[:2])])
+
+    def _target_distance(self, pose) -> float:
+        """Euclidean distance from the robot's centre to the nearest target footprint."""
+        return min(float(o.distance_to_footprint(pose[None, :2])[0]) for o in self.room.objects
+                   if o.class_id == self.target)
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(f"invalid action {action!r}; expected an int in [0, 4): {ACTION_NAMES}")
+        action = int(action)
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        self._steps += 1
+        fwd, turn = motion(action, cfg.robot)
+        old = self._pose.copy()
+        collided = False
+        if fwd:
+            new_xy = old[:2] + fwd * np.array([math.cos(old[2]), math.sin(old[2])])
+            if self.room.segment_free(old[:2], new_xy):
+                self._pose[:2] = new_xy
+                self._path_length += fwd
+            else:
+                collided = True
+        self._pose[2] = wrap(old[2] + turn)
+        self._path.append(self._pose[:2].copy())
+        c, s = math.cos(old[2]), math.sin(old[2])
+        dxy = self._pose[:2] - old[:2]
+        true_delta = np.array([c * dxy[0] + s * dxy[1], -s * dxy[0] + c * dxy[1], wrap(self._pose[2] - old[2])])
+        odom = noisy_odometry(true_delta, cfg.robot, self.np_random)
+        self.timings = {}
+        self._perceive(odom)
+
+        terms = {"reward_step": -cfg.step_penalty, "reward_success": 0.0, "reward_shaping": 0.0,
+                 "reward_collision": -cfg.collision_penalty if collided else 0.0}
+        d = self._geodesic(self._pose)
+        if cfg.shaping_weight:
+            terms["reward_shaping"] = cfg.shaping_weight * (self._d_prev - d)
+        self._d_prev = d
+        terminated = action == STOP
+        self._success = terminated and self._target_distance(self._pose) <= cfg.success_distance
+        if self._success:
+            terms["reward_success"] = cfg.success_reward
+        truncated = not terminated and self._steps >= cfg.max_steps
+        reward = float(sum(terms.values()))
+        self.timings["total"] = time.perf_counter() - t0
+        self.timings["rest"] = self.timings["total"] - sum(
+            self.timings.get(k, 0.0) for k in ("render", "voxelize", "encode", "associate"))
+        info = self._info(terms, collided, done=terminated or truncated)
+        return self._observation(), reward, terminated, truncated, info
+
+    # -- perception and mapping ------------------------------------------------------------------------
+    def _perceive(self, odom: np.ndarray) -> None:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        rgb, depth, seg = render_rgbd(self.client, self.camera, camera_pose(self._pose, cfg.robot))
+        self._rgb = rgb
+        if cfg.robot.depth_noise > 0:
+            noise = self.np_random.standard_normal(depth.shape)
+            depth = depth * (1.0 + cfg.robot.depth_noise * noise).astype(np.float32)
+        self._depth = depth
+        t1 = time.perf_counter()
+        bodies = [o.body for o in self.room.objects]
+        true_class = {o.body: o.class_id for o in self.room.objects}
+        # the camera in the robot's own frame: perception never sees the true world pose
+        dets, det_bodies = self.perception.detect(depth, seg, camera_pose((0.0, 0.0, 0.0), cfg.robot),
+                                                  bodies, true_class)
+        t2 = time.perf_counter()
+        self.mapper.step(odom, dets)
+        t3 = time.perf_counter()
+        self._last_detections = det_bodies
+        self.timings.update(render=t1 - t0, voxelize=self.perception.timings["voxelize"],
+                            encode=self.perception.timings["encode"], associate=t3 - t2)
+
+    def _observation(self) -> dict:
+        cfg = self.cfg
+        k, c, z = cfg.n_slots, self.n_classes, self.feature_dim
+        pose = self.mapper.pose
+        lms = self.mapper.landmarks
+        obs = {
+            "target": np.zeros(c, np.float32),
+            "landmark_position": np.zeros((k, 2), np.float32),
+            "landmark_logbelief": np.zeros((k, c), np.float32),
+            "landmark_target": np.zeros(k, np.float32),
+            "landmark_feature": np.zeros((k, z), np.float32),
+            "landmark_confidence": np.zeros(k, np.float32),
+            "landmark_mask": np.zeros(k, np.float32),
+            "pose": np.array([pose[0], pose[1], math.cos(pose[2]), math.sin(pose[2])], np.float32).clip(-20, 20),
+        }
+        obs["target"][self.target] = 1.0
+        if lms:
+            rel = world_to_robot(pose, np.array([lm.position for lm in lms]))
+            order = np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable")[:k]
+            for slot, j in enumerate(order):
+                lm = lms[j]
+                obs["landmark_position"][slot] = np.clip(rel[j], -20, 20)
+                if lm.class_logbelief is not None:
+                    lb = np.clip(lm.class_logbelief, -cfg.loglik_clip, 0.0)
+                    obs["landmark_logbelief"][slot] = lb
+                    obs["landmark_target"][slot] = math.exp(lm.class_logbelief[self.target])
+                else:
+                    obs["landmark_logbelief"][slot] = -math.log(c)
+                    obs["landmark_target"][slot] = 1.0 / c
+                if lm.feature_mean is not None and len(lm.feature_mean) == z:
+                    obs["landmark_feature"][slot] = np.clip(lm.feature_mean, -50, 50)
+                obs["landmark_confidence"][slot] = 1.0 - math.exp(-lm.n_obs / 3.0)
+                obs["landmark_mask"][slot] = 1.0
+        if cfg.include_depth:
+            h, w = cfg.depth_obs_size
+            dep = np.where(np.isfinite(self._depth), self._depth, cfg.robot.depth_max) / cfg.robot.depth_max
+            rows = (np.arange(h) + 0.5) * dep.shape[0] / h
+            cols = (np.arange(w) + 0.5) * dep.shape[1] / w
+            obs["depth"] = dep[rows.astype(int)][:, cols.astype(int)][None].astype(np.float32).clip(0, 1)
+        return obs
+
+    def _info(self, reward_terms: dict, collided: bool, done: bool = False) -> dict:
+        d = self._geodesic(self._pose)
+        success = bool(getattr(self, "_success", False)) if done else False
+        l_opt = self._d0
+        eff = l_opt / max(l_opt, self._path_length, 1e-9)
+        info = {
+            "is_success": success,
+            "spl": float(success) * eff,
+            "soft_spl": max(0.0, 1.0 - d / max(self._d0, 1e-9)) * eff,
+            "distance_to_goal": d,
+            "distance_to_target": self._target_distance(self._pose),
+            "geodesic_start_distance": self._d0,
+            "path_length": self._path_length,
+            "collided": collided,
+            "steps": self._steps,
+            "target_class": self.classes[self.target],
+            "n_landmarks": len(self.mapper.landmarks),
+            "n_detections": len(self._last_detections),
+            "timings": dict(self.timings),
+            **reward_terms,
+        }
+        if not done:
+            info["is_success"] = False
+        return info
+
+    # -- rendering -------------------------------------------------------------------------------------
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        from vfe_env.render import compose_frame
+
+        return compose_frame(self)
+
+    def close(self):
+        if getattr(self, "client", None) is not None and p.isConnected(self.client):
+            p.disconnect(self.client)
+        self.client = None
+
+    def world_from_map(self, points: np.ndarray) -> np.ndarray:
+        """Mapper coordinates (start frame) -> world coordinates, for drawing."""
+        from vfe.slam.geometry import robot_to_world
+
+        return robot_to_world(self._pose_start, points)
+
+    @property
+    def config(self) -> dict:
+        return asdict(self.cfg)
+

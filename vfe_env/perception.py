@@ -1,0 +1,125 @@
+"""Perception: segmented depth -> object detections with VFE features.
+
+Every object seen by at least ``min_pixels`` valid depth pixels becomes a single-view grid by
+:func:`vfe.voxel.single_view` (the function that made the training data) and all grids of a frame
+are encoded in one batch by the encoder API, giving μ^{sC} and the class log-likelihoods
+log p_ψ(μ^{sc} | c). A crop with too few valid pixels (including NaN depth) is skipped, not crashed on.
+
+The camera pose passed to ``single_view`` is the one in the robot's own frame: the grid frame only
+needs gravity and the camera → object bearing, so the true world pose (unknown to the robot) is not
+used anywhere in perception.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from vfe.slam import Detection
+from vfe.voxel import EmptyViewError, single_view
+
+FEATURE_MODES = ("vfe", "oracle", "geometry")
+
+
+@dataclass
+class ObjectView:
+    """One object seen in one frame (before encoding)."""
+
+    body: int
+    grid: np.ndarray  # (G, G, G) bool
+    position: np.ndarray  # (2,) centroid of the visible points in the robot frame (x fwd, y left)
+    n_pixels: int
+
+
+def _det_covariance(position: np.ndarray, base: float, per_metre: float) -> np.ndarray:
+    """Range-dependent covariance: radial std base + per_metre·range, tangential std base."""
+    r = float(np.hypot(*position))
+    bearing = math.atan2(position[1], position[0])
+    c, s = math.cos(bearing), math.sin(bearing)
+    rot = np.array([[c, -s], [s, c]])
+    return rot @ np.diag([(base + per_metre * r) ** 2, base**2]) @ rot.T
+
+
+class Perception:
+    """Turns a depth image + segmentation into :class:`vfe.slam.Detection` objects.
+
+    Args:
+        encoder: a :class:`vfe.api.VFEEncoder` (unused for ``features="geometry"``).
+        camera: the :class:`vfe.camera.Camera` of the robot.
+        features: "vfe" (encoded features), "oracle" (true class: log-likelihood 0 for it and
+            ``oracle_margin`` below for the others, feature = its prior mean μ^c) or "geometry"
+            (positions only).
+        min_pixels: fewer valid pixels and the object is skipped.
+        position_sigma, position_sigma_per_m: detection position noise model.
+    """
+
+    def __init__(self, encoder, camera, features: str = "vfe", min_pixels: int = 60,
+                 position_sigma: float = 0.15, position_sigma_per_m: float = 0.05,
+                 oracle_margin: float = 20.0, n_classes: int | None = None):
+        if features not in FEATURE_MODES:
+            raise ValueError(f"features must be one of {FEATURE_MODES}, got {features!r}")
+        if features != "geometry" and encoder is None:
+            raise ValueError(f"features={features!r} needs an encoder")
+        self.encoder = encoder
+        self.camera = camera
+        self.features = features
+        self.min_pixels = int(min_pixels)
+        self.position_sigma = float(position_sigma)
+        self.position_sigma_per_m = float(position_sigma_per_m)
+        self.oracle_margin = float(oracle_margin)
+        self.n_classes = n_classes if encoder is None else len(encoder.classes)
+        self.grid = 32 if encoder is None else encoder.grid
+        self.feature_dim = 0 if encoder is None else encoder.cfg.latent_sizes["class"]
+        if encoder is not None and features == "oracle":
+            self._prior_means = encoder._prior_class.numpy()
+        self.timings = {"voxelize": 0.0, "encode": 0.0}
+
+    def views(self, depth: np.ndarray, seg: np.ndarray, cam_pose_robot: np.ndarray,
+              bodies: list[int]) -> list[ObjectView]:
+        """Single views of the bodies seen in this frame (skipping those with too few pixels)."""
+        out = []
+        ids, counts = np.unique(seg[seg >= 0], return_counts=True)
+        wanted = set(bodies)
+        for body, count in zip(ids.tolist(), counts.tolist()):
+            if body not in wanted or count < self.min_pixels:
+                continue
+            mask = seg == body
+            try:
+                sv = single_view(depth, mask, self.camera, cam_pose_robot, grid=self.grid,
+                                 min_points=self.min_pixels)
+            except EmptyViewError:
+                continue  # too few finite depth pixels (e.g. NaN or out of range)
+            from vfe.camera import backproject
+
+            pts = backproject(depth, self.camera, cam_pose_robot, mask)
+            out.append(ObjectView(body=body, grid=sv.grid, position=pts[:, :2].mean(axis=0), n_pixels=sv.n_points))
+        return out
+
+    def detect(self, depth, seg, cam_pose_robot, bodies: list[int], true_class: dict[int, int]):
+        """Detections of this frame and their bodies (for evaluation only: the env never gives the
+        body ids to the agent). ``true_class`` maps body -> class id (used by "oracle" only)."""
+        t0 = time.perf_counter()
+        views = self.views(depth, seg, cam_pose_robot, bodies)
+        t1 = time.perf_counter()
+        self.timings["voxelize"] = t1 - t0
+        loglik = feats = None
+        if views and self.features == "vfe":
+            enc = self.encoder.encode(np.stack([v.grid for v in views]))
+            feats = enc.mu_class
+            loglik = self.encoder.class_log_likelihood(enc)
+        elif views and self.features == "oracle":
+            cls = np.array([true_class[v.body] for v in views])
+            loglik = np.full((len(views), self.n_classes), -self.oracle_margin)
+            loglik[np.arange(len(views)), cls] = 0.0
+            feats = self._prior_means[cls]
+        self.timings["encode"] = time.perf_counter() - t1
+        dets = []
+        for k, v in enumerate(views):
+            cov = _det_covariance(v.position, self.position_sigma, self.position_sigma_per_m)
+            dets.append(Detection(position=v.position, covariance=cov,
+                                  class_loglik=None if loglik is None else loglik[k],
+                                  feature=None if feats is None else feats[k]))
+        return dets, [v.body for v in views]
