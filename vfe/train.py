@@ -226,7 +226,10 @@ class _Dist:
 
     def close(self):
         if self.enabled and dist.is_initialized():
-            dist.destroy_process_group()
+            try:
+                dist.barrier()  # no rank tears gloo down while a peer still talks to it
+            finally:
+                dist.destroy_process_group()
 
 
 class _TrainModule(nn.Module):

@@ -1,0 +1,171 @@
+"""Training loop: a tiny run, checkpoints, exact resume, time budget, DDP smoke run, bad inputs."""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from vfe.checkpoint import CheckpointError, load_checkpoint, load_model, save_checkpoint
+from vfe.model import VFEConfig
+from vfe.train import load_config, main, train
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _synthetic import make_synthetic_dataset  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = REPO / "configs" / "vae" / "tiny.yaml"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def data_path(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("data") / "synthetic.npz"
+    make_synthetic_dataset(n_classes=3, models_per_class=2, test_per_class=1, views=4).save(path)
+    return path  # 48 train samples (6 steps of 8), 24 test samples
+
+
+def _cfg(data_path, out_dir, *extra):
+    return load_config(TINY, [f"data.path={data_path}", f"train.out_dir={out_dir}", "train.num_threads=1",
+                              *extra])
+
+
+def _train_rows(out_dir):
+    with open(Path(out_dir) / "metrics.csv", newline="") as fh:
+        return [r for r in csv.DictReader(fh) if r["kind"] == "train"]
+
+
+def test_tiny_run_writes_logs_and_checkpoint(data_path, tmp_path):
+    out = tmp_path / "run"
+    s = train(_cfg(data_path, out))
+    assert s["epoch"] == 1 and s["step"] == 6 and s["stopped"] is None
+    for name in ("last.pt", "best.pt", "config.yaml", "metrics.csv"):
+        assert (out / name).is_file(), name
+    assert any((out / "tb").iterdir())
+    rows = _train_rows(out)
+    assert len(rows) == 6 and all(float(r["rc"]) == float(r["rc"]) for r in rows)
+    for k in ("kl_class", "kl_instance", "rg_viewpoint", "bce", "iou"):
+        assert rows[0][k] != ""
+    ck = load_checkpoint(out / "last.pt")
+    assert ck["epoch"] == 1 and ck["step"] == 6 and ck["batch_in_epoch"] == 0
+    assert ck["meta"]["classes"] == ["class0", "class1", "class2"]
+    assert ck["meta"]["grid"] == 32 and ck["meta"]["views"] == 4 and ck["meta"]["n_instances"] == 6
+    assert 0.0 <= ck["metrics"]["val_acc"] <= 1.0
+    model, _ = load_model(out / "last.pt")
+    assert model.cfg.n_instances == 6 and model.cfg.n_translations == 3 and not model.training
+
+
+def test_checkpoint_round_trip(tmp_path):
+    from vfe.model import VFE
+
+    torch.manual_seed(0)
+    cfg = VFEConfig(**load_config(TINY)["model"])
+    m = VFE(cfg).eval()
+    save_checkpoint(tmp_path / "c.pt", {"model": m.state_dict(), "model_config": cfg.to_dict()})
+    m2, state = load_model(tmp_path / "c.pt")
+    x = (torch.rand(2, 1, 32, 32, 32) < 0.2).float()
+    with torch.no_grad():
+        assert torch.equal(m(x)["logits"], m2(x)["logits"])
+    assert not list(tmp_path.glob("*.tmp"))  # atomic write leaves no temporary file
+
+
+def test_resume_continues_exactly(data_path, tmp_path):
+    full = tmp_path / "full"
+    train(_cfg(data_path, full, "train.epochs=2"))
+    part = tmp_path / "part"
+    s1 = train(_cfg(data_path, part, "train.epochs=2", "train.max_steps=4"))  # stops mid-epoch 1
+    assert s1["stopped"] == "max_steps" and s1["step"] == 4
+    assert load_checkpoint(part / "last.pt")["batch_in_epoch"] == 4
+    s2 = train(_cfg(data_path, part, "train.epochs=1"), resume=True)  # to the end of epoch 1
+    assert s2["step"] == 6 and s2["epoch"] == 1
+    s3 = train(_cfg(data_path, part, "train.epochs=2", "train.max_steps=8"), resume=True)  # from a boundary
+    assert s3["step"] == 8 and s3["epoch"] == 1
+    s4 = train(_cfg(data_path, part, "train.epochs=2"), resume=True)
+    assert s4["step"] == 12 and s4["epoch"] == 2
+    a, b = _train_rows(full), _train_rows(part)
+    assert [r["step"] for r in a] == [r["step"] for r in b]
+    for ra, rb in zip(a, b):
+        for k in ("loss", "kl", "rc", "rg", "bce"):
+            assert float(ra[k]) == pytest.approx(float(rb[k]), rel=1e-5, abs=1e-4), (ra["step"], k)
+    sa = load_checkpoint(full / "last.pt")["model"]
+    sb = load_checkpoint(part / "last.pt")["model"]
+    assert all(torch.allclose(sa[k].float(), sb[k].float(), atol=1e-5) for k in sa)
+
+
+def test_time_budget_stops_and_saves(data_path, tmp_path):
+    out = tmp_path / "budget"
+    s = train(_cfg(data_path, out, "train.epochs=5", "train.time_budget_s=0"))
+    assert s["stopped"] == "time_budget_s" and s["step"] == 1
+    ck = load_checkpoint(out / "last.pt")
+    assert ck["epoch"] == 0 and ck["batch_in_epoch"] == 1
+
+
+def test_holdout_validation(data_path, tmp_path):
+    s = train(_cfg(data_path, tmp_path / "ho", "data.val=holdout", "data.val_fraction=0.2",
+                   "train.max_steps=2"))
+    assert s["step"] == 2
+
+
+def test_bad_inputs(data_path, tmp_path):
+    with pytest.raises(ValueError, match="unknown config key"):
+        load_config(TINY, ["train.epochz=3"])
+    with pytest.raises(ValueError, match="unknown VFEConfig keys"):
+        load_config(TINY, ["model.z_clas=3"])
+    with pytest.raises(ValueError, match="section.key=value"):
+        load_config(TINY, ["train.epochs"])
+    with pytest.raises(FileNotFoundError):
+        load_config(tmp_path / "nope.yaml")
+    with pytest.raises(ValueError, match="disagrees with the dataset"):
+        train(_cfg(data_path, tmp_path / "x", "model.n_classes=5"))
+    # missing / corrupt checkpoint
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="not a readable"):
+        load_checkpoint(bad)
+    torch.save({"hello": 1}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="format"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    # truncated real checkpoint
+    out = tmp_path / "run"
+    train(_cfg(data_path, out, "train.max_steps=1"))
+    raw = (out / "last.pt").read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "trunc.pt")
+    # resuming with another model config
+    with pytest.raises(CheckpointError, match="z_class"):
+        train(_cfg(data_path, out, "model.z_class=5"), resume=True)
+    # the CLI reports errors with exit code 2
+    assert main(["--config", str(TINY), "data.path=" + str(tmp_path / "nothing.npz")]) == 2
+
+
+def test_ddp_two_cpu_processes(data_path, tmp_path):
+    torchrun = shutil.which("torchrun")
+    if torchrun is None:
+        pytest.skip("torchrun is not on PATH")
+    out = tmp_path / "ddp"
+    env = {**os.environ, "VFE_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    cmd = [torchrun, "--standalone", "--nproc_per_node=2", "-m", "vfe.train", "--config", str(TINY),
+           f"data.path={data_path}", f"train.out_dir={out}", "train.batch_size=4", "train.max_steps=3"]
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    log = "\n".join(ln for ln in r.stderr.splitlines() if "distributed/run.py" not in ln)
+    assert r.returncode == 0, log[:3000] + "\n...\n" + log[-3000:]
+    ck = load_checkpoint(out / "last.pt")
+    assert ck["world_size"] == 2 and ck["step"] == 3 and len(ck["rng"]["torch"]) == 2
+    rows = _train_rows(out)
+    assert [int(x["step"]) for x in rows] == [1, 2, 3]
