@@ -1,0 +1,283 @@
+"""Evaluate a VFE checkpoint the way the paper does: ``python -m vfe.evaluate --checkpoint C --data D``.
+
+Writes ``--out DIR/metrics.json`` (and prints it) with PNGs beside it:
+
+* **MLE classification** of single views, argmax_c log p_ψ(μ^{sc} | c): overall and per-class
+  accuracy, the confusion matrix (``confusion.png``);
+* **softmax baselines** (``--baseline NAME=CKPT``, made by ``python -m vfe.classifier``): the same
+  encoder trained as a plain classifier, on single views and on full shapes, evaluated on the same
+  test samples, so the MLE accuracy is read next to a discriminative model of equal size;
+* **prior-mean distances**: Euclidean and cosine matrices between the class prior means μ^c
+  (``prior_distances.png``), the paper's figure;
+* **retrieval**: every test single view is a query against all other test single views, ranked by
+  L2 distance between their μ^{sC} = (μ^{sc}, μ^{si}); relevant = same class. The views of the
+  query's own object are **excluded** from its gallery (otherwise a query would find its own object
+  from the neighbouring viewpoints, which says nothing about class retrieval). mAP = mean over
+  queries of average precision; AUC = area under the mean precision–recall curve (precision
+  interpolated on 101 recall levels, as in TREC); ``pr_curve.png``;
+* **reconstruction IoU** of the decoded full shape (p ≥ 0.5) against the true s^f.
+
+Test samples are the clean (non-noisy) single views of the test split, untranslated (l^t = no shift):
+one per model and viewpoint (60 models × 12 views = 720 for the ModelNet10 dev test set here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vfe.dataset import VoxelDataset
+
+
+def test_samples(ds: VoxelDataset, split: str = "test", include_noisy: bool = False) -> np.ndarray:
+    idx = ds.indices(split)
+    return idx if include_noisy else idx[~ds.noisy[idx]]
+
+
+def centre_translation(ds: VoxelDataset) -> int:
+    k = ds.translation_max
+    return k * (2 * k + 1) + k
+
+
+def confusion_matrix(true: np.ndarray, pred: np.ndarray, n: int) -> np.ndarray:
+    cm = np.zeros((n, n), np.int64)
+    np.add.at(cm, (true, pred), 1)
+    return cm
+
+
+def accuracy_report(true: np.ndarray, pred: np.ndarray, classes: list[str]) -> dict:
+    cm = confusion_matrix(true, pred, len(classes))
+    per = {c: (float(cm[i, i] / cm[i].sum()) if cm[i].sum() else None) for i, c in enumerate(classes)}
+    present = [v for v in per.values() if v is not None]
+    return {"accuracy": float((true == pred).mean()), "mean_class_accuracy": float(np.mean(present)),
+            "per_class": per, "confusion": cm.tolist(), "n": int(len(true))}
+
+
+def prior_distances(prior_means: np.ndarray) -> dict:
+    """Euclidean distances and cosine similarities between class prior means (C, Z)."""
+    d = np.linalg.norm(prior_means[:, None] - prior_means[None], axis=-1)
+    unit = prior_means / np.maximum(np.linalg.norm(prior_means, axis=1, keepdims=True), 1e-12)
+    return {"euclidean": d.tolist(), "cosine": (unit @ unit.T).tolist()}
+
+
+def retrieval(features: np.ndarray, labels: np.ndarray, objects: np.ndarray, levels: int = 101) -> dict:
+    """Retrieval of same-class items by L2 distance of ``features`` (N, D), own object excluded.
+
+    Returns mAP, the area under the mean interpolated precision–recall curve, and that curve.
+    """
+    n = len(features)
+    sq = (features**2).sum(1)
+    dist = sq[:, None] + sq[None] - 2 * features @ features.T
+    recall_levels = np.linspace(0, 1, levels)
+    aps, curves = [], []
+    for q in range(n):
+        keep = objects != objects[q]
+        rel = labels[keep] == labels[q]
+        if not rel.any():
+            continue
+        order = np.argsort(dist[q, keep], kind="stable")
+        hits = rel[order]
+        cum = np.cumsum(hits)
+        ranks = np.arange(1, len(hits) + 1)
+        precision = cum / ranks
+        recall = cum / hits.sum()
+        aps.append(float(precision[hits].mean()))
+        # interpolated precision: max precision at recall >= r
+        interp = np.maximum.accumulate(precision[::-1])[::-1]
+        pos = np.searchsorted(recall, recall_levels, side="left")
+        curves.append(np.where(pos < len(interp), interp[np.minimum(pos, len(interp) - 1)], 0.0))
+    mean_curve = np.mean(curves, axis=0)
+    return {"mAP": float(np.mean(aps)), "AUC": float(np.trapezoid(mean_curve, recall_levels)),
+            "queries": len(aps), "own_object_excluded": True,
+            "pr_curve": {"recall": recall_levels.tolist(), "precision": mean_curve.tolist()}}
+
+
+def iou(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+    inter = (pred & true).reshape(len(pred), -1).sum(1)
+    union = (pred | true).reshape(len(pred), -1).sum(1)
+    return inter / np.maximum(union, 1)
+
+
+# -- plots ---------------------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_confusion(cm: np.ndarray, classes: list[str], title: str, path: Path) -> None:
+    plt = _plt()
+    cmn = cm / np.maximum(cm.sum(1, keepdims=True), 1)
+    fig, ax = plt.subplots(figsize=(6.5, 5.5))
+    im = ax.imshow(cmn, cmap="Blues", vmin=0, vmax=1)
+    ax.set_xticks(range(len(classes)), classes, rotation=60, ha="right")
+    ax.set_yticks(range(len(classes)), classes)
+    for i in range(len(classes)):
+        for j in range(len(classes)):
+            if cm[i, j]:
+                ax.text(j, i, cm[i, j], ha="center", va="center", fontsize=7,
+                        color="white" if cmn[i, j] > 0.5 else "black")
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    ax.set_title(title)
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_prior_distances(dists: dict, classes: list[str], path: Path) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    for ax, key, title in [(axes[0], "euclidean", "Euclidean distance ‖μ^c_i − μ^c_j‖"),
+                           (axes[1], "cosine", "cosine similarity of μ^c")]:
+        m = np.asarray(dists[key])
+        im = ax.imshow(m, cmap="viridis")
+        ax.set_xticks(range(len(classes)), classes, rotation=60, ha="right")
+        ax.set_yticks(range(len(classes)), classes)
+        ax.set_title(title)
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_pr(curves: dict[str, dict], path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 4.5))
+    for name, r in curves.items():
+        c = r["pr_curve"]
+        ax.plot(c["recall"], c["precision"], label=f"{name} (AUC {100 * r['AUC']:.1f}, mAP {100 * r['mAP']:.1f})")
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("single-view retrieval, mean PR curve")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# -- the evaluation ----------------------------------------------------------------------------------
+def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None = None,
+             baselines: dict[str, str] | None = None, split: str = "test", device: str = "cpu",
+             max_samples: int | None = None) -> dict:
+    from vfe.api import load_encoder
+
+    t0 = time.perf_counter()
+    enc = load_encoder(checkpoint, device=device)
+    ds = VoxelDataset.load(data)
+    if ds.classes != enc.classes:
+        raise ValueError(f"checkpoint classes {enc.classes} differ from the dataset's {ds.classes} ({data})")
+    if ds.grid != enc.grid:
+        raise ValueError(f"checkpoint grid {enc.grid} differs from the dataset's {ds.grid} ({data})")
+    idx = test_samples(ds, split)
+    if max_samples is not None and len(idx) > max_samples:
+        idx = np.sort(np.random.default_rng(0).choice(idx, max_samples, replace=False))
+    centre = np.full(len(idx), centre_translation(ds))
+    views = ds.single_views(idx, translation=centre)
+    labels = ds.label_class[idx].astype(np.int64)
+    code = enc.encode(views)
+    ll = enc.class_log_likelihood(code)
+    pred = ll.argmax(1)
+    result = {
+        "checkpoint": str(enc.source), "data": str(data), "split": split, "samples": int(len(idx)),
+        "models": int(len(np.unique(ds.model_index[idx]))), "views": ds.views, "classes": ds.classes,
+        "protocol": "clean single views of the split, untranslated; MLE = argmax_c log N(mu_sc; mu_c, I)",
+        "mle": accuracy_report(labels, pred, ds.classes),
+    }
+    vp = enc.viewpoint(code)
+    result["viewpoint_accuracy"] = float((vp == ds.label_viewpoint[idx]).mean())
+    prior = enc._prior_class.numpy()
+    result["prior_distances"] = prior_distances(prior)
+    objects = ds.model_index[idx]
+    result["retrieval"] = retrieval(code.mu_C, labels, objects)
+    recon = enc.reconstruct(views) >= 0.5
+    full = ds.full_shapes(idx, translation=centre)
+    ious = iou(recon, full)
+    result["reconstruction_iou"] = {"mean": float(ious.mean()), "median": float(np.median(ious)),
+                                    "per_class": {c: float(ious[labels == i].mean()) for i, c in enumerate(ds.classes)
+                                                  if (labels == i).any()}}
+    result["baselines"] = {}
+    for name, path in (baselines or {}).items():
+        from vfe.classifier import load_classifier
+
+        clf = load_classifier(path, device=device)
+        inputs = full if clf.input == "full" else views
+        bpred = clf.predict(inputs)
+        result["baselines"][name] = dict(accuracy_report(labels, bpred, ds.classes), input=clf.input,
+                                         checkpoint=str(path))
+    result["seconds"] = round(time.perf_counter() - t0, 1)
+
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        plot_confusion(np.asarray(result["mle"]["confusion"]), ds.classes,
+                       f"single-view MLE, accuracy {100 * result['mle']['accuracy']:.1f} %", out / "confusion.png")
+        for name, b in result["baselines"].items():
+            plot_confusion(np.asarray(b["confusion"]), ds.classes,
+                           f"softmax baseline ({b['input']}), accuracy {100 * b['accuracy']:.1f} %",
+                           out / f"confusion_{name}.png")
+        plot_prior_distances(result["prior_distances"], ds.classes, out / "prior_distances.png")
+        plot_pr({"VFE μ^{sC}": result["retrieval"]}, out / "pr_curve.png")
+        write_json(out / "metrics.json", result)
+    return result
+
+
+def write_json(path: Path, obj) -> None:
+    """Atomic JSON write."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w") as fh:
+        json.dump(obj, fh, indent=2)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+
+
+def summary_line(r: dict) -> dict:
+    out = {"mle_accuracy": r["mle"]["accuracy"], "mle_mean_class_accuracy": r["mle"]["mean_class_accuracy"],
+           "retrieval_mAP": r["retrieval"]["mAP"], "retrieval_AUC": r["retrieval"]["AUC"],
+           "reconstruction_iou": r["reconstruction_iou"]["mean"], "viewpoint_accuracy": r["viewpoint_accuracy"],
+           "samples": r["samples"], "models": r["models"]}
+    for name, b in r["baselines"].items():
+        out[f"baseline_{name}_accuracy"] = b["accuracy"]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m vfe.evaluate", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", default=None, help="checkpoint file or bundled name (default: bundled default)")
+    ap.add_argument("--data", required=True, help="dataset file (python -m vfe.data build)")
+    ap.add_argument("--out", default=None, help="folder for metrics.json and the PNGs")
+    ap.add_argument("--split", default="test", choices=["train", "test"])
+    ap.add_argument("--baseline", action="append", default=[], metavar="NAME=CKPT",
+                    help="a softmax classifier checkpoint (python -m vfe.classifier) to evaluate alongside")
+    ap.add_argument("--max-samples", type=int, default=None)
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args(argv)
+    baselines = {}
+    for b in args.baseline:
+        if "=" not in b:
+            ap.error(f"--baseline expects NAME=CKPT, got {b!r}")
+        k, v = b.split("=", 1)
+        baselines[k] = v
+    r = evaluate(args.checkpoint, args.data, args.out, baselines, args.split, args.device, args.max_samples)
+    json.dump(summary_line(r), sys.stdout, indent=2)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
