@@ -1,0 +1,330 @@
+"""Tests of vfe.slam: E-step (permanent / k-best / brute force), M-step, mappers, simulation."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from vfe.slam import (
+    Detection,
+    EMConfig,
+    GeometricEMMapper,
+    HungarianMapper,
+    Landmark,
+    NearestNeighbourMapper,
+    SemanticEMMapper,
+    SimConfig,
+    WindowProblem,
+    association_weights,
+    brute_force_weights,
+    frame_log_likelihoods,
+    gaussian_class_loglik,
+    murty_k_best,
+    ryser_permanent,
+    simulate_sequence,
+    solve_window,
+)
+from vfe.slam.geometry import se2_between, world_to_robot
+from vfe.slam.optimise import sqrt_information
+
+
+def _random_frame(rng, k, m, p_gate=0.25):
+    ll = rng.normal(0.0, 2.0, (k, m))
+    ll[rng.random((k, m)) < p_gate] = -np.inf
+    return ll, rng.normal(-1.0, 1.0, k), rng.normal(-1.5, 1.0, k)
+
+
+# ------------------------------------------------------------------------------------ E-step
+def test_ryser_permanent_matches_definition():
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 5):
+        a = rng.random((n, n))
+        ref = sum(np.prod(a[np.arange(n), list(p)]) for p in itertools.permutations(range(n)))
+        assert ryser_permanent(a) == pytest.approx(ref, rel=1e-12)
+    assert ryser_permanent(np.ones((7, 7))) == pytest.approx(math.factorial(7), rel=1e-12)
+
+
+@pytest.mark.parametrize("k,m", [(1, 0), (1, 1), (2, 1), (2, 3), (3, 3), (4, 2), (3, 4)])
+def test_exact_estep_matches_brute_force(k, m):
+    rng = np.random.default_rng(10 * k + m)
+    for _ in range(3):
+        ll, lb, lc = _random_frame(rng, k, m)
+        ref = brute_force_weights(ll, lb, lc)
+        res = association_weights(ll, lb, lc, method="exact", exact_max_size=99)
+        np.testing.assert_allclose(res.weights, ref, atol=1e-10)
+        np.testing.assert_allclose(res.weights.sum(1), 1.0, atol=1e-12)
+        # birth / clutter split in the ratio of their likelihoods
+        dummy = ref[:, -2] + ref[:, -1]
+        np.testing.assert_allclose(ref[:, -2], dummy / (1 + np.exp(lc - lb)), atol=1e-12)
+
+
+def test_weights_rows_sum_to_one_auto_with_gating_and_components():
+    rng = np.random.default_rng(1)
+    ll, lb, lc = _random_frame(rng, 6, 9, p_gate=0.7)
+    ll[:, 8] = -np.inf  # a landmark gated out for every detection
+    res = association_weights(ll, lb, lc, method="auto", exact_max_size=8, k_best=5)
+    np.testing.assert_allclose(res.weights.sum(1), 1.0, atol=1e-12)
+    assert np.all(res.weights >= 0)
+    assert np.all(res.weights[:, 8] == 0)
+    assert np.all(res.weights[:, :-2][~np.isfinite(ll)] == 0)
+
+
+def test_no_landmark_can_take_two_detections():
+    # two detections that both fit landmark 0 perfectly: the joint constraint shares it
+    ll = np.array([[5.0], [5.0]])
+    w = association_weights(ll, [-5.0, -5.0], [-5.0, -5.0]).weights
+    assert w[0, 0] + w[1, 0] <= 1.0 + 1e-12
+    assert w[0, 0] == pytest.approx(w[1, 0])
+
+
+def test_kbest_equals_exact_when_k_covers_all_assignments():
+    rng = np.random.default_rng(2)
+    for k, m in [(2, 2), (3, 3), (3, 4)]:
+        ll, lb, lc = _random_frame(rng, k, m, p_gate=0.0)
+        n_assign = sum(math.comb(k, r) * math.comb(m, r) * math.factorial(r) for r in range(k + 1))
+        ex = association_weights(ll, lb, lc, method="exact").weights
+        kb = association_weights(ll, lb, lc, method="kbest", k_best=n_assign).weights
+        np.testing.assert_allclose(kb, ex, atol=1e-12)
+        few = association_weights(ll, lb, lc, method="kbest", k_best=1).weights
+        assert np.abs(few - ex).max() > 1e-6  # and it is an approximation below that
+
+
+def test_murty_returns_distinct_assignments_in_cost_order():
+    rng = np.random.default_rng(3)
+    cost = rng.random((3, 5))
+    sols = murty_k_best(cost, 100)
+    assert len(sols) == 5 * 4 * 3  # all injective maps of 3 rows into 5 columns
+    totals = [s[0] for s in sols]
+    assert totals == sorted(totals)
+    assert len({tuple(s[1]) for s in sols}) == len(sols)
+
+
+def test_exact_is_used_when_small_and_kbest_when_large():
+    rng = np.random.default_rng(4)
+    ll, lb, lc = _random_frame(rng, 5, 6, p_gate=0.0)
+    assert association_weights(ll, lb, lc, exact_max_size=11).methods["exact"] == 1
+    assert association_weights(ll, lb, lc, exact_max_size=10).methods["kbest"] == 1
+
+
+def test_semantics_resolve_geometrically_ambiguous_association():
+    """Two landmarks 0.3 m apart of different classes; the detection lies nearer the wrong one, but
+    its feature says class 1: semantic EM picks landmark 1, geometry alone picks landmark 0."""
+    means = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    lm = np.array([[2.0, 0.0], [2.0, 0.3]])
+    lcov = np.tile(0.01 * np.eye(2), (2, 1, 1))
+    belief = np.log(np.array([[0.97, 0.03], [0.03, 0.97]]))
+    z = np.array([[2.0, 0.1]])
+    ll = gaussian_class_loglik(means[1] + np.array([0.2, -0.1, 0.1]), means)[None]
+    common = dict(det_class_loglik=ll, lm_class_logbelief=belief, birth_density=0.05,
+                  clutter_density=0.05)
+    sem = association_weights(*frame_log_likelihoods(np.zeros(3), z, [0.04 * np.eye(2)], lm, lcov,
+                                                     use_semantics=True, **common)).weights
+    geo = association_weights(*frame_log_likelihoods(np.zeros(3), z, [0.04 * np.eye(2)], lm, lcov,
+                                                     use_semantics=False, **common)).weights
+    assert np.argmax(sem[0]) == 1 and sem[0, 1] > 0.9
+    assert np.argmax(geo[0]) == 0
+
+
+def test_label_mode_uses_argmax_of_belief():
+    means = np.array([[0.0, 0.0], [2.0, 0.0]])
+    ll = gaussian_class_loglik(np.array([[1.5, 0.0]]), means)
+    lb = np.log(np.array([[0.6, 0.4]]))
+    out, _, _ = frame_log_likelihoods(np.zeros(3), [[1.0, 0.0]], [np.eye(2)], [[1.0, 0.0]],
+                                      [np.eye(2)], det_class_loglik=ll, lm_class_logbelief=lb,
+                                      birth_density=0.1, clutter_density=0.1, semantic_mode="label")
+    geo, _, _ = frame_log_likelihoods(np.zeros(3), [[1.0, 0.0]], [np.eye(2)], [[1.0, 0.0]],
+                                      [np.eye(2)], birth_density=0.1, clutter_density=0.1,
+                                      use_semantics=False)
+    assert out[0, 0] == pytest.approx(geo[0, 0] + ll[0, 0])
+
+
+def test_gaussian_class_loglik_matches_scipy():
+    rng = np.random.default_rng(5)
+    means, mu = rng.normal(size=(4, 6)), rng.normal(size=(3, 6))
+    ref = np.array([[multivariate_normal(m, np.eye(6)).logpdf(x) for m in means] for x in mu])
+    np.testing.assert_allclose(gaussian_class_loglik(mu, means), ref, atol=1e-10)
+    assert gaussian_class_loglik(mu[0], means).shape == (4,)
+    with pytest.raises(ValueError, match="mu must have shape"):
+        gaussian_class_loglik(rng.normal(size=(3, 5)), means)
+
+
+# ------------------------------------------------------------------------------------ M-step
+def _noiseless_window(rng, n_poses=6, n_lm=5):
+    poses = np.zeros((n_poses, 3))
+    for t in range(1, n_poses):
+        poses[t] = poses[t - 1] + [0.4 * np.cos(poses[t - 1, 2]), 0.4 * np.sin(poses[t - 1, 2]), 0.15]
+    lms = rng.uniform([-1, -1], [4, 4], (n_lm, 2))
+    fp, fl, fz = [], [], []
+    for t in range(n_poses):
+        for j in range(n_lm):
+            fp.append(t)
+            fl.append(j)
+            fz.append(world_to_robot(poses[t], lms[j:j + 1])[0])
+    odo = np.array([se2_between(poses[t - 1], poses[t]) for t in range(1, n_poses)])
+    w = rng.uniform(0.3, 1.0, len(fp))  # arbitrary weights: noiseless data fit at any weight
+    si = np.sqrt(w)[:, None, None] * sqrt_information(np.tile(0.01 * np.eye(2), (len(fp), 1, 1)))
+    pr = WindowProblem(
+        poses=poses + rng.normal(0, 0.05, poses.shape) * [1, 1, 0.3], pose_prior_mean=poses[0],
+        pose_prior_sqrt_info=np.eye(3) * 100, odometry=odo, odometry_sqrt_info=np.eye(3) * 20,
+        landmarks=lms + rng.normal(0, 0.2, lms.shape), landmark_prior_mean=np.zeros((n_lm, 2)),
+        landmark_prior_sqrt_info=np.zeros((n_lm, 2, 2)), factor_pose=np.array(fp),
+        factor_landmark=np.array(fl), factor_z=np.array(fz), factor_sqrt_info=si)
+    return pr, poses, lms
+
+
+@pytest.mark.parametrize("jacobian", ["analytic", "sparse-fd"])
+def test_mstep_recovers_noiseless_poses_and_landmarks(jacobian):
+    pr, poses, lms = _noiseless_window(np.random.default_rng(6))
+    p_est, l_est, res = solve_window(pr, max_nfev=50, jacobian=jacobian)
+    np.testing.assert_allclose(p_est, poses, atol=1e-5)
+    np.testing.assert_allclose(l_est, lms, atol=1e-5)
+    assert res.cost < 1e-8
+
+
+# ------------------------------------------------------------------------------------ mappers
+def _static_frames(rng, objs, classes, means, n, sigma=0.1):
+    frames = []
+    for _ in range(n):
+        z = objs + sigma * rng.standard_normal(objs.shape)
+        mu = means[classes] + rng.standard_normal((len(objs), means.shape[1]))
+        ll = gaussian_class_loglik(mu, means)
+        frames.append([Detection(z[i], sigma**2 * np.eye(2), ll[i], mu[i]) for i in range(len(objs))])
+    return frames
+
+
+def test_labels_converge_to_true_class_with_informative_features():
+    rng = np.random.default_rng(7)
+    means = 2.0 * rng.standard_normal((4, 6))
+    objs = np.array([[2.0, -1.0], [2.5, 1.0], [3.5, 0.0]])
+    classes = np.array([2, 0, 3])
+    m = SemanticEMMapper(EMConfig(window=5))
+    for f in _static_frames(rng, objs, classes, means, 15):
+        m.step(np.zeros(3), f)
+    lms = m.landmarks
+    assert len(lms) == 3
+    for lm in lms:
+        j = np.argmin(np.linalg.norm(objs - lm.position, axis=1))
+        assert lm.label == classes[j]
+        assert lm.class_belief[classes[j]] > 0.99
+        assert lm.feature_mean.shape == (6,)
+        assert lm.n_obs == pytest.approx(15, abs=0.5)
+
+
+def test_semantic_em_associates_close_objects_of_different_classes():
+    """Two objects 0.3 m apart with σ = 0.15 m detection noise: geometry is ambiguous, classes
+    differ. Semantic EM keeps the two landmarks' detections apart far better than geometry only."""
+    rng = np.random.default_rng(8)
+    means = 2.5 * np.eye(2, 6)
+    objs = np.array([[2.0, 0.0], [2.0, 0.3]])
+    classes = np.array([0, 1])
+    frames = _static_frames(rng, objs, classes, means, 25, sigma=0.15)
+    cfg = EMConfig(window=5, birth_density=0.01, clutter_density=0.01, merge_chi2=None)
+
+    def purity(mapper_cls):
+        m = mapper_cls(cfg)
+        m.reset()
+        hits = {}
+        for f in frames:
+            m.step(np.zeros(3), f)
+            for obj, lid in enumerate(m.last_assignment):
+                hits.setdefault(lid, []).append(obj)
+        # fraction of detections on a landmark whose majority is their own object
+        return sum(max(v.count(0), v.count(1)) for v in hits.values()) / (2 * len(frames)), m
+
+    p_sem, m_sem = purity(SemanticEMMapper)
+    p_geo, _ = purity(GeometricEMMapper)
+    assert p_sem > 0.9
+    assert p_sem > p_geo
+    assert sorted(lm.label for lm in m_sem.confirmed_landmarks)[:2] == [0, 1]
+
+
+@pytest.mark.parametrize("cls", [SemanticEMMapper, GeometricEMMapper, NearestNeighbourMapper,
+                                 HungarianMapper])
+def test_all_mappers_share_interface_and_stay_bounded(cls):
+    sim = SimConfig(steps=30, clutter_rate=1.0)
+    seq = simulate_sequence(0, sim)
+    m = cls(EMConfig(window=6, sensor_range=sim.sensor_range, sensor_fov=sim.sensor_fov))
+    m.reset(seq.poses[0])
+    for u, d in zip(seq.odometry, seq.detections):
+        m.step(u, d)
+        assert len(m._window) <= 6
+        assert len(m.last_assignment) == len(d)
+    assert m.pose.shape == (3,)
+    assert m.poses.shape == (31, 3)
+    assert all(isinstance(lm, Landmark) for lm in m.landmarks)
+    assert len(m.timings) == 30 and {"e_step_ms", "m_step_ms", "total_ms"} <= set(m.timings[0])
+    err = np.linalg.norm(m.poses[:, :2] - seq.poses[:, :2], axis=1)
+    assert err.max() < 1.0
+
+
+def test_determinism():
+    sim = SimConfig(steps=20, clutter_rate=2.0)
+    a, b = simulate_sequence(5, sim), simulate_sequence(5, sim)
+    np.testing.assert_array_equal(a.odometry, b.odometry)
+    for da, db in zip(a.detections, b.detections):
+        assert len(da) == len(db)
+        for x, y in zip(da, db):
+            np.testing.assert_array_equal(x.position, y.position)
+            np.testing.assert_array_equal(x.class_loglik, y.class_loglik)
+    runs = []
+    for _ in range(2):
+        m = SemanticEMMapper(EMConfig(window=5))
+        m.reset(a.poses[0])
+        for u, d in zip(a.odometry, a.detections):
+            m.step(u, d)
+        runs.append((m.poses, [(lm.id, lm.position.tolist()) for lm in m.landmarks]))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1]
+
+
+def test_simulation_ground_truth_and_features():
+    sim = SimConfig(steps=15, clutter_rate=1.5, p_detect=1.0)
+    seq = simulate_sequence(1, sim)
+    assert seq.poses.shape == (16, 3) and seq.odometry.shape == (15, 3)
+    for dets, ids in zip(seq.detections, seq.true_ids):
+        assert len(dets) == len(ids)
+        for d in dets:
+            assert d.class_loglik.shape == (sim.n_classes,) and d.feature.shape == (sim.feature_dim,)
+    # the feature provider is pluggable
+    calls = []
+
+    def provider(class_ids, rng):
+        calls.append(len(class_ids))
+        return np.zeros((len(class_ids), 3)), np.zeros((len(class_ids), sim.n_classes))
+
+    seq2 = simulate_sequence(1, sim, provider)
+    assert sum(calls) == sum(len(d) for d in seq2.detections)
+    assert seq2.detections[0][0].feature.shape == (3,)
+
+
+# ------------------------------------------------------------------------------------ errors
+def test_malformed_input_gives_clear_errors():
+    with pytest.raises(ValueError, match=r"Detection.position.*finite"):
+        Detection([np.nan, 1.0], np.eye(2))
+    with pytest.raises(ValueError, match=r"Detection.position must have shape \(2,\)"):
+        Detection([1.0, 2.0, 3.0], np.eye(2))
+    with pytest.raises(ValueError, match=r"Detection.covariance must have shape \(2, 2\)"):
+        Detection([1.0, 2.0], np.eye(3))
+    with pytest.raises(ValueError, match="positive definite"):
+        Detection([1.0, 2.0], -np.eye(2))
+    with pytest.raises(ValueError, match=r"Detection.class_loglik.*finite"):
+        Detection([1.0, 2.0], np.eye(2), [0.0, np.inf])
+    with pytest.raises(ValueError, match=r"Landmark.position"):
+        Landmark(0, [np.inf, 0.0], np.eye(2))
+    m = SemanticEMMapper()
+    with pytest.raises(ValueError, match="odometry"):
+        m.step([0.0, np.nan, 0.0], [])
+    with pytest.raises(ValueError, match=r"Detection.feature sizes differ"):
+        m.step(np.zeros(3), [Detection([1, 0], np.eye(2), [0, 0], [0, 0, 0]),
+                             Detection([2, 0], np.eye(2), [0, 0], [0, 0])])
+    m.step(np.zeros(3), [Detection([1, 0], np.eye(2), [0.0, 0.0], [0.0, 0.0, 0.0])])
+    with pytest.raises(ValueError, match=r"Detection.feature must have shape \(3,\)"):
+        m.step(np.zeros(3), [Detection([1, 0], np.eye(2), [0.0, 0.0], [0.0, 0.0])])
+    with pytest.raises(ValueError, match=r"Detection.class_loglik must have shape \(2,\)"):
+        m.step(np.zeros(3), [Detection([1, 0], np.eye(2), [0.0, 0.0, 0.0])])
+    with pytest.raises(ValueError, match="loglik must not contain NaN"):
+        association_weights([[np.nan]], [0.0], [0.0])
+    with pytest.raises(ValueError, match="EMConfig.window"):
+        EMConfig(window=0)

@@ -1,0 +1,382 @@
+r"""E-step: probabilistic data association of one keyframe (Bowman et al., ICRA 2017; paper Eq. 9).
+
+For keyframe t with detections k = 1..K and landmarks j = 1..M the weight of "k is landmark j" is
+
+    w^t_{kj} = Σ_{D ∈ 𝔻_t(k, j)} Π_{k'} p(s^p_{k'} | x_t, l^p_{β_{k'}}) p_ψ(μ^{sC}_{k'} | l^c_{β_{k'}})
+               / Σ_{D ∈ 𝔻_t}      Π_{k'} (same),
+
+where 𝔻_t is the set of joint associations in which every landmark takes at most one detection
+and every detection takes one landmark, or the *birth* hypothesis (a new landmark), or the
+*clutter* hypothesis. Birth and clutter are not exclusive (several detections can be born or be
+clutter in one frame). The per-pair likelihood is
+
+    L_{kj} = N(s^p_k; h(x_t, l^p_j), R_k + H P_j Hᵀ) · p_ψ(μ_k | l_j),
+    p_ψ(μ_k | l_j) = Σ_c b_j(c) N(μ_k; μ^c_ψ, I)        (semantic_mode="belief", default), or
+                   = N(μ_k; μ^{l^c_j}_ψ, I)              (semantic_mode="label", l^c_j = argmax b_j),
+
+and for the two non-landmark hypotheses ``λ_birth · p̄(μ_k)`` and ``λ_clutter · p̄(μ_k)`` with the
+class-marginal ``p̄(μ) = Σ_c π(c) N(μ; μ^c, I)`` (uniform π unless given) and densities λ in
+1/m² of the robot frame, so that the semantic factor has the same units in every column. We use
+the belief by default because a young landmark's label is unreliable: a hard label would veto a
+correct association after one wrong single-view classification, the belief degrades gracefully
+and tends to the label as evidence accumulates.
+
+Exact marginals via the matrix permanent. Because birth and clutter are non-exclusive they are
+merged into one per-detection "dummy" option with weight ``b_k = λ_b p̄ + λ_c p̄`` and split
+proportionally afterwards. The augmented square matrix of size n = M + K is
+
+    A = [ L (K×M)      diag(b) (K×K) ]
+        [ 1 (M×M)      1       (M×K) ]
+
+whose permanent is M! · Σ_{D ∈ 𝔻_t} Π_k L_{k β_k}: the M all-ones rows fill the columns left
+unused (M! ways, independently of D). Since perm is multilinear in each row,
+
+    w_{kj} = A_{kj} ∂perm(A)/∂A_{kj} / perm(A),
+
+and every partial derivative comes out of the same Ryser sum: with the Gray-code order of the
+column subsets S, consecutive subsets differ by one column, so the row sums r_i(S) are one
+cumulative sum (vectorised Gray code), and ``∂perm/∂A_{kc} = (−1)^n Σ_{S∋c} (−1)^{|S|}
+Π_{i≠k} r_i(S)``. Log-space-safe scaling: each detection row is divided by its maximum (the
+factors cancel in w), so entries lie in [0, 1] and nothing overflows.
+
+Before any of this, pairs outside the χ² gate are removed (L = 0), landmarks far from every
+detection drop out, and the bipartite gate graph is split into connected components, each solved
+on its own (the joint sum factorises over components). A component with ``M_c + K_c >
+exact_max_size`` is approximated by its k best joint assignments (Murty's algorithm over
+``scipy.optimize.linear_sum_assignment``), the weights being the normalised likelihoods of those
+assignments. :func:`brute_force_weights` enumerates 𝔻_t directly (tests only).
+
+Weights are returned as an array (K, M + 2): columns 0..M-1 the landmarks, column M birth
+(:data:`BIRTH`), column M + 1 clutter (:data:`CLUTTER`); each row sums to 1.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+BIRTH = -2  # column index (from the end) of the birth hypothesis
+CLUTTER = -1  # column index (from the end) of the clutter hypothesis
+
+
+# ---------------------------------------------------------------------------------------------
+# Permanents
+# ---------------------------------------------------------------------------------------------
+def _gray_code_rowsums(a: np.ndarray):
+    """Row sums r_i(S) of ``a`` (n×n) for the 2^n − 1 non-empty column subsets in Gray-code order.
+
+    Returns (rowsums (2^n−1, n), gray codes (2^n−1,), parity signs (−1)^{|S|} (2^n−1,))."""
+    n = a.shape[0]
+    idx = np.arange(1, 1 << n, dtype=np.int64)
+    low = idx & -idx
+    bit = np.zeros_like(idx)
+    # bit index of the lowest set bit (exact integer log2 of a power of two)
+    for b in range(n):
+        bit[low == (1 << b)] = b
+    gray = idx ^ (idx >> 1)
+    sign = np.where((gray >> bit) & 1, 1.0, -1.0)  # column added (+) or removed (−)
+    rowsums = np.cumsum(sign[:, None] * a.T[bit], axis=0)
+    parity = np.where(idx & 1, -1.0, 1.0)  # popcount(gray_i) ≡ i (mod 2)
+    return rowsums, gray, parity
+
+
+def ryser_permanent(a) -> float:
+    """Permanent of a square matrix by Ryser's formula in Gray-code order, O(2^n n)."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise ValueError(f"permanent needs a square matrix, got shape {a.shape}")
+    n = a.shape[0]
+    if n == 0:
+        return 1.0
+    rowsums, _, parity = _gray_code_rowsums(a)
+    return float((-1) ** n * np.sum(parity * np.prod(rowsums, axis=1)))
+
+
+def permanent_with_gradient(a, rows: int):
+    """perm(a) and ∂perm/∂a[i, :] for the first ``rows`` rows, from one Ryser pass."""
+    a = np.asarray(a, dtype=float)
+    n = a.shape[0]
+    rowsums, gray, parity = _gray_code_rowsums(a)
+    coef = (-1) ** n * parity
+    perm = float(np.sum(coef * np.prod(rowsums, axis=1)))
+    # products of all row sums except row i, via prefix/suffix products (no division by zero)
+    ones = np.ones((rowsums.shape[0], 1))
+    prefix = np.cumprod(np.hstack([ones, rowsums[:, :-1]]), axis=1)
+    suffix = np.cumprod(np.hstack([ones, rowsums[:, :0:-1]]), axis=1)[:, ::-1]
+    except_i = prefix[:, :rows] * suffix[:, :rows]
+    member = ((gray[:, None] >> np.arange(n)) & 1).astype(float)  # c ∈ S
+    grad = (coef[:, None] * except_i).T @ member
+    return perm, grad
+
+
+def _exact_component(loglik: np.ndarray, log_dummy: np.ndarray):
+    """Exact marginals (K, M+1) [landmarks…, dummy] of one component via the augmented permanent.
+    Returns None if the result fails the sanity checks (numerical cancellation)."""
+    k, m = loglik.shape
+    n = m + k
+    s = np.maximum(np.max(loglik, axis=1, initial=-np.inf), log_dummy)  # row scale
+    a = np.ones((n, n))
+    a[:k, :m] = np.exp(loglik - s[:, None])
+    a[:k, m:] = np.diag(np.exp(log_dummy - s))
+    perm, grad = permanent_with_gradient(a, k)
+    if not (perm > 0 and np.isfinite(perm)):
+        return None
+    w_full = a[:k] * grad / perm
+    w = np.empty((k, m + 1))
+    w[:, :m] = w_full[:, :m]
+    w[:, m] = w_full[np.arange(k), m + np.arange(k)]
+    if w.min() < -1e-7 or np.abs(w.sum(1) - 1.0).max() > 1e-6:
+        return None
+    w = np.clip(w, 0.0, None)
+    return w / w.sum(1, keepdims=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# k-best joint assignments (Murty)
+# ---------------------------------------------------------------------------------------------
+def _solve_constrained(cost, forced, excluded):
+    c = cost.copy()
+    for r, col in excluded:
+        c[r, col] = np.inf
+    for r, col in forced:
+        keep = c[r, col]
+        c[r, :] = np.inf
+        c[:, col] = np.inf
+        c[r, col] = keep
+    try:
+        rows, cols = linear_sum_assignment(c)
+    except ValueError:  # infeasible
+        return None
+    total = c[rows, cols].sum()
+    if not np.isfinite(total):
+        return None
+    out = np.empty(cost.shape[0], dtype=np.int64)
+    out[rows] = cols
+    return float(cost[rows, cols].sum()), out
+
+
+def murty_k_best(cost, k: int):
+    """The ``k`` lowest-cost assignments of rows to distinct columns of ``cost`` (R×N, R ≤ N,
+    ``np.inf`` = forbidden), by Murty's partitioning over ``linear_sum_assignment``.
+    Returns a list of (total cost, column of each row), best first."""
+    cost = np.asarray(cost, dtype=float)
+    first = _solve_constrained(cost, [], [])
+    if first is None or k < 1:
+        return []
+    tie = itertools.count()
+    heap = [(first[0], next(tie), first[1], (), frozenset())]
+    out = []
+    while heap and len(out) < k:
+        total, _, assign, forced, excluded = heapq.heappop(heap)
+        out.append((total, assign))
+        forced_rows = {r for r, _ in forced}
+        cur = list(forced)
+        for r in range(cost.shape[0]):
+            if r in forced_rows:
+                continue
+            pair = (r, int(assign[r]))
+            sub_excl = excluded | {pair}
+            sol = _solve_constrained(cost, cur, sub_excl)
+            if sol is not None:
+                heapq.heappush(heap, (sol[0], next(tie), sol[1], tuple(cur), sub_excl))
+            cur.append(pair)
+    return out
+
+
+def _kbest_component(loglik: np.ndarray, log_dummy: np.ndarray, k_best: int):
+    k, m = loglik.shape
+    cost = np.full((k, m + k), np.inf)
+    cost[:, :m] = -loglik
+    cost[np.arange(k), m + np.arange(k)] = -log_dummy
+    sols = murty_k_best(cost, k_best)
+    totals = np.array([s[0] for s in sols])
+    p = np.exp(-(totals - totals.min()))
+    p /= p.sum()
+    w = np.zeros((k, m + 1))
+    for pi, (_, assign) in zip(p, sols):
+        cols = np.minimum(assign, m)  # every dummy column -> index m
+        w[np.arange(k), cols] += pi
+    return w
+
+
+# ---------------------------------------------------------------------------------------------
+# Brute force (tests)
+# ---------------------------------------------------------------------------------------------
+def brute_force_weights(loglik, log_birth, log_clutter) -> np.ndarray:
+    """Marginal weights (K, M+2) by enumerating every joint association (landmarks exclusive,
+    birth/clutter not). Exponential; for tests on tiny frames."""
+    loglik = np.asarray(loglik, dtype=float)
+    k, m = loglik.shape
+    opts = np.concatenate([loglik, np.asarray(log_birth, float)[:, None],
+                           np.asarray(log_clutter, float)[:, None]], axis=1)
+    acc = np.zeros((k, m + 2))
+    logs, assigns = [], []
+    for assign in itertools.product(range(m + 2), repeat=k):
+        used = [a for a in assign if a < m]
+        if len(used) != len(set(used)):
+            continue
+        lp = sum(opts[i, a] for i, a in enumerate(assign))
+        if np.isfinite(lp):
+            logs.append(lp)
+            assigns.append(assign)
+    logs = np.array(logs)
+    p = np.exp(logs - logs.max())
+    p /= p.sum()
+    for pi, assign in zip(p, assigns):
+        acc[np.arange(k), list(assign)] += pi
+    return acc
+
+
+# ---------------------------------------------------------------------------------------------
+# Front door
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class AssociationResult:
+    weights: np.ndarray  # (K, M+2): landmarks, birth, clutter
+    methods: dict  # how many components were solved "exact" / "kbest" / "trivial"
+    sizes: list  # (K_c, M_c) of each component with at least one landmark
+
+
+def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
+                        exact_max_size: int = 12, k_best: int = 50) -> AssociationResult:
+    """Marginal association weights of one frame.
+
+    loglik:      (K, M) log L_{kj}; ``-inf`` for gated-out pairs.
+    log_birth:   (K,) log of the birth hypothesis likelihood (finite).
+    log_clutter: (K,) log of the clutter hypothesis likelihood (finite).
+    method:      "auto" (exact when M_c + K_c ≤ exact_max_size else k-best, per component),
+                 "exact", "kbest" or "brute".
+    """
+    loglik = np.asarray(loglik, dtype=float)
+    if loglik.ndim != 2:
+        raise ValueError(f"loglik must have shape (K, M), got {loglik.shape}")
+    k, m = loglik.shape
+    log_birth = np.asarray(log_birth, dtype=float).reshape(-1)
+    log_clutter = np.asarray(log_clutter, dtype=float).reshape(-1)
+    if log_birth.shape != (k,) or log_clutter.shape != (k,):
+        raise ValueError(f"log_birth and log_clutter must have shape ({k},), got "
+                         f"{log_birth.shape} and {log_clutter.shape}")
+    if not (np.all(np.isfinite(log_birth)) and np.all(np.isfinite(log_clutter))):
+        raise ValueError("log_birth and log_clutter must be finite (densities > 0)")
+    if np.any(np.isnan(loglik)) or np.any(loglik == np.inf):
+        raise ValueError("loglik must not contain NaN or +inf")
+    if method not in ("auto", "exact", "kbest", "brute"):
+        raise ValueError(f"method must be auto/exact/kbest/brute, got {method!r}")
+
+    w = np.zeros((k, m + 2))
+    log_dummy = np.logaddexp(log_birth, log_clutter)
+    birth_share = np.exp(log_birth - log_dummy)
+    methods = {"exact": 0, "kbest": 0, "trivial": 0}
+    sizes = []
+    if method == "brute":
+        w = brute_force_weights(loglik, log_birth, log_clutter)
+        return AssociationResult(w, {"brute": 1}, [(k, m)])
+    if k == 0:
+        return AssociationResult(w, methods, sizes)
+
+    adj = np.isfinite(loglik)
+    rows, cols = np.nonzero(adj)
+    graph = coo_matrix((np.ones(len(rows)), (rows, k + cols)), shape=(k + m, k + m))
+    _, comp = connected_components(graph, directed=False)
+    dummy = np.zeros(k)
+    for c in np.unique(comp[:k]):
+        det = np.flatnonzero(comp[:k] == c)
+        lms = np.flatnonzero(comp[k:] == c)  # gated-out landmarks never share a component
+        if len(lms) == 0:
+            dummy[det] = 1.0
+            methods["trivial"] += 1
+            continue
+        sub = loglik[np.ix_(det, lms)]
+        sizes.append((len(det), len(lms)))
+        res = None
+        if method == "exact" or (method == "auto" and len(det) + len(lms) <= exact_max_size):
+            res = _exact_component(sub, log_dummy[det])
+            if res is not None:
+                methods["exact"] += 1
+        if res is None:
+            res = _kbest_component(sub, log_dummy[det], k_best)
+            methods["kbest"] += 1
+        w[np.ix_(det, lms)] = res[:, :-1]
+        dummy[det] = res[:, -1]
+    w[:, m] = dummy * birth_share
+    w[:, m + 1] = dummy * (1.0 - birth_share)
+    return AssociationResult(w, methods, sizes)
+
+
+# ---------------------------------------------------------------------------------------------
+# Likelihoods of one frame
+# ---------------------------------------------------------------------------------------------
+def _logsumexp(a, axis):
+    mx = np.max(a, axis=axis, keepdims=True)
+    mx = np.where(np.isfinite(mx), mx, 0.0)
+    return np.squeeze(mx, axis) + np.log(np.sum(np.exp(a - mx), axis=axis))
+
+
+def innovation_mahalanobis(pose, det_pos, det_cov, lm_pos, lm_cov):
+    """Squared Mahalanobis distances d²_{kj} = νᵀ S⁻¹ ν (K, M) of the innovations
+    ν = s^p_k − h(x, l^p_j), S = R_k + H P_j Hᵀ, and det S (K, M)."""
+    det_pos = np.asarray(det_pos, float).reshape(-1, 2)
+    det_cov = np.asarray(det_cov, float).reshape(-1, 2, 2)
+    lm_pos = np.asarray(lm_pos, float).reshape(-1, 2)
+    lm_cov = np.asarray(lm_cov, float).reshape(-1, 2, 2)
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    rt = np.array([[c, s], [-s, c]])  # H = R(θ)ᵀ
+    pred = (lm_pos - np.asarray(pose[:2], float)) @ rt.T  # h(x, l^p) (M, 2)
+    hp = np.einsum("ab,mbc,dc->mad", rt, lm_cov, rt)  # H P Hᵀ
+    sc = det_cov[:, None] + hp[None]  # (K, M, 2, 2)
+    r = det_pos[:, None, :] - pred[None]  # (K, M, 2)
+    det = sc[..., 0, 0] * sc[..., 1, 1] - sc[..., 0, 1] * sc[..., 1, 0]
+    d2 = (sc[..., 1, 1] * r[..., 0] ** 2 - 2 * sc[..., 0, 1] * r[..., 0] * r[..., 1]
+          + sc[..., 0, 0] * r[..., 1] ** 2) / det
+    return d2, det
+
+
+def frame_log_likelihoods(pose, det_pos, det_cov, lm_pos, lm_cov, *, det_class_loglik=None,
+                          lm_class_logbelief=None, birth_density: float, clutter_density: float,
+                          gate_chi2: float = 13.82, use_semantics: bool = True,
+                          semantic_mode: str = "belief", semantic_temperature: float = 1.0,
+                          class_log_prior=None):
+    """log L (K, M), log birth (K,), log clutter (K,) of one frame (see the module docstring).
+
+    pose (3,); det_pos (K, 2) robot frame; det_cov (K, 2, 2); lm_pos (M, 2) world; lm_cov (M, 2, 2);
+    det_class_loglik (K, C) with NaN rows for detections without semantics; lm_class_logbelief
+    (M, C) normalised log-probabilities. Pairs with Mahalanobis distance² > ``gate_chi2`` get −inf.
+    """
+    det_pos = np.asarray(det_pos, float).reshape(-1, 2)
+    k, m = len(det_pos), len(np.asarray(lm_pos).reshape(-1, 2))
+    d2, det = innovation_mahalanobis(pose, det_pos, det_cov, lm_pos, lm_cov)
+    loglik = -0.5 * d2 - 0.5 * np.log(det) - np.log(2 * np.pi)
+    loglik = np.where(d2 <= gate_chi2, loglik, -np.inf)
+    log_b = np.full(k, np.log(birth_density))
+    log_c = np.full(k, np.log(clutter_density))
+    if use_semantics and det_class_loglik is not None and k > 0:
+        ll = np.asarray(det_class_loglik, float).reshape(k, -1) * semantic_temperature
+        ncls = ll.shape[1]
+        has = ~np.any(np.isnan(ll), axis=1)
+        ll0 = np.where(has[:, None], ll, 0.0)
+        prior = (np.full(ncls, -np.log(ncls)) if class_log_prior is None
+                 else np.asarray(class_log_prior, float))
+        sem_new = np.where(has, _logsumexp(ll0 + prior[None], axis=1), 0.0)
+        log_b = log_b + sem_new
+        log_c = log_c + sem_new
+        if m > 0:
+            if lm_class_logbelief is None:
+                lb = np.tile(prior, (m, 1))
+            else:
+                lb = np.asarray(lm_class_logbelief, float).reshape(m, ncls)
+            if semantic_mode == "belief":
+                sem = _logsumexp(ll0[:, None, :] + lb[None], axis=2)  # (K, M)
+            elif semantic_mode == "label":
+                sem = ll0[:, np.argmax(lb, axis=1)]
+            else:
+                raise ValueError(f"semantic_mode must be 'belief' or 'label', got {semantic_mode!r}")
+            sem = np.where(has[:, None], sem, 0.0)
+            loglik = loglik + sem
+    return loglik, log_b, log_c
+

@@ -1,0 +1,588 @@
+r"""Front end: EM semantic SLAM with probabilistic data association (paper Sec. IV-A).
+
+:class:`SemanticEMMapper` runs, for every keyframe t,
+
+1. prediction  x_t = x_{t−1} ⊕ u_t   (odometry u_t = (dx, dy, dθ) in the frame of x_{t−1});
+2. EM over the sliding window of the last W keyframes, ``em_iterations`` times:
+   E-step  w^t_{kj} ∝ Σ_{D∈𝔻_t(k,j)} Π_k p(s^p_k | x_t, l^p_{β_k}) p_ψ(μ^{sC}_k | l^c_{β_k})
+           (Eq. 9, :mod:`vfe.slam.association`), for the new frame in the first iteration and for
+           every frame of the window afterwards (``reassociate_window``);
+   births  a detection whose birth weight is ≥ ``birth_weight`` starts a landmark at its position;
+   M-step  𝒳, l^p = argmin Σ −w log p(s^p | x, l^p) over the window (Eq. 10,
+           :mod:`vfe.slam.optimise`), l^c_j = argmin_c Σ −w log p_ψ(μ | c);
+3. pruning of landmarks with little evidence: younger than ``prune_age`` steps is a grace period,
+   after it a landmark needs ``prune_min_obs`` effective observations, and (when the sensor's
+   range/FOV is configured) at least ``prune_ratio`` observations per time it was in view.
+
+The semantic belief used in the E-step of frame t is the *cavity* belief: the class evidence of
+the landmark without frame t's own contribution, so a detection does not vote for itself.
+
+:class:`MapperBase` holds everything that is not association (prediction, window bookkeeping,
+M-step, births, label/feature accumulation, marginalisation, pruning, timings); the baselines in
+:mod:`vfe.slam.baselines` only override :meth:`MapperBase._associate`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .association import association_weights, frame_log_likelihoods
+from .geometry import in_field_of_view, robot_to_world, se2_compose
+from .landmarks import Detection, Landmark, stack_detections
+from .optimise import WindowProblem, accumulate_class_evidence, solve_window, sqrt_information
+
+
+@dataclass
+class EMConfig:
+    """All thresholds and noise models of the mappers (the baselines use the same config)."""
+
+    # noise models
+    odometry_sigma: tuple = (0.05, 0.05, 0.02)  # std of (dx, dy, dθ) per step
+    pose0_sigma: tuple = (1e-4, 1e-4, 1e-4)  # prior on the first pose (fixes the gauge)
+    window_prior_sigma: tuple = (0.05, 0.05, 0.02)  # prior on the oldest pose once the window slides
+    # association
+    gate_chi2: float = 13.82  # χ²(2) 99.9 %: pairs beyond are impossible
+    birth_density: float = 0.05  # λ_birth, 1/m² in the robot frame
+    clutter_density: float = 0.02  # λ_clutter, 1/m²
+    use_semantics: bool = True
+    semantic_mode: str = "belief"  # "belief": Σ_c b_j(c) p(μ|c); "label": p(μ | argmax b_j)
+    semantic_temperature: float = 1.0  # scales log p_ψ(μ|c) (1 = the paper's model)
+    class_log_prior: tuple | None = None  # log π(c); None = uniform
+    association_method: str = "auto"  # "auto" | "exact" | "kbest" | "brute"
+    exact_max_size: int = 12  # exact permanent when M_c + K_c ≤ this, else k-best
+    k_best: int = 50
+    # EM / window
+    em_iterations: int = 2
+    reassociate_window: bool = True
+    window: int = 10  # keyframes in the optimisation window
+    birth_weight: float = 0.5
+    # "unexplained": a landmark starts when w_birth + w_clutter ≥ birth_weight (tentative until
+    # confirmed, pruned if not re-observed); "birth": when w_birth ≥ birth_weight alone
+    birth_rule: str = "unexplained"
+    min_factor_weight: float = 1e-3  # detection factors with smaller weight are dropped
+    max_nfev: int = 20
+    # landmark management
+    prune_age: int = 10
+    prune_min_obs: float = 2.0
+    sensor_range: float | None = None
+    sensor_fov: float | None = None  # full angle, radians
+    prune_min_expected: int = 6
+    prune_ratio: float = 0.3
+    confirm_min_obs: float = 3.0  # landmarks with fewer effective observations are tentative
+    merge_chi2: float | None = 9.21  # merge two landmarks if Δᵀ(P_i + P_j)⁻¹Δ < this (None: never)
+
+    def __post_init__(self):
+        for name in ("odometry_sigma", "pose0_sigma", "window_prior_sigma"):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
+                raise ValueError(f"EMConfig.{name} must be 3 positive numbers, got {v}")
+        for name in ("gate_chi2", "birth_density", "clutter_density", "semantic_temperature"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EMConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.semantic_mode not in ("belief", "label"):
+            raise ValueError(f"EMConfig.semantic_mode must be 'belief' or 'label', "
+                             f"got {self.semantic_mode!r}")
+        if self.association_method not in ("auto", "exact", "kbest", "brute"):
+            raise ValueError(f"EMConfig.association_method invalid: {self.association_method!r}")
+        for name in ("em_iterations", "window", "exact_max_size", "k_best", "max_nfev"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"EMConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.birth_rule not in ("unexplained", "birth"):
+            raise ValueError(f"EMConfig.birth_rule must be 'unexplained' or 'birth', "
+                             f"got {self.birth_rule!r}")
+        if not 0 < self.birth_weight <= 1:
+            raise ValueError(f"EMConfig.birth_weight must be in (0, 1], got {self.birth_weight}")
+
+
+@dataclass
+class _Track:
+    id: int
+    pos: np.ndarray
+    cov: np.ndarray
+    created: int
+    last_seen: int
+    prior_info: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
+    prior_mean: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    out_class: np.ndarray | None = None  # class evidence of marginalised frames
+    out_feat: np.ndarray | None = None  # Σ w μ of marginalised frames
+    out_feat_w: float = 0.0
+    out_w: float = 0.0
+    n_expected: int = 0
+    n_obs: float = 0.0
+
+
+@dataclass
+class _Frame:
+    t: int
+    odom: np.ndarray | None
+    z: np.ndarray  # (K, 2)
+    cov: np.ndarray  # (K, 2, 2)
+    sqrt_info: np.ndarray  # (K, 2, 2)
+    ll: np.ndarray | None  # (K, C), NaN rows = none
+    feat: np.ndarray | None  # (K, D)
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    w: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+
+def _validate_pose(name, v):
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,) = (x, y, yaw), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite (no NaN/inf), got {a}")
+    return a.copy()
+
+
+class MapperBase:
+    """Common machinery of every mapper; subclasses implement :meth:`_associate`."""
+
+    iterations_attr = "em_iterations"
+
+    def __init__(self, config: EMConfig | None = None):
+        self.config = config if config is not None else EMConfig()
+        self.reset()
+
+    # -- public interface -------------------------------------------------------------------------
+    def reset(self, pose0=(0.0, 0.0, 0.0)) -> None:
+        pose0 = _validate_pose("pose0", pose0)
+        self._t = 0
+        self._poses = [pose0]
+        self._tracks: dict[int, _Track] = {}
+        self._next_id = 0
+        self._n_classes: int | None = None
+        self._feature_dim: int | None = None
+        empty = np.zeros((0, 2))
+        self._window: list[_Frame] = [_Frame(0, None, empty, np.zeros((0, 2, 2)),
+                                             np.zeros((0, 2, 2)), None, None)]
+        self._oldest_prior = (pose0.copy(), np.diag(1.0 / np.asarray(self.config.pose0_sigma)))
+        self._timings: list[dict] = []
+        self._last_assignment: list[int] = []
+
+    def step(self, odometry, detections: list[Detection]) -> None:
+        """Process one keyframe: odometry (dx, dy, dyaw) in the previous robot frame, detections."""
+        t0 = time.perf_counter()
+        odometry = _validate_pose("odometry", odometry)
+        if not isinstance(detections, (list, tuple)):
+            raise ValueError(f"detections must be a list of Detection, got {type(detections).__name__}")
+        z, cov, ll, feat = stack_detections(list(detections), self._n_classes, self._feature_dim)
+        if ll is not None:
+            self._n_classes = ll.shape[1]
+        if feat is not None:
+            self._feature_dim = feat.shape[1]
+        self._t += 1
+        self._poses.append(se2_compose(self._poses[-1], odometry))
+        k = len(z)
+        frame = _Frame(self._t, odometry, z, cov, sqrt_information(cov) if k else cov.copy(), ll,
+                       feat, np.zeros(0, dtype=np.int64), np.tile([[0.0, 1.0]], (k, 1)))
+        self._window.append(frame)
+        if len(self._window) > self.config.window:
+            self._marginalise(self._window.pop(0))
+        self._timing = {"e_step_ms": 0.0, "m_step_ms": 0.0}
+        self._process(frame)
+        self._bookkeeping(frame)
+        self._timing["total_ms"] = 1e3 * (time.perf_counter() - t0)
+        self._timings.append(self._timing)
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self._poses[-1].copy()
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(T+1, 3) pose estimates of every step (those that left the window are frozen)."""
+        return np.array(self._poses)
+
+    @property
+    def landmarks(self) -> list[Landmark]:
+        ev = self._class_evidence()
+        out = []
+        for tid, tr in self._tracks.items():
+            lb = None
+            if tid in ev:
+                lb = ev[tid] + self._class_log_prior()
+            fm = self._feature_mean(tr)
+            out.append(Landmark(tid, tr.pos, tr.cov, lb, fm, tr.n_obs, tr.last_seen, tr.created))
+        return out
+
+    def landmark_positions(self, confirmed_only: bool = False) -> dict[int, np.ndarray]:
+        """{id: position (2,)}: a cheap view of the map (no belief/feature assembly)."""
+        lim = self.config.confirm_min_obs if confirmed_only else -np.inf
+        return {tid: tr.pos.copy() for tid, tr in self._tracks.items() if tr.n_obs >= lim}
+
+    @property
+    def confirmed_landmarks(self) -> list[Landmark]:
+        """Landmarks with at least ``confirm_min_obs`` effective observations (the map proper;
+        the others are tentative and may still be pruned)."""
+        return [lm for lm in self.landmarks if lm.n_obs >= self.config.confirm_min_obs]
+
+    @property
+    def timings(self) -> list[dict]:
+        """Per-step timings (ms): e_step_ms, m_step_ms, total_ms."""
+        return list(self._timings)
+
+    @property
+    def last_assignment(self) -> list[int]:
+        """Hard assignment of the last frame's detections: landmark id, or -1 (clutter/unassigned)."""
+        return list(self._last_assignment)
+
+    # -- hooks ------------------------------------------------------------------------------------
+    def _associate(self, frame: _Frame, ids: np.ndarray, class_ev: dict):
+        """Weights (K, M+2) of ``frame`` over the tracks ``ids`` (+ birth, clutter)."""
+        raise NotImplementedError
+
+    def _iterations(self) -> int:
+        return 1
+
+    def _reassociate(self) -> bool:
+        return False
+
+    # -- EM loop ----------------------------------------------------------------------------------
+    def _process(self, frame: _Frame) -> None:
+        for it in range(self._iterations()):
+            targets = self._window if (it > 0 and self._reassociate()) else [frame]
+            t0 = time.perf_counter()
+            ids = np.array(sorted(self._tracks), dtype=np.int64)
+            class_ev = self._class_evidence()
+            for f in targets:
+                if len(f.z) == 0:
+                    continue
+                w = self._associate(f, ids, class_ev)
+                f.ids, f.w = ids, w
+            self._births(frame)
+            self._timing["e_step_ms"] += 1e3 * (time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            self._m_step()
+            self._timing["m_step_ms"] += 1e3 * (time.perf_counter() - t0)
+
+    def _track_arrays(self, ids):
+        pos = np.array([self._tracks[i].pos for i in ids]).reshape(-1, 2)
+        cov = np.array([self._tracks[i].cov for i in ids]).reshape(-1, 2, 2)
+        return pos, cov
+
+    def _births(self, frame: _Frame) -> None:
+        if len(frame.z) == 0:
+            return
+        new_mass = frame.w[:, -2] + (frame.w[:, -1] if self.config.birth_rule == "unexplained" else 0)
+        born = np.flatnonzero(new_mass >= self.config.birth_weight)
+        if len(born) == 0:
+            return
+        pose = self._poses[frame.t]
+        world = robot_to_world(pose, frame.z[born])
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        r = np.array([[c, -s], [s, c]])
+        new_ids = []
+        for b, p in zip(born, world):
+            tid = self._next_id
+            self._next_id += 1
+            self._tracks[tid] = _Track(tid, p, r @ frame.cov[b] @ r.T, frame.t, frame.t)
+            new_ids.append(tid)
+        m = len(frame.ids)
+        w = np.zeros((len(frame.z), m + len(born) + 2))
+        w[:, :m] = frame.w[:, :m]
+        w[:, -2:] = frame.w[:, -2:]
+        w[born] = 0.0
+        w[born, m + np.arange(len(born))] = 1.0
+        frame.ids = np.concatenate([frame.ids, np.array(new_ids, dtype=np.int64)])
+        frame.w = w
+
+    # -- M-step -----------------------------------------------------------------------------------
+    def _m_step(self) -> None:
+        cfg = self.config
+        frames = self._window
+        fp, fl, fz, fs = [], [], [], []
+        lm_index: dict[int, int] = {}
+        for pi, f in enumerate(frames):
+            if len(f.z) == 0 or len(f.ids) == 0:
+                continue
+            wl = f.w[:, :len(f.ids)]
+            kk, jj = np.nonzero(wl >= cfg.min_factor_weight)
+            for k, j in zip(kk, jj):
+                tid = int(f.ids[j])
+                if tid not in self._tracks:
+                    continue
+                li = lm_index.setdefault(tid, len(lm_index))
+                fp.append(pi)
+                fl.append(li)
+                fz.append(f.z[k])
+                fs.append(np.sqrt(wl[k, j]) * f.sqrt_info[k])
+        p = len(frames)
+        poses0 = np.array([self._poses[f.t] for f in frames])
+        lm_ids = sorted(lm_index, key=lm_index.get)
+        nl = len(lm_ids)
+        lm0 = np.array([self._tracks[i].pos for i in lm_ids]).reshape(nl, 2)
+        prior_mean = np.array([self._tracks[i].prior_mean for i in lm_ids]).reshape(nl, 2)
+        prior_si = np.zeros((nl, 2, 2))
+        for a, i in enumerate(lm_ids):
+            info = self._tracks[i].prior_info
+            if np.trace(info) > 0:
+                prior_si[a] = np.linalg.cholesky(info + 1e-12 * np.eye(2)).T
+        odo = np.array([f.odom for f in frames[1:]]).reshape(p - 1, 3)
+        pr = WindowProblem(
+            poses=poses0, pose_prior_mean=self._oldest_prior[0],
+            pose_prior_sqrt_info=self._oldest_prior[1], odometry=odo,
+            odometry_sqrt_info=np.diag(1.0 / np.asarray(cfg.odometry_sigma, dtype=float)),
+            landmarks=lm0, landmark_prior_mean=prior_mean, landmark_prior_sqrt_info=prior_si,
+            factor_pose=np.array(fp, dtype=np.int64), factor_landmark=np.array(fl, dtype=np.int64),
+            factor_z=np.array(fz).reshape(-1, 2), factor_sqrt_info=np.array(fs).reshape(-1, 2, 2))
+        poses, lms, _ = solve_window(pr, max_nfev=cfg.max_nfev)
+        for f, x in zip(frames, poses):
+            self._poses[f.t] = x
+        # landmark positions and covariances P_j = (Λ_prior + Σ w H_tᵀ R⁻¹ H_t)⁻¹
+        info = {i: self._tracks[i].prior_info.copy() for i in lm_ids}
+        for f in frames:
+            if len(f.z) == 0 or len(f.ids) == 0:
+                continue
+            th = self._poses[f.t][2]
+            c, s = np.cos(th), np.sin(th)
+            r = np.array([[c, -s], [s, c]])
+            rinv = np.linalg.inv(f.cov)  # (K, 2, 2)
+            for j, tid in enumerate(f.ids):
+                tid = int(tid)
+                if tid in info:
+                    wj = f.w[:, j]
+                    if wj.max() >= cfg.min_factor_weight:
+                        info[tid] += r @ np.einsum("k,kab->ab", wj, rinv) @ r.T
+        for a, i in enumerate(lm_ids):
+            tr = self._tracks[i]
+            tr.pos = lms[a]
+            if np.linalg.det(info[i]) > 1e-12:
+                tr.cov = np.linalg.inv(info[i])
+                tr.cov = 0.5 * (tr.cov + tr.cov.T)
+
+    # -- bookkeeping ------------------------------------------------------------------------------
+    def _class_log_prior(self) -> np.ndarray:
+        c = self._n_classes
+        if self.config.class_log_prior is not None:
+            return np.asarray(self.config.class_log_prior, dtype=float)
+        return np.full(c, -np.log(c)) if c else np.zeros(0)
+
+    def _frame_class_evidence(self, f: _Frame) -> dict:
+        out = {}
+        if f.ll is None or len(f.ids) == 0:
+            return out
+        ev = accumulate_class_evidence(f.w[:, :len(f.ids)], f.ll)
+        for j, tid in enumerate(f.ids):
+            out[int(tid)] = ev[j]
+        return out
+
+    def _class_evidence(self) -> dict:
+        """Σ_{t,k} w_kj log p_ψ(μ_k | c) for every track (marginalised + window frames)."""
+        if self._n_classes is None:
+            return {}
+        ev = {tid: (tr.out_class.copy() if tr.out_class is not None else np.zeros(self._n_classes))
+              for tid, tr in self._tracks.items()}
+        for f in self._window:
+            for tid, e in self._frame_class_evidence(f).items():
+                if tid in ev:
+                    ev[tid] += e
+        return ev
+
+    def _feature_mean(self, tr: _Track):
+        if self._feature_dim is None:
+            return None
+        s = tr.out_feat.copy() if tr.out_feat is not None else np.zeros(self._feature_dim)
+        wsum = tr.out_feat_w
+        for f in self._window:
+            if f.feat is None or len(f.ids) == 0:
+                continue
+            hit = np.flatnonzero(f.ids == tr.id)
+            if len(hit) == 0:
+                continue
+            w = f.w[:, hit[0]]
+            ok = ~np.any(np.isnan(f.feat), axis=1)
+            s += (w[ok, None] * f.feat[ok]).sum(0)
+            wsum += float(w[ok].sum())
+        return s / wsum if wsum > 0 else None
+
+    def _marginalise(self, f: _Frame) -> None:
+        """Fold a frame leaving the window into per-landmark priors and accumulators."""
+        if len(f.z) and len(f.ids):
+            th = self._poses[f.t][2]
+            c, s = np.cos(th), np.sin(th)
+            r = np.array([[c, -s], [s, c]])
+            rinv = np.linalg.inv(f.cov)
+            ev = self._frame_class_evidence(f)
+            for j, tid in enumerate(f.ids):
+                tr = self._tracks.get(int(tid))
+                if tr is None:
+                    continue
+                wj = f.w[:, j]
+                if wj.sum() < self.config.min_factor_weight:
+                    continue
+                tr.prior_info = tr.prior_info + r @ np.einsum("k,kab->ab", wj, rinv) @ r.T
+                tr.prior_mean = tr.pos.copy()
+                tr.out_w += float(wj.sum())
+                if tr.id in ev:
+                    tr.out_class = ev[tr.id] + (tr.out_class if tr.out_class is not None else 0.0)
+                if f.feat is not None:
+                    ok = ~np.any(np.isnan(f.feat), axis=1)
+                    fs = (wj[ok, None] * f.feat[ok]).sum(0)
+                    tr.out_feat = fs if tr.out_feat is None else tr.out_feat + fs
+                    tr.out_feat_w += float(wj[ok].sum())
+        oldest = self._window[0]
+        sig = np.asarray(self.config.window_prior_sigma, dtype=float)
+        self._oldest_prior = (self._poses[oldest.t].copy(), np.diag(1.0 / sig))
+
+    def _bookkeeping(self, frame: _Frame) -> None:
+        cfg = self.config
+        # observation counts over the window + marginalised
+        win_w: dict[int, float] = {}
+        for f in self._window:
+            for j, tid in enumerate(f.ids):
+                win_w[int(tid)] = win_w.get(int(tid), 0.0) + float(f.w[:, j].sum())
+        for tid, tr in self._tracks.items():
+            tr.n_obs = tr.out_w + win_w.get(tid, 0.0)
+        # hard assignment of the new frame
+        assign = []
+        for k in range(len(frame.z)):
+            j = int(np.argmax(frame.w[k]))
+            if j < len(frame.ids):
+                tid = int(frame.ids[j])
+                assign.append(tid)
+                if tid in self._tracks and frame.w[k, j] >= 0.5:
+                    self._tracks[tid].last_seen = frame.t
+            else:
+                assign.append(-1)
+        self._last_assignment = assign
+        if cfg.merge_chi2 is not None:
+            self._merge_duplicates()
+        # expected observations and pruning
+        ids = list(self._tracks)
+        if cfg.sensor_range is not None and cfg.sensor_fov is not None and ids:
+            pos = np.array([self._tracks[i].pos for i in ids])
+            vis = in_field_of_view(self._poses[-1], pos, cfg.sensor_range, cfg.sensor_fov)
+            for i, v in zip(ids, vis):
+                self._tracks[i].n_expected += int(v)
+        dead = []
+        for tid, tr in self._tracks.items():
+            age = self._t - tr.created
+            if age >= cfg.prune_age and tr.n_obs < cfg.prune_min_obs:
+                dead.append(tid)
+            elif (tr.n_expected >= cfg.prune_min_expected
+                  and tr.n_obs / tr.n_expected < cfg.prune_ratio):
+                dead.append(tid)
+        if dead:
+            self._remove_tracks(set(dead))
+
+    def _merge_compatible(self, a: int, b: int, class_ev: dict) -> bool:
+        """Whether tracks ``a`` and ``b`` may be one object (geometry already agrees)."""
+        return True
+
+    def _merge_duplicates(self) -> None:
+        """Merge pairs of landmarks that are statistically the same point: EM cannot remove a
+        duplicate by itself (each frame's detection is shared between the two, and both stay)."""
+        ids = sorted(self._tracks)
+        if len(ids) < 2:
+            return
+        pos, cov = self._track_arrays(ids)
+        d = pos[:, None] - pos[None]
+        sc = cov[:, None] + cov[None]
+        det = sc[..., 0, 0] * sc[..., 1, 1] - sc[..., 0, 1] ** 2
+        d2 = (sc[..., 1, 1] * d[..., 0] ** 2 - 2 * sc[..., 0, 1] * d[..., 0] * d[..., 1]
+              + sc[..., 0, 0] * d[..., 1] ** 2) / det
+        iu, ju = np.nonzero(np.triu(d2 < self.config.merge_chi2, 1))
+        if len(iu) == 0:
+            return
+        class_ev = self._class_evidence()
+        gone: set = set()
+        for i, j in sorted(zip(iu, ju), key=lambda p: d2[p[0], p[1]]):
+            a, b = ids[i], ids[j]  # a is older (smaller id)
+            if a in gone or b in gone or not self._merge_compatible(a, b, class_ev):
+                continue
+            self._absorb(self._tracks[a], self._tracks[b])
+            gone.add(b)
+        for b in gone:
+            del self._tracks[b]
+
+    def _absorb(self, ta: _Track, tb: _Track) -> None:
+        """Merge track ``tb`` into ``ta`` (information-weighted position, summed evidence)."""
+        ia, ib = np.linalg.inv(ta.cov), np.linalg.inv(tb.cov)
+        ta.cov = np.linalg.inv(ia + ib)
+        ta.pos = ta.cov @ (ia @ ta.pos + ib @ tb.pos)
+        pinfo = ta.prior_info + tb.prior_info
+        if np.linalg.det(pinfo) > 1e-12:
+            ta.prior_mean = np.linalg.solve(pinfo, ta.prior_info @ ta.prior_mean
+                                            + tb.prior_info @ tb.prior_mean)
+        ta.prior_info = pinfo
+        for attr in ("out_class", "out_feat"):
+            va, vb = getattr(ta, attr), getattr(tb, attr)
+            setattr(ta, attr, vb if va is None else (va if vb is None else va + vb))
+        ta.out_feat_w += tb.out_feat_w
+        ta.out_w += tb.out_w
+        ta.n_obs += tb.n_obs
+        ta.n_expected = max(ta.n_expected, tb.n_expected)
+        ta.created = min(ta.created, tb.created)
+        ta.last_seen = max(ta.last_seen, tb.last_seen)
+        for f in self._window:
+            hb = np.flatnonzero(f.ids == tb.id)
+            if len(hb) == 0:
+                continue
+            ha = np.flatnonzero(f.ids == ta.id)
+            if len(ha):
+                f.w[:, ha[0]] += f.w[:, hb[0]]
+                keep = np.ones(f.w.shape[1], dtype=bool)
+                keep[hb[0]] = False
+                f.w = f.w[:, keep]
+                f.ids = np.delete(f.ids, hb[0])
+            else:
+                f.ids = f.ids.copy()
+                f.ids[hb[0]] = ta.id
+
+    def _remove_tracks(self, dead: set) -> None:
+        for tid in dead:
+            del self._tracks[tid]
+        for f in self._window:
+            if len(f.ids) == 0:
+                continue
+            keep = np.array([int(i) not in dead for i in f.ids])
+            if keep.all():
+                continue
+            lost = f.w[:, :len(f.ids)][:, ~keep].sum(1)
+            w = np.concatenate([f.w[:, :len(f.ids)][:, keep], f.w[:, -2:]], axis=1)
+            w[:, -1] += lost  # their mass becomes clutter
+            f.ids = f.ids[keep]
+            f.w = w
+
+
+class SemanticEMMapper(MapperBase):
+    """EM semantic SLAM with exact (permanent) / k-best probabilistic data association.
+
+    ``EMConfig.use_semantics=False`` gives the geometry-only EM of Bowman et al. without labels in
+    the E-step (labels are still accumulated for reporting)."""
+
+    def _iterations(self) -> int:
+        return int(self.config.em_iterations)
+
+    def _reassociate(self) -> bool:
+        return bool(self.config.reassociate_window)
+
+    def _merge_compatible(self, a: int, b: int, class_ev: dict) -> bool:
+        if not self.config.use_semantics or a not in class_ev or b not in class_ev:
+            return True
+        return int(np.argmax(class_ev[a])) == int(np.argmax(class_ev[b]))
+
+    def _associate(self, frame: _Frame, ids: np.ndarray, class_ev: dict) -> np.ndarray:
+        cfg = self.config
+        pos, cov = self._track_arrays(ids)
+        belief = None
+        if cfg.use_semantics and frame.ll is not None and len(ids):
+            own = self._frame_class_evidence(frame)  # cavity: remove this frame's own votes
+            prior = self._class_log_prior()
+            belief = np.empty((len(ids), self._n_classes))
+            for a, tid in enumerate(ids):
+                e = class_ev.get(int(tid), np.zeros(self._n_classes)) - own.get(int(tid), 0.0)
+                e = e + prior
+                belief[a] = e - np.logaddexp.reduce(e)
+        loglik, lb, lc = frame_log_likelihoods(
+            self._poses[frame.t], frame.z, frame.cov, pos, cov, det_class_loglik=frame.ll,
+            lm_class_logbelief=belief, birth_density=cfg.birth_density,
+            clutter_density=cfg.clutter_density, gate_chi2=cfg.gate_chi2,
+            use_semantics=cfg.use_semantics, semantic_mode=cfg.semantic_mode,
+            semantic_temperature=cfg.semantic_temperature,
+            class_log_prior=None if cfg.class_log_prior is None else self._class_log_prior())
+        res = association_weights(loglik, lb, lc, method=cfg.association_method,
+                                  exact_max_size=cfg.exact_max_size, k_best=cfg.k_best)
+        return res.weights
