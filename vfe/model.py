@@ -10,11 +10,11 @@ on a 2-core CPU, see the module docstring there):
 * Encoder: 9 Conv3d (kernel 3, padding 1) + ELU, channels 8-16-32-32-32-64-64-64-128. The stride-2
   steps are at layers 1, 2, 5, 8 (32→16→8→4→2): no layer runs at 32³ and only layer 1 (8 channels)
   at 16³. BatchNorm on the layers at ≤ 8³ (``bn_max_spatial``). Then 2 dense layers: flatten
-  (128·2³) -> hidden (BatchNorm, ELU, dropout) -> 2·Z, split into μ and the pre-activation of σ per
+  (128·2³) -> hidden (128; BatchNorm, ELU, dropout) -> 2·Z, split into μ and the pre-activation of σ per
   factor.
 * σ is parameterised as σ = softplus(a) + σ_min (σ_min = 1e-4), not exp(log σ): softplus grows
   linearly, so a large early activation cannot blow the KL term's σ² up, and σ_min keeps log σ finite.
-* Decoder: 2 dense layers Z -> hidden -> 128·2³ (BatchNorm, ELU), then 9 ConvTranspose3d with
+* Decoder: 2 dense layers Z -> hidden (128) -> 64·2³ (BatchNorm, ELU), then 9 ConvTranspose3d with
   channels 64-64-64-32-32-32-16-8-1. Upsampling layers (kernel 4, stride 2, padding 1: every output
   voxel gets the same number of kernel taps, no checkerboard) at layers 1, 4, 7, 9 (2→4→8→16→32),
   the others kernel 3, stride 1; six of the nine run at 4³/8³. Only the last layer produces the 32³
@@ -64,9 +64,9 @@ class VFEConfig:
     n_translations: int = 1
     enc_channels: tuple[int, ...] = (8, 16, 32, 32, 32, 64, 64, 64, 128)
     enc_strides: tuple[int, ...] = (2, 2, 1, 1, 2, 1, 1, 2, 1)
-    enc_hidden: int = 256
-    dec_hidden: int = 256
-    dec_start_channels: int = 128  # the dense layer's output is (dec_start_channels, s0, s0, s0)
+    enc_hidden: int = 128
+    dec_hidden: int = 128
+    dec_start_channels: int = 64  # the dense layer's output is (dec_start_channels, s0, s0, s0)
     # output channels of the 9 ConvTranspose3d layers; the last must be 1 (the occupancy logit)
     dec_channels: tuple[int, ...] = (64, 64, 64, 32, 32, 32, 16, 8, 1)
     dec_strides: tuple[int, ...] = (2, 1, 1, 2, 1, 1, 2, 1, 2)

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import functools
 import math
 import os
 import sys
@@ -169,6 +170,7 @@ def dataset_summary(ds: VoxelDataset) -> dict:
 
 
 # -- runtime ----------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=1)
 def bf16_supported() -> bool:
     """Whether bf16 autocast of a Conv3d runs on this CPU (and oneDNN says it has bf16 support)."""
     try:
@@ -224,10 +226,11 @@ class _Dist:
         dist.all_gather_object(out, state)
         return out
 
-    def close(self):
+    def close(self, barrier: bool = True):
         if self.enabled and dist.is_initialized():
             try:
-                dist.barrier()  # no rank tears gloo down while a peer still talks to it
+                if barrier:
+                    dist.barrier()  # no rank tears gloo down while a peer still talks to it
             finally:
                 dist.destroy_process_group()
 
@@ -338,9 +341,12 @@ def train(cfg: dict, resume: str | os.PathLike | bool | None = None) -> dict:
     ``out_dir/last.pt``, or a checkpoint path. Returns a summary dict (last metrics, paths)."""
     dd = _Dist()
     try:
-        return _train(cfg, resume, dd)
-    finally:
-        dd.close()
+        result = _train(cfg, resume, dd)
+    except BaseException:
+        dd.close(barrier=False)
+        raise
+    dd.close()
+    return result
 
 
 def _train(cfg: dict, resume, dd: _Dist) -> dict:

@@ -1,0 +1,152 @@
+"""Speed of the VFE encoder and of a training step on this machine; prints one JSON object.
+
+    python benchmarks/bench_encoder.py [--checkpoint runs/vae/procedural/last.pt] [--threads 2]
+
+Reports encodings/s of single views at batch 1, 8 and 64 (eval mode, ``torch.no_grad``, fp32 and
+bf16 autocast, channels_last_3d), training samples/s (bf16 and fp32, batch ``--train-batch``, the full
+loss of :func:`vfe.losses.vfe_loss`), parameter counts and the checkpoint size. Without a checkpoint
+the model is the default :class:`vfe.model.VFEConfig` at random init (10 classes, 1000 instances, 12
+views, 5 translations) and the checkpoint size is that of a saved training checkpoint (weights + Adam
+state; ``weights_only_bytes`` is the same without the optimizer, what a bundled checkpoint needs).
+Each number is the best of ``--repeats`` timed runs: on a shared machine the best is the
+least disturbed one. Compare variants within one run.
+
+Architecture search on a 2-core Xeon (AMX / AVX-512 bf16), bf16, batch 32, training samples/s, same
+run each: 9+9 conv layers with strides 2 at encoder layers 1, 3, 6, 9 and BatchNorm everywhere 319;
+BatchNorm only at ≤ 8³ 405; strides at encoder layers 1, 2, 5, 8 (no 16³ conv beyond the first)
+with BatchNorm at ≤ 8³ 449 (the default); a decoder whose last layer runs at 32³ with 8 channels
+0.7× the default. Replacing the l^rc expression by the fused form (2 − 3t)·x − log σ(x) took the
+loss from ~25 % of a step to ~10 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from vfe.checkpoint import load_model, save_checkpoint
+from vfe.losses import LossConfig
+from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
+from vfe.train import _TrainModule, bf16_supported
+
+
+def _best(fn, repeats: int, inner: int) -> float:
+    """Seconds per call of fn, best of ``repeats`` runs of ``inner`` calls (after a warm-up)."""
+    fn()
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        best = min(best, (time.perf_counter() - t) / inner)
+    return best
+
+
+def bench_encode(model: VFE, batch: int, bf16: bool, repeats: int) -> float:
+    g = model.cfg.grid
+    gen = torch.Generator().manual_seed(batch)
+    x = (torch.rand(batch, 1, g, g, g, generator=gen) < 0.05).float()
+    x = x.contiguous(memory_format=torch.channels_last_3d)
+    enc = model.encoder.eval()
+
+    def run():
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            enc(x)
+
+    inner = max(1, 64 // batch)
+    return batch / _best(run, repeats, inner)
+
+
+def bench_train(cfg: VFEConfig, batch: int, bf16: bool, repeats: int) -> float:
+    torch.manual_seed(0)
+    model = VFE(cfg).to(memory_format=torch.channels_last_3d).train()
+    net = _TrainModule(model, LossConfig())
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    g = cfg.grid
+    gen = torch.Generator().manual_seed(1)
+    x = (torch.rand(batch, 1, g, g, g, generator=gen) < 0.05).float()
+    x = x.contiguous(memory_format=torch.channels_last_3d)
+    target = torch.rand(batch, 1, g, g, g, generator=gen) < 0.1
+    labels = {f: torch.randint(0, cfg.n_labels[f], (batch,), generator=gen) for f in FACTORS}
+
+    def step():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            terms = net(x, target, labels)
+        opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        opt.step()
+
+    return batch / _best(step, repeats, 2)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--train-batch", type=int, default=32)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-train", action="store_true")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    if args.checkpoint:
+        model, _ = load_model(args.checkpoint)
+        ckpt_bytes = os.path.getsize(args.checkpoint)
+        source = str(args.checkpoint)
+        cfg = model.cfg
+    else:
+        cfg = VFEConfig(n_classes=10, n_instances=1000, n_viewpoints=12, n_translations=5)
+        model = VFE(cfg).eval()
+        opt = torch.optim.Adam(model.parameters())
+        for p in model.parameters():  # materialise Adam state as a real training checkpoint has it
+            p.grad = torch.zeros_like(p)
+        opt.step()
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "c.pt"
+            save_checkpoint(path, {"model": model.state_dict(), "model_config": cfg.to_dict(),
+                                   "optimizer": opt.state_dict()})
+            ckpt_bytes = path.stat().st_size
+        source = "random init, default VFEConfig"
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "w.pt"
+        save_checkpoint(path, {"model": model.state_dict(), "model_config": cfg.to_dict()})
+        weights_bytes = path.stat().st_size
+    model = model.to(memory_format=torch.channels_last_3d)
+    bf16 = bf16_supported()
+    out = {
+        "source": source,
+        "threads": torch.get_num_threads(),
+        "bf16_supported": bf16,
+        "params": {"total": count_parameters(model), "encoder": count_parameters(model.encoder),
+                   "decoder": count_parameters(model.decoder), "priors": count_parameters(model.priors)},
+        "checkpoint_bytes": ckpt_bytes,          # the file / a training checkpoint (weights + Adam)
+        "weights_only_bytes": weights_bytes,     # model state + config, no optimizer
+        "encodings_per_s": {},
+        "encode_ms": {},
+    }
+    for prec in (["fp32", "bf16"] if bf16 else ["fp32"]):
+        for b in (1, 8, 64):
+            r = bench_encode(model, b, prec == "bf16", args.repeats)
+            out["encodings_per_s"][f"{prec}_b{b}"] = round(r, 1)
+            out["encode_ms"][f"{prec}_b{b}"] = round(1000 * b / r, 2)
+    if not args.skip_train:
+        out["train_samples_per_s"] = {}
+        for prec in (["bf16", "fp32"] if bf16 else ["fp32"]):
+            out["train_samples_per_s"][f"{prec}_b{args.train_batch}"] = round(
+                bench_train(cfg, args.train_batch, prec == "bf16", args.repeats), 1)
+    json.dump(out, sys.stdout, indent=2)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
