@@ -113,10 +113,12 @@ def test_time_budget_stops_and_saves(data_path, tmp_path):
     assert ck["epoch"] == 0 and ck["batch_in_epoch"] == 1
 
 
-def test_holdout_validation(data_path, tmp_path):
+def test_holdout_validation_and_subset(data_path, tmp_path):
     s = train(_cfg(data_path, tmp_path / "ho", "data.val=holdout", "data.val_fraction=0.2",
                    "train.max_steps=2"))
     assert s["step"] == 2
+    s = train(_cfg(data_path, tmp_path / "sub", "data.train_max_samples=16"))
+    assert s["step"] == 2 and s["epoch"] == 1  # 16 samples, batch 8
 
 
 def test_bad_inputs(data_path, tmp_path):
@@ -150,6 +152,8 @@ def test_bad_inputs(data_path, tmp_path):
     # resuming with another model config
     with pytest.raises(CheckpointError, match="z_class"):
         train(_cfg(data_path, out, "model.z_class=5"), resume=True)
+    with pytest.raises(CheckpointError, match="total batch"):
+        train(_cfg(data_path, out, "train.batch_size=4"), resume=True)
     # the CLI reports errors with exit code 2
     assert main(["--config", str(TINY), "data.path=" + str(tmp_path / "nothing.npz")]) == 2
 

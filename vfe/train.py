@@ -61,7 +61,8 @@ DEFAULTS: dict = {
         "betas": [0.9, 0.999],
         "weight_decay": 0.0,
         "seed": 0,
-        "time_budget_s": None,      # stop after the step that exceeds it, saving a checkpoint
+        "time_budget_s": None,      # wall clock of this process; stop after the step that exceeds
+                                    # it, saving a checkpoint (resume with --resume)
         "max_steps": None,          # stop after this many global steps (for tests / smoke runs)
         "bf16": "auto",             # true / false / "auto" (on where the CPU supports bf16)
         "channels_last": "auto",    # channels_last_3d memory format; "auto" = on for CPU
@@ -75,6 +76,7 @@ DEFAULTS: dict = {
         "val": "test",              # "test": the file's test split; "holdout": a fraction of train models
         "val_fraction": 0.1,        # of train models, for val = "holdout" (seeded)
         "val_max_samples": 2000,    # seeded subset of the validation samples (None: all)
+        "train_max_samples": None,  # seeded subset of the training samples (None: all), for smoke runs
         "val_batch_size": 128,
         "use_noisy": True,          # train on the noisy copies too (the paper: two copies)
     },
@@ -284,6 +286,9 @@ def split_indices(ds: VoxelDataset, data_cfg: dict, seed: int) -> tuple[np.ndarr
         mask = np.isin(ds.model_index[train], held)
         val = train[mask]
         train = train[~mask]
+    tmax = data_cfg.get("train_max_samples")
+    if tmax is not None and len(train) > int(tmax):
+        train = np.sort(np.random.default_rng([seed, 13]).choice(train, size=int(tmax), replace=False))
     vmax = data_cfg.get("val_max_samples")
     if vmax is not None and len(val) > int(vmax):
         val = np.sort(np.random.default_rng([seed, 11]).choice(val, size=int(vmax), replace=False))
@@ -407,6 +412,10 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
     total_batch = per_rank * dd.world
     steps_per_epoch = len(train_idx) // total_batch  # drop_last: every rank the same batch size
 
+    if resume_path is not None and int(state.get("total_batch", total_batch)) != total_batch:
+        raise CheckpointError(f"checkpoint {resume_path} was trained with a total batch of "
+                              f"{state['total_batch']} (batch_size × world size), this run has {total_batch}: "
+                              f"the position in the epoch would not carry over")
     net = _TrainModule(model, loss_cfg)
     if dd.enabled:
         net = nn.parallel.DistributedDataParallel(net)
@@ -444,7 +453,7 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
         st = {"model": model.state_dict(), "model_config": mcfg.to_dict(), "config": cfg,
               "optimizer": opt.state_dict(), "epoch": epoch_, "batch_in_epoch": batch_, "step": step,
               "rng": {"torch": rngs}, "meta": dataset_summary(ds), "metrics": metrics,
-              "best_val_acc": best_acc, "world_size": dd.world}
+              "best_val_acc": best_acc, "world_size": dd.world, "total_batch": total_batch}
         save_checkpoint(out_dir / "last.pt", st)
         if best:
             save_checkpoint(out_dir / "best.pt", st)
