@@ -4,7 +4,8 @@
 Every method runs on the same seeded sequences (:func:`vfe.slam.simulate.simulate_sequence`),
 sweeping the detection position noise σ (at clutter rate 1) and the clutter rate (at σ = 0.2 m).
 All mappers share one :class:`vfe.slam.EMConfig` built from the simulator's true noise models
-(odometry σ, sensor range/FOV, clutter density = rate / sensed area); nothing is tuned per method.
+(odometry σ, sensor range/FOV, clutter density = rate / sensed area), except for one switch set
+per method to its better value (``METHOD_OVERRIDES``: no drift inflation for the hard baselines).
 
 Metrics (per sequence, then mean and 95 % t-interval over seeds):
 
@@ -42,6 +43,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")  # tiny dense algebra: threads only add contention
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -70,6 +72,15 @@ METHODS = {
     "hungarian": HungarianMapper,
     "nearest_neighbour": NearestNeighbourMapper,
 }
+# Per-method settings. Inflating the landmark covariance by the odometry drift since it was last
+# seen (EMConfig.drift_inflation) helps the soft, jointly-normalised EM association but widens the
+# gate of the hard one-shot baselines, whose wrong decisions then corrupt the map (measured, 5 seeds,
+# 120 steps: Hungarian assoc_acc 0.909 -> 0.849 at σ=0.1, NN 0.879 -> 0.811; geometric EM
+# unchanged 0.909 -> 0.915, semantic EM 0.931 -> 0.969). Each method runs with its better setting.
+METHOD_OVERRIDES = {
+    "hungarian": {"drift_inflation": False},
+    "nearest_neighbour": {"drift_inflation": False},
+}
 METRICS = ["assoc_acc", "assoc_acc_obj", "clutter_rej", "count_err", "duplicates", "merges",
            "class_acc", "mota", "idf1", "ate", "ms_step"]
 
@@ -80,13 +91,13 @@ METRICS = ["assoc_acc", "assoc_acc_obj", "clutter_rej", "count_err", "duplicates
 def encoder_feature_provider(data_path: str):
     """--features encoder: μ^{sC} of a random *test* single view of the true class, encoded by the
     trained encoder, and its class log-likelihoods log p_ψ(μ | c). Returns (provider, n_classes)."""
+    if data_path is None:
+        raise SystemExit("--features encoder needs --data FILE (a VoxelDataset .npz)")
     try:
         from vfe.api import load_encoder  # lazy: the encoder module lands in another issue
     except ImportError as err:
         raise SystemExit(f"--features encoder needs vfe.api.load_encoder(), which is not available "
                          f"({err}); use --features synthetic until the encoder module exists") from err
-    if data_path is None:
-        raise SystemExit("--features encoder needs --data FILE (a VoxelDataset .npz)")
     from vfe.dataset import VoxelDataset
 
     encoder = load_encoder()
@@ -100,9 +111,9 @@ def encoder_feature_provider(data_path: str):
         idx = np.array([rng.choice(by_class[int(c)]) if int(c) in by_class
                         else rng.choice(test) for c in class_ids])
         views = ds.single_views(idx)
-        out = encoder.encode(views)  # μ^{sC}, (n, D); (μ, σ) tuples are accepted
-        mu = np.asarray(out[0] if isinstance(out, tuple) else out, dtype=float)
-        ll = np.asarray(encoder.class_log_likelihood(mu), dtype=float)
+        enc = encoder.encode(views)  # q_φ(z | s°) of the single views
+        mu = np.asarray(enc.mu_C, dtype=float)  # μ^{sC} = (μ^{sc}, μ^{si}), the landmark feature
+        ll = np.asarray(encoder.class_log_likelihood(enc), dtype=float)  # log N(μ^{sc}; μ^c_ψ, I)
         return mu, ll
 
     return provider, n_classes
@@ -123,7 +134,7 @@ def mapper_config(sim: SimConfig, n_objects: int = 14) -> EMConfig:
 
 
 def run_method(name, seq, cfg: EMConfig):
-    m = METHODS[name](cfg)
+    m = METHODS[name](dataclasses.replace(cfg, **METHOD_OVERRIDES.get(name, {})))
     m.reset(seq.poses[0])
     log = []
     t0 = time.perf_counter()

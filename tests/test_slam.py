@@ -328,3 +328,29 @@ def test_malformed_input_gives_clear_errors():
         association_weights([[np.nan]], [0.0], [0.0])
     with pytest.raises(ValueError, match="EMConfig.window"):
         EMConfig(window=0)
+
+
+def test_drift_inflation_grows_with_steps_since_last_seen():
+    m = SemanticEMMapper(EMConfig(odometry_sigma=(0.05, 0.05, 0.02)))
+    m.step(np.zeros(3), [Detection([2.0, 0.0], 0.01 * np.eye(2), [0.0, 0.0])])
+    for _ in range(5):
+        m.step(np.zeros(3), [])
+    (tid,) = m.landmark_positions()
+    frame = m._window[-1]
+    _, raw = m._track_arrays([tid])
+    _, infl = m._track_arrays([tid], frame)
+    n, d2 = 5, 4.0
+    extra = n * (0.5 * (0.05**2 + 0.05**2) + d2 * 0.02**2)
+    np.testing.assert_allclose(infl[0] - raw[0], extra * np.eye(2), atol=1e-6)
+
+
+def test_benchmark_encoder_path_fails_clearly_without_encoder():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_association.py"
+    spec = importlib.util.spec_from_file_location("bench_association", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    with pytest.raises(SystemExit, match="--data"):
+        bench.main(["--features", "encoder"])

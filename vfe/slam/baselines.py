@@ -26,7 +26,7 @@ from .mapper import EMConfig, MapperBase, SemanticEMMapper
 
 def _mahalanobis2(mapper: MapperBase, frame, ids) -> np.ndarray:
     """d²_{kj} (K, M) of the frame's detections against the tracks ``ids``."""
-    pos, cov = mapper._track_arrays(ids)
+    pos, cov = mapper._track_arrays(ids, frame)
     d2, _ = innovation_mahalanobis(mapper._poses[frame.t], frame.z, frame.cov, pos, cov)
     return d2
 

@@ -64,6 +64,8 @@ class EMConfig:
     birth_rule: str = "unexplained"
     min_factor_weight: float = 1e-3  # detection factors with smaller weight are dropped
     max_nfev: int = 20
+    drift_inflation: bool = True  # inflate P_j by the odometry drift since l_j was last seen
+    drift_max_steps: int = 100
     # landmark management
     prune_age: int = 10
     prune_min_obs: float = 2.0
@@ -257,9 +259,23 @@ class MapperBase:
             self._m_step()
             self._timing["m_step_ms"] += 1e3 * (time.perf_counter() - t0)
 
-    def _track_arrays(self, ids):
+    def _track_arrays(self, ids, frame: _Frame | None = None):
+        """Positions (M, 2) and covariances (M, 2, 2) of the tracks ``ids``. With ``frame`` (for
+        association) and ``drift_inflation``, each covariance grows by the odometry drift
+        accumulated since the landmark was last seen, n = t − last_seen steps:
+        ``n (σ_x² + σ_y²)/2 + n (d σ_θ)²`` (isotropic, d = distance from the robot). The marginalised
+        landmark priors ignore the pose–landmark correlation, so without this term a landmark met
+        again after a loop looks far more certain relative to the robot than it is."""
         pos = np.array([self._tracks[i].pos for i in ids]).reshape(-1, 2)
         cov = np.array([self._tracks[i].cov for i in ids]).reshape(-1, 2, 2)
+        cfg = self.config
+        if frame is not None and cfg.drift_inflation and len(ids):
+            sx, sy, sth = np.asarray(cfg.odometry_sigma, dtype=float)
+            n = np.array([min(max(frame.t - self._tracks[i].last_seen, 0), cfg.drift_max_steps)
+                          for i in ids], dtype=float)
+            d2 = np.sum((pos - self._poses[frame.t][:2]) ** 2, axis=1)
+            var = n * (0.5 * (sx**2 + sy**2) + d2 * sth**2)
+            cov = cov + var[:, None, None] * np.eye(2)[None]
         return pos, cov
 
     def _births(self, frame: _Frame) -> None:
@@ -566,7 +582,7 @@ class SemanticEMMapper(MapperBase):
 
     def _associate(self, frame: _Frame, ids: np.ndarray, class_ev: dict) -> np.ndarray:
         cfg = self.config
-        pos, cov = self._track_arrays(ids)
+        pos, cov = self._track_arrays(ids, frame)
         belief = None
         if cfg.use_semantics and frame.ll is not None and len(ids):
             own = self._frame_class_evidence(frame)  # cavity: remove this frame's own votes
