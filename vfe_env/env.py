@@ -336,6 +336,7 @@ class VFEObjectSearchEnv(gym.Env):
         truncated = not terminated and self._steps >= cfg.max_steps
         reward = float(sum(terms.values()))
         self.timings["total"] = time.perf_counter() - t0
+        # per-stage wall times live in ``env.unwrapped.timings`` (not in info: info must be deterministic)
         self.timings["rest"] = self.timings["total"] - sum(
             self.timings.get(k, 0.0) for k in ("render", "voxelize", "encode", "associate"))
         info = self._info(terms, collided, done=terminated or truncated)
@@ -423,7 +424,6 @@ class VFEObjectSearchEnv(gym.Env):
             "target_class": self.classes[self.target],
             "n_landmarks": len(self.mapper.landmarks),
             "n_detections": len(self._last_detections),
-            "timings": dict(self.timings),
             **reward_terms,
         }
         if not done:

@@ -182,7 +182,7 @@ def solve_window(pr: WindowProblem, max_nfev: int = 30, tol: float = 1e-8,
               because SciPy's grouped differencing has a high per-call overhead).
     Returns (poses (P, 3), landmarks (L, 2), scipy result)."""
     p = len(pr.poses)
-    has_prior = np.abs(pr.landmark_prior_sqrt_info).reshape(len(pr.landmarks), -1).sum(1) > 0
+    has_prior = np.abs(pr.landmark_prior_sqrt_info).reshape(len(pr.landmarks), 4).sum(1) > 0
     x0 = np.concatenate([np.asarray(pr.poses, float).ravel(),
                          np.asarray(pr.landmarks, float).ravel()])
     kw = dict(method="trf", args=(pr, has_prior), max_nfev=max_nfev, ftol=tol, xtol=tol, gtol=tol)

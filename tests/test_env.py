@@ -1,0 +1,183 @@
+import math
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import vfe_env
+from vfe_env.perception import Perception
+from vfe_env.robot import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from vfe_env.scene import rectangles_overlap
+
+
+@pytest.fixture
+def make(tiny_checkpoint):
+    envs = []
+
+    def _make(**kw):
+        kw.setdefault("checkpoint", str(tiny_checkpoint))
+        env = gym.make(vfe_env.ENV_ID, **kw)
+        envs.append(env)
+        return env
+
+    yield _make
+    for e in envs:
+        e.close()
+
+
+def test_check_env(make):
+    env = make(max_steps=20)
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_same_seed_same_observations(make):
+    a, b = make(), make()
+    actions = np.random.default_rng(3).choice([1, 1, 2, 3], size=25)
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    state = np.random.get_state()
+    for act in actions:
+        for key in oa:
+            np.testing.assert_array_equal(oa[key], ob[key], err_msg=key)
+        oa, ra, *_ = a.step(int(act))
+        ob, rb, *_ = b.step(int(act))
+        assert ra == rb
+    assert np.array_equal(np.random.get_state()[1], state[1]), "the env touched numpy's global RNG"
+    oc, _ = a.reset(seed=8)
+    assert not all(np.array_equal(oc[k], ob[k]) for k in oc)
+
+
+def _greedy_action(env):
+    """Follow the geodesic distance field: turn towards the free neighbour cell of least distance."""
+    u = env.unwrapped
+    x, y, yaw = u._pose
+    best = None
+    for k in range(12):  # the headings reachable by 30° turns
+        a = yaw + k * math.pi / 6
+        nxt = np.array([x + 0.25 * math.cos(a), y + 0.25 * math.sin(a)])
+        if u.room.segment_free([x, y], nxt):
+            d = u._geodesic(np.array([*nxt, 0.0]))
+            if best is None or d < best[0]:
+                best = (d, a)
+    diff = math.remainder(best[1] - yaw, 2 * math.pi)
+    if abs(diff) < 1e-6:
+        return MOVE_FORWARD
+    return TURN_LEFT if diff > 0 else TURN_RIGHT
+
+
+def test_scripted_episodes_success_spl_and_rewards(make):
+    env = make(features="geometry", shaping_weight=1.0)
+    # STOP at once: the start is >= 1 m (geodesic) from the goal region, so this fails
+    env.reset(seed=1)
+    _, r, term, trunc, info = env.step(STOP)
+    assert term and not trunc and not info["is_success"] and info["spl"] == 0.0
+    assert r == pytest.approx(-0.01) and info["reward_success"] == 0.0
+    # a planner that follows the distance field, then STOP: success with known SPL
+    obs, info = env.reset(seed=2)
+    d0 = info["geodesic_start_distance"]
+    total, terms_sum = 0.0, 0.0
+    for _ in range(300):
+        if env.unwrapped._target_distance(env.unwrapped._pose) <= 0.9:
+            break
+        _, r, term, trunc, info = env.step(_greedy_action(env))
+        total += r
+        terms_sum += sum(v for k, v in info.items() if k.startswith("reward_"))
+        assert not term
+    _, r, term, _, info = env.step(STOP)
+    assert term and info["is_success"]
+    assert info["reward_success"] == 10.0
+    assert info["spl"] == pytest.approx(d0 / max(d0, info["path_length"]))
+    assert 0.4 < info["spl"] <= 1.0 and info["soft_spl"] == pytest.approx(info["spl"])
+    assert total == pytest.approx(terms_sum)
+    assert info["distance_to_goal"] == 0.0
+
+
+def test_truncation_and_turning_costs(make):
+    env = make(features="geometry", max_steps=5)
+    env.reset(seed=0)
+    for _ in range(5):
+        _, r, term, trunc, info = env.step(TURN_LEFT)
+        assert info["reward_shaping"] == 0.0 and r == pytest.approx(-0.01)
+    assert trunc and not term
+
+
+def test_render_shape(make):
+    env = make(render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step(MOVE_FORWARD)
+    frame = env.render()
+    u = env.unwrapped
+    cam_w = round(u.camera.width * 288 / u.camera.height)
+    assert frame.dtype == np.uint8 and frame.shape == (288, cam_w + 288 + 120, 3)
+
+
+def test_objects_never_overlap(make):
+    env = make(features="geometry", n_objects=8)
+    for seed in range(15):
+        env.reset(seed=seed)
+        objs = env.unwrapped.room.objects
+        assert objs[0].class_id == env.unwrapped.target
+        for i in range(len(objs)):
+            for j in range(i):
+                assert not rectangles_overlap(objs[i].corners(), objs[j].corners())
+
+
+def test_small_or_nan_crops_are_skipped(tiny_checkpoint):
+    from vfe.api import load_encoder
+    from vfe.camera import Camera
+
+    cam = Camera(64, 48)
+    per = Perception(load_encoder(tiny_checkpoint), cam, min_pixels=30)
+    depth = np.full((48, 64), 2.0, np.float32)
+    seg = -np.ones((48, 64), np.int32)
+    seg[10:13, 10:13] = 5  # 9 pixels: too few
+    seg[20:40, 20:40] = 6  # 400 pixels but NaN depth
+    depth[20:40, 20:40] = np.nan
+    seg[20:30, 45:60] = 7  # 150 good pixels
+    pose = np.eye(4)
+    pose[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # looking along world +x
+    pose[2, 3] = 0.9
+    dets, bodies = per.detect(depth, seg, pose, [5, 6, 7], {5: 0, 6: 1, 7: 2})
+    assert bodies == [7] and len(dets) == 1 and dets[0].class_loglik.shape == (10,)
+
+
+def test_vector_envs(tiny_checkpoint):
+    venv = gym.make_vec(vfe_env.ENV_ID, num_envs=2, vectorization_mode="sync",
+                        checkpoint=str(tiny_checkpoint), max_steps=10)
+    obs, _ = venv.reset(seed=0)
+    assert obs["landmark_position"].shape == (2, 8, 2)
+    for _ in range(3):
+        obs, r, term, trunc, info = venv.step(np.array([1, 2]))
+    assert r.shape == (2,)
+    venv.close()
+
+
+def test_sb3_subproc_vec_env(tiny_checkpoint):
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    # "module:EnvId" makes each spawned worker import vfe_env (which registers the id) first
+    venv = make_vec_env(f"vfe_env:{vfe_env.ENV_ID}", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv,
+                        vec_env_kwargs={"start_method": "spawn"},
+                        env_kwargs={"checkpoint": str(tiny_checkpoint), "max_steps": 10})
+    obs = venv.reset()
+    obs, r, done, info = venv.step(np.array([1, 3]))
+    assert obs["landmark_mask"].shape == (2, 8) and len(info) == 2
+    venv.close()
+
+
+def test_close_releases_client_and_bad_arguments(make):
+    env = make(features="geometry")
+    client = env.unwrapped.client
+    env.close()
+    assert not p.isConnected(client)
+    with pytest.raises(TypeError, match="unknown VFEObjectSearch-v0 arguments"):
+        gym.make(vfe_env.ENV_ID, colour="red")
+    with pytest.raises(ValueError, match="features"):
+        gym.make(vfe_env.ENV_ID, features="magic")
+    env2 = make(features="geometry")
+    env2.reset(seed=0)
+    with pytest.raises(ValueError, match="invalid action"):
+        env2.unwrapped.step(7)
