@@ -173,3 +173,11 @@ def test_ddp_two_cpu_processes(data_path, tmp_path):
     assert ck["world_size"] == 2 and ck["step"] == 3 and len(ck["rng"]["torch"]) == 2
     rows = _train_rows(out)
     assert [int(x["step"]) for x in rows] == [1, 2, 3]
+
+
+def test_bf16_falls_back_when_unsupported(data_path, tmp_path, monkeypatch):
+    import vfe.train as vt
+
+    monkeypatch.setattr(vt, "bf16_supported", lambda: False)
+    s = train(_cfg(data_path, tmp_path / "fp32", "train.bf16=true", "train.max_steps=1"))
+    assert s["bf16"] is False and s["step"] == 1
