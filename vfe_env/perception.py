@@ -32,6 +32,7 @@ class ObjectView:
     grid: np.ndarray  # (G, G, G) bool
     position: np.ndarray  # (2,) centroid of the visible points in the robot frame (x fwd, y left)
     n_pixels: int
+    truncated: bool = False  # the object touches the image border (only part of it is in view)
 
 
 def _det_covariance(position: np.ndarray, base: float, per_metre: float) -> np.ndarray:
@@ -76,6 +77,8 @@ class Perception:
         if encoder is not None and features == "oracle":
             self._prior_means = encoder._prior_class.numpy()
         self.timings = {"voxelize": 0.0, "encode": 0.0}
+        self.last_views: list[ObjectView] = []  # the last frame's views and class log-likelihoods,
+        self.last_loglik: np.ndarray | None = None  # kept for evaluation (benchmarks/bench_env_consistency.py)
 
     def views(self, depth: np.ndarray, seg: np.ndarray, cam_pose_robot: np.ndarray,
               bodies: list[int]) -> list[ObjectView]:
@@ -95,7 +98,11 @@ class Perception:
             from vfe.camera import backproject
 
             pts = backproject(depth, self.camera, cam_pose_robot, mask)
-            out.append(ObjectView(body=body, grid=sv.grid, position=pts[:, :2].mean(axis=0), n_pixels=sv.n_points))
+            rows, cols = np.nonzero(mask)
+            border = rows.min() == 0 or cols.min() == 0 or rows.max() == mask.shape[0] - 1 or \
+                cols.max() == mask.shape[1] - 1
+            out.append(ObjectView(body=body, grid=sv.grid, position=pts[:, :2].mean(axis=0), n_pixels=sv.n_points,
+                                  truncated=bool(border)))
         return out
 
     def detect(self, depth, seg, cam_pose_robot, bodies: list[int], true_class: dict[int, int]):
@@ -116,6 +123,7 @@ class Perception:
             loglik[np.arange(len(views)), cls] = 0.0
             feats = self._prior_means[cls]
         self.timings["encode"] = time.perf_counter() - t1
+        self.last_views, self.last_loglik = views, loglik
         dets = []
         for k, v in enumerate(views):
             cov = _det_covariance(v.position, self.position_sigma, self.position_sigma_per_m)

@@ -1,0 +1,87 @@
+"""Consistency of the environment's perception with the VAE's training data: prints JSON.
+
+    python benchmarks/bench_env_consistency.py [--checkpoint procedural] [--data data/procedural_12v.npz]
+        [--episodes 40] [--steps 40]
+
+The encoder's MLE accuracy on single views cut from environment renders of **evaluation-split**
+objects (unseen instances), against its accuracy on the dataset's test single views (clean views,
+untranslated, as :mod:`vfe.evaluate` measures it). Env views are collected under a random
+exploration policy; accuracy is reported over all detections and over those whose object lies
+wholly inside the image (not touching its border), per class, and by distance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import gymnasium as gym
+import numpy as np
+
+import vfe_env
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", default=None, help="encoder checkpoint (default: the env's default)")
+    ap.add_argument("--data", default="data/procedural_12v.npz", help="dataset file for the reference accuracy")
+    ap.add_argument("--modelnet-root", default=None)
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    kw = {"features": "vfe", "split": "eval"}
+    if args.checkpoint:
+        kw["checkpoint"] = args.checkpoint
+    if args.modelnet_root:
+        kw["modelnet_root"] = args.modelnet_root
+    env = gym.make(vfe_env.ENV_ID, **kw)
+    u = env.unwrapped
+    rng = np.random.default_rng(args.seed)
+    true, pred, trunc, dist = [], [], [], []
+
+    def collect():
+        per = u.perception
+        if per.last_loglik is None:
+            return
+        cls = {o.body: o.class_id for o in u.room.objects}
+        for v, ll in zip(per.last_views, per.last_loglik):
+            true.append(cls[v.body])
+            pred.append(int(np.argmax(ll)))
+            trunc.append(v.truncated)
+            dist.append(float(np.hypot(*v.position)))
+
+    for ep in range(args.episodes):
+        env.reset(seed=args.seed * 100_000 + ep)
+        collect()
+        for _ in range(args.steps):
+            _, _, term, tr, _ = env.step(int(rng.choice([1, 1, 2, 3])))
+            collect()
+            if term or tr:
+                break
+    env.close()
+    true, pred, trunc, dist = map(np.asarray, (true, pred, trunc, dist))
+    ok = true == pred
+    out = {"checkpoint": str(u.encoder.source), "episodes": args.episodes, "env_views": int(len(true)),
+           "env_accuracy_all": float(ok.mean()),
+           "env_accuracy_whole_in_view": float(ok[~trunc].mean()) if (~trunc).any() else None,
+           "env_views_whole_in_view": int((~trunc).sum()),
+           "env_accuracy_by_distance": {f"{a}-{b} m": float(ok[(dist >= a) & (dist < b)].mean())
+                                        for a, b in [(0, 1.5), (1.5, 2.5), (2.5, 4), (4, 99)]
+                                        if ((dist >= a) & (dist < b)).any()},
+           "env_accuracy_per_class": {u.classes[c]: float(ok[true == c].mean()) for c in np.unique(true)}}
+    if args.data:
+        from vfe.evaluate import evaluate
+
+        ref = evaluate(u.encoder.source, args.data)
+        out["dataset_test_accuracy"] = ref["mle"]["accuracy"]
+        out["dataset_test_samples"] = ref["samples"]
+        out["gap_points_all"] = round(100 * (out["dataset_test_accuracy"] - out["env_accuracy_all"]), 2)
+        if out["env_accuracy_whole_in_view"] is not None:
+            out["gap_points_whole_in_view"] = round(
+                100 * (out["dataset_test_accuracy"] - out["env_accuracy_whole_in_view"]), 2)
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

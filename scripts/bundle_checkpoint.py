@@ -1,0 +1,44 @@
+"""Bundle a trained VFE checkpoint into the package: ``vfe/checkpoints/<name>/``.
+
+    python scripts/bundle_checkpoint.py --run runs/vae/procedural --name procedural \
+        --data data/procedural_12v.npz --command "python -m vfe.train --config ..."
+
+Writes, atomically each: ``model.pt`` (weights, model config, dataset meta and last metrics; no
+optimizer state, so it stays a few MB), ``config.yaml`` (the resolved training config),
+``command.txt`` (the commands that made it) and ``eval.json`` (``python -m vfe.evaluate`` on the
+dataset's test split, with its PNGs beside it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+from vfe.checkpoint import load_checkpoint, save_checkpoint
+from vfe.evaluate import evaluate, summary_line, write_json
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--run", required=True, help="training out_dir (holds last.pt / best.pt / config.yaml)")
+    ap.add_argument("--which", default="last.pt", help="checkpoint file in the run folder")
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--command", action="append", default=[], help="command that made it (repeatable)")
+    args = ap.parse_args()
+    run = Path(args.run)
+    state = load_checkpoint(run / args.which)
+    dest = Path(__file__).resolve().parents[1] / "vfe" / "checkpoints" / args.name
+    dest.mkdir(parents=True, exist_ok=True)
+    keep = {k: state[k] for k in ("model", "model_config", "config", "epoch", "step", "meta", "metrics") if k in state}
+    save_checkpoint(dest / "model.pt", keep)
+    shutil.copyfile(run / "config.yaml", dest / "config.yaml")
+    (dest / "command.txt").write_text("\n".join(args.command) + "\n")
+    result = evaluate(dest / "model.pt", args.data, out=dest / "eval")
+    write_json(dest / "eval.json", {"summary": summary_line(result), **result})
+    print(summary_line(result))
+
+
+if __name__ == "__main__":
+    main()
