@@ -338,7 +338,7 @@ def save_picture(items: list[MeshItem], cfg: BuildConfig, out: str | Path, view:
             shown = np.where(np.isfinite(depth), depth, np.nan)
             im = ax.imshow(shown, cmap="viridis")
             fig.colorbar(im, ax=ax, fraction=0.046, label="depth (m)")
-            ax.set_title(f"{item.class_name} {item.name}: depth, view {view}")
+            ax.set_title(f"{item.name}\ndepth image, view {view}", fontsize=9)
             ax.axis("off")
             for col, (grid, title, colour) in enumerate(
                 [(sv.grid, f"single view s° ({int(sv.grid.sum())} voxels)", "tab:orange"),
@@ -347,13 +347,13 @@ def save_picture(items: list[MeshItem], cfg: BuildConfig, out: str | Path, view:
                 ax3.voxels(grid, facecolors=colour, edgecolor="k", linewidth=0.1)
                 ax3.view_init(elev=20, azim=-160)  # roughly from the camera (grid x points away from it)
                 ax3.set_title(title, fontsize=9)
-                ax3.set_xlabel("x (away)")
-                ax3.set_ylabel("y")
-                ax3.set_zlabel("z (up)")
+                ax3.set_xlabel("x, away from camera", fontsize=7)
+                ax3.set_ylabel("y", fontsize=7)
+                ax3.set_zlabel("z, up", fontsize=7)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=80)
+    fig.savefig(out, dpi=70)
     plt.close(fig)
     return out
 
