@@ -93,6 +93,8 @@ def retrieval(features: np.ndarray, labels: np.ndarray, objects: np.ndarray, lev
         interp = np.maximum.accumulate(precision[::-1])[::-1]
         pos = np.searchsorted(recall, recall_levels, side="left")
         curves.append(np.where(pos < len(interp), interp[np.minimum(pos, len(interp) - 1)], 0.0))
+    if not aps:  # no query has a same-class item of another object in the gallery
+        return {"mAP": None, "AUC": None, "queries": 0, "own_object_excluded": True, "pr_curve": None}
     mean_curve = np.mean(curves, axis=0)
     return {"mAP": float(np.mean(aps)), "AUC": float(np.trapezoid(mean_curve, recall_levels)),
             "queries": len(aps), "own_object_excluded": True,
@@ -157,6 +159,8 @@ def plot_pr(curves: dict[str, dict], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(5, 4.5))
     for name, r in curves.items():
         c = r["pr_curve"]
+        if c is None:
+            continue
         ax.plot(c["recall"], c["precision"], label=f"{name} (AUC {100 * r['AUC']:.1f}, mAP {100 * r['mAP']:.1f})")
     ax.set_xlabel("recall")
     ax.set_ylabel("precision")

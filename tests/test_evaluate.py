@@ -1,0 +1,72 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _synthetic import make_synthetic_dataset
+
+from vfe.evaluate import accuracy_report, evaluate, prior_distances, retrieval
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_retrieval_perfect_and_own_object_excluded():
+    # 2 classes x 2 objects x 2 views; classes far apart
+    feats = np.array([[0.0], [0.1], [0.2], [0.3], [10.0], [10.1], [10.2], [10.3]])
+    labels = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    objects = np.array([0, 0, 1, 1, 2, 2, 3, 3])
+    r = retrieval(feats, labels, objects)
+    assert r["mAP"] == pytest.approx(1.0) and r["AUC"] == pytest.approx(1.0)
+    assert r["queries"] == 8 and r["own_object_excluded"]
+
+
+def test_retrieval_average_precision_by_hand():
+    # query 0 (class 0); gallery after excluding its own object: items 1 (cls 1), 2 (cls 0), 3 (cls 1)
+    feats = np.array([[0.0], [1.0], [2.0], [3.0]])
+    labels = np.array([0, 1, 0, 1])
+    objects = np.arange(4)
+    r = retrieval(feats, labels, objects)
+    # q0: ranking 1(x) 2(v) 3(x) -> AP = 1/2; q1: 0 or 2 at dist 1 (stable order: 0 (x), 2 (x)), 3 (v) -> 1/3
+    # q2: 1 (x) and 3 (x) at dist 1, then 0 (v) -> 1/3; q3: 2 (x), 1 (v) -> 1/2
+    assert r["mAP"] == pytest.approx((0.5 + 1 / 3 + 1 / 3 + 0.5) / 4)
+
+
+def test_retrieval_without_relevant_items():
+    r = retrieval(np.zeros((2, 3)), np.array([0, 1]), np.array([0, 1]))
+    assert r["queries"] == 0 and r["mAP"] is None
+
+
+def test_accuracy_and_prior_distances():
+    rep = accuracy_report(np.array([0, 0, 1, 1]), np.array([0, 1, 1, 1]), ["a", "b"])
+    assert rep["accuracy"] == 0.75 and rep["per_class"] == {"a": 0.5, "b": 1.0}
+    assert rep["confusion"] == [[1, 1], [0, 2]]
+    d = prior_distances(np.array([[0.0, 0.0], [3.0, 4.0], [0.0, 2.0]]))
+    assert d["euclidean"][0][1] == pytest.approx(5.0)
+    assert d["cosine"][1][2] == pytest.approx(0.8)
+
+
+def test_evaluate_end_to_end_with_baseline(tmp_path):
+    from vfe.classifier import load_classifier, train_classifier
+    from vfe.train import load_config, train
+
+    data = tmp_path / "syn.npz"
+    make_synthetic_dataset(n_classes=3, models_per_class=2, test_per_class=2, views=4).save(data)
+    out = tmp_path / "run"
+    cfg = load_config(REPO / "configs/vae/tiny.yaml", [f"data.path={data}", f"train.out_dir={out}",
+                                                       "train.num_threads=1", "train.epochs=2"])
+    train(cfg)
+    clf = train_classifier(str(data), "full", str(tmp_path / "clf"), epochs=2, batch_size=8, progress=False,
+                           model_overrides=cfg["model"])
+    assert 0.0 <= clf["test_accuracy"] <= 1.0 and (tmp_path / "clf" / "model.pt").is_file()
+    assert load_classifier(tmp_path / "clf" / "model.pt").input == "full"
+    res = evaluate(out / "last.pt", data, out=tmp_path / "eval", baselines={"full": tmp_path / "clf" / "model.pt"})
+    assert res["samples"] == 3 * 2 * 4 and res["models"] == 6
+    assert res["retrieval"]["queries"] == 24 and 0 < res["retrieval"]["mAP"] <= 1
+    saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    for key in ("mle", "retrieval", "prior_distances", "reconstruction_iou", "baselines", "viewpoint_accuracy"):
+        assert key in saved
+    assert saved["baselines"]["full"]["input"] == "full"
+    for png in ("confusion.png", "confusion_full.png", "prior_distances.png", "pr_curve.png"):
+        assert (tmp_path / "eval" / png).stat().st_size > 1000
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        evaluate(tmp_path / "nope.pt", data)
