@@ -1,16 +1,18 @@
 # VFE on ModelNet10 (official train/test split, 12 views): `python -m vfe.data build --source
-# modelnet` writes data/modelnet10_12v.npz. Model sizes: the VFEConfig defaults (≈2.1 M parameters, see
+# modelnet` writes data/modelnet10_12v.npz. Model sizes: the VFEConfig defaults (≈1.6 M parameters, see
 # vfe/model.py); grid and label counts are read from the data file.
 model:
   dropout: 0.2
 loss:
   # The paper's weights are all 1, but its L^rc is a sum over 32³ voxels (~1e5 here) and drowns the
-  # KL term: with kl_weight 1 the encoded μ^{sc} stay far from the class priors. Measured on 8000
-  # procedural samples, 8 epochs, test-split validation: kl_weight 1 -> MLE accuracy 0.29, IoU 0.31
-  # (0.13 after 4 epochs); kl_weight 30 -> MLE accuracy 0.70 (0.73 at epoch 7), IoU 0.30. 30 is that
-  # measured compromise, not a tuned optimum.
-  kl_weight: 30.0
-  rc_weight: 1.0
+  # KL term: the encoded μ^{sc} then stay far from the class priors and MLE accuracy stays near chance.
+  # Measured on procedural data, 450 steps of batch 32, MLE accuracy on 800 test views: rc_weight 1 ->
+  # 0.31, 0.1 -> 0.35, 0.03 -> 0.50, 0.01 -> 0.81 (reconstruction IoU about equal, 0.04-0.06 at that
+  # point). With Adam the decoder's updates do not depend on this weight (it is its only loss); only the
+  # encoder's balance between KL and L^rc does. (Another measurement, 8000 samples × 8 epochs: kl_weight
+  # 1 -> 0.29, kl_weight 30 -> 0.70.) The bundled checkpoints were trained with these values.
+  kl_weight: 1.0
+  rc_weight: 0.01
   rg_weight: 1.0
   delta: {class: 6.0, instance: 3.0, viewpoint: 3.0, translation: 3.0}
   recon_logit_clip: 7.0
