@@ -1,0 +1,322 @@
+"""Evaluate PPO policies and baselines on the **eval split** (unseen object instances).
+
+    python agents/evaluate.py --policy runs/ppo/default/model.zip --baseline random --baseline heuristic \
+        --episodes 50 --seed 0 --out runs/eval/default [--features vfe] [--env key=value ...] \
+        [--video runs/eval/default/episode.mp4]
+
+Every agent plays the same N episodes: episode i is ``reset(seed=seed + i)`` of a fresh-seeded env, so
+rooms, targets and start poses are identical across agents. The env settings are those of the policy's
+run (``config.yaml`` beside ``model.zip``, section ``env``) with ``split="eval"``; ``--features``,
+``--checkpoint`` and ``--env key=value`` override them (without a policy: the env defaults).
+
+Reported per agent (``results.json`` and ``results.md``): Success, SPL, SoftSPL, distance_to_goal
+(geodesic, m, at the episode's end), episode_length and return, each as mean with a **95 % Student-t
+confidence interval** over episodes (``scipy.stats.t.interval``, mean ± t_{0.975, n−1} · s/√n),
+clipped to the metric's range (Success, SPL, SoftSPL in [0, 1]; distance, length ≥ 0).
+Policies act deterministically (argmax) unless the run was evaluated stochastically during training
+(``eval.deterministic: false`` in its config) or ``--stochastic`` is given; sampled actions are seeded
+per episode, so every result is reproducible.
+
+``--video PATH`` records the first episode of the first agent. It uses gymnasium's ``RecordVideo``
+(``render_mode="rgb_array"``) when moviepy is installed; without moviepy (RecordVideo needs it) it
+falls back to an animated GIF written with imageio (or PIL), at PATH with the suffix ``.gif``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import yaml
+
+if __package__ in (None, ""):  # `python agents/evaluate.py`: make `agents` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import vfe_env  # noqa: E402,F401  (registers the env id)
+from agents.baselines import BASELINES  # noqa: E402
+
+METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "episode_length", "return")
+METRIC_TITLES = {"success": "Success", "spl": "SPL", "soft_spl": "SoftSPL", "distance_to_goal": "Dist. to goal (m)",
+                 "episode_length": "Length", "return": "Return"}
+_TUPLE_KEYS = ("room_size", "depth_obs_size", "classes")
+
+
+# -- env ---------------------------------------------------------------------------------------------
+def env_kwargs(cfg_env: dict | None = None, split: str = "eval", **overrides) -> dict:
+    """Env kwargs from a config's ``env`` section plus overrides (None values dropped), split forced."""
+    kw = {**(cfg_env or {}), **{k: v for k, v in overrides.items() if v is not None}}
+    for k in _TUPLE_KEYS:
+        if isinstance(kw.get(k), list):
+            kw[k] = tuple(kw[k])
+    for k in ("robot", "mapper"):
+        if isinstance(kw.get(k), dict):
+            kw[k] = {a: tuple(b) if isinstance(b, list) else b for a, b in kw[k].items()}
+    kw["split"] = split
+    return kw
+
+
+def make_env(kwargs: dict, render_mode: str | None = None) -> gym.Env:
+    return gym.make(vfe_env.ENV_ID, render_mode=render_mode, **kwargs)
+
+
+# -- agents ------------------------------------------------------------------------------------------
+def load_policy(path: str | os.PathLike, device: str = "cpu"):
+    from stable_baselines3 import PPO
+
+    return PPO.load(str(path), device=device)
+
+
+def run_config_of(policy_path: str | os.PathLike) -> dict:
+    """The ``config.yaml`` written by train_ppo.py beside a model (or in its parent folder), or {}."""
+    p = Path(policy_path).resolve()
+    for d in (p.parent, p.parent.parent):
+        if (d / "config.yaml").is_file():
+            return yaml.safe_load((d / "config.yaml").read_text()) or {}
+    return {}
+
+
+def make_agent(spec: str, seed: int = 0):
+    """'random' | 'heuristic' | a path to an SB3 model.zip -> an object with ``predict``."""
+    if spec in BASELINES:
+        return BASELINES[spec](seed=seed)
+    return load_policy(spec)
+
+
+def _reset_agent(agent, seed: int):
+    if hasattr(agent, "reset") and not hasattr(agent, "policy"):
+        agent.reset(seed=seed)
+
+
+# -- episodes ----------------------------------------------------------------------------------------
+def run_episode(agent, env: gym.Env, seed: int, deterministic: bool = True, on_step=None) -> dict:
+    """One episode from ``reset(seed=seed)``; returns the per-episode metrics.
+
+    A stochastic SB3 policy samples from torch's global generator: it is seeded with ``seed`` inside
+    ``torch.random.fork_rng`` so the episode is reproducible and the caller's RNG state is untouched.
+    """
+    if deterministic or not hasattr(agent, "policy"):
+        return _play(agent, env, seed, deterministic, on_step)
+    import torch
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return _play(agent, env, seed, deterministic, on_step)
+
+
+def _play(agent, env: gym.Env, seed: int, deterministic: bool, on_step) -> dict:
+    _reset_agent(agent, seed)
+    obs, info = env.reset(seed=seed)
+    start, ret, length = True, 0.0, 0
+    while True:
+        action, _ = agent.predict(obs, episode_start=np.array([start]), deterministic=deterministic)
+        obs, r, term, trunc, info = env.step(int(np.asarray(action).reshape(-1)[0]))
+        ret += float(r)
+        length += 1
+        start = False
+        if on_step is not None:
+            on_step()
+        if term or trunc:
+            break
+    return {"seed": int(seed), "success": float(info["is_success"]), "spl": float(info["spl"]),
+            "soft_spl": float(info["soft_spl"]), "distance_to_goal": float(info["distance_to_goal"]),
+            "episode_length": float(length), "return": ret, "target_class": info["target_class"],
+            "geodesic_start_distance": float(info["geodesic_start_distance"])}
+
+
+def episode_seeds(n: int, seed: int) -> list[int]:
+    return [int(seed) + i for i in range(n)]
+
+
+def evaluate_agent(agent, env: gym.Env, seeds: list[int], deterministic: bool = True) -> list[dict]:
+    return [run_episode(agent, env, s, deterministic) for s in seeds]
+
+
+def confidence_interval(values, level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high): Student-t interval mean ± t_{(1+level)/2, n−1} · s/√n (degenerate if n < 2)."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=np.float64)
+    mean = float(v.mean()) if len(v) else float("nan")
+    if len(v) < 2 or float(v.std(ddof=1)) == 0.0:
+        return mean, mean, mean
+    lo, hi = stats.t.interval(level, len(v) - 1, loc=mean, scale=float(v.std(ddof=1)) / math.sqrt(len(v)))
+    return mean, float(lo), float(hi)
+
+
+# the t-interval is clipped to each metric's range (a proportion's interval can cross 0 or 1)
+METRIC_RANGE = {"success": (0.0, 1.0), "spl": (0.0, 1.0), "soft_spl": (0.0, 1.0),
+                "distance_to_goal": (0.0, math.inf), "episode_length": (0.0, math.inf), "return": (-math.inf, math.inf)}
+
+
+def summarise(episodes: list[dict], level: float = 0.95) -> dict:
+    out = {"n_episodes": len(episodes)}
+    for m in METRICS:
+        mean, lo, hi = confidence_interval([e[m] for e in episodes], level)
+        a, b = METRIC_RANGE[m]
+        out[m] = {"mean": mean, "ci_low": max(lo, a), "ci_high": min(hi, b)}
+    return out
+
+
+def evaluate_agents(agents: dict, kwargs: dict, episodes: int, seed: int, deterministic: bool = True) -> dict:
+    """{name: agent} -> {name: {"summary": ..., "episodes": [...]}} on the same seeded episodes."""
+    seeds = episode_seeds(episodes, seed)
+    env = make_env(kwargs)
+    results = {}
+    try:
+        for name, agent in agents.items():
+            t0 = time.perf_counter()
+            eps = evaluate_agent(agent, env, seeds, deterministic)
+            results[name] = {"summary": summarise(eps), "episodes": eps,
+                             "wall_s": round(time.perf_counter() - t0, 2)}
+    finally:
+        env.close()
+    return results
+
+
+# -- reports -----------------------------------------------------------------------------------------
+def _atomic_write(path: Path, text: str):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
+    os.replace(tmp, path)
+
+
+def markdown_table(results: dict) -> str:
+    head = "| agent | " + " | ".join(METRIC_TITLES[m] for m in METRICS) + " |"
+    rows = [head, "|" + "---|" * (len(METRICS) + 1)]
+    for name, r in results.items():
+        s = r["summary"]
+        cells = [f"{s[m]['mean']:.3f} [{s[m]['ci_low']:.3f}, {s[m]['ci_high']:.3f}]" for m in METRICS]
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def write_report(results: dict, out: str | os.PathLike, meta: dict) -> tuple[Path, Path]:
+    out = Path(out)
+    n = next(iter(results.values()))["summary"]["n_episodes"] if results else 0
+    payload = {"meta": {**meta, "ci": "95% Student-t interval over episodes (scipy.stats.t.interval)"},
+               "results": results}
+    _atomic_write(out / "results.json", json.dumps(payload, indent=2))
+    md = (f"# Evaluation on split={meta.get('split', 'eval')} ({n} episodes, seeds {meta.get('seed')}…, "
+          f"features={meta.get('features')})\n\nmean [95% t-interval]\n\n" + markdown_table(results))
+    _atomic_write(out / "results.md", md)
+    return out / "results.json", out / "results.md"
+
+
+# -- video -------------------------------------------------------------------------------------------
+def record_video(agent, kwargs: dict, seed: int, path: str | os.PathLike, deterministic: bool = True) -> Path:
+    """Record one episode; mp4 via RecordVideo (needs moviepy), else an animated GIF (imageio/PIL)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    env = make_env(kwargs, render_mode="rgb_array")
+    try:
+        from gymnasium.wrappers import RecordVideo
+
+        folder = Path(tempfile.mkdtemp(dir=path.parent, prefix=".video.")) / "rec"  # RecordVideo creates it
+        try:
+            rec = RecordVideo(env, str(folder), episode_trigger=lambda e: e == 0, name_prefix="episode",
+                              disable_logger=True)
+        except gym.error.DependencyNotInstalled:  # moviepy missing: fall back to a GIF below
+            shutil.rmtree(folder.parent, ignore_errors=True)
+            rec = None
+        if rec is not None:
+            run_episode(agent, rec, seed, deterministic)
+            rec.close()
+            videos = sorted(folder.glob("*.mp4"))
+            if videos:
+                final = path.with_suffix(".mp4")
+                os.replace(videos[0], final)
+                shutil.rmtree(folder.parent, ignore_errors=True)
+                return final
+            shutil.rmtree(folder.parent, ignore_errors=True)
+        # GIF fallback: RecordVideo writes through moviepy; without it we collect frames ourselves
+        frames = [None]
+
+        def grab():
+            frames.append(env.render())
+
+        run_episode(agent, env, seed, deterministic, on_step=grab)
+        env.reset(seed=seed)
+        frames[0] = env.render()  # the first frame is the start view of the same seeded episode
+        final = path.with_suffix(".gif")
+        fps = env.metadata.get("render_fps", 4)
+        try:
+            import imageio.v2 as imageio
+
+            imageio.mimsave(final, frames, duration=1000.0 / fps, loop=0)
+        except ImportError:
+            from PIL import Image
+
+            ims = [Image.fromarray(f) for f in frames]
+            ims[0].save(final, save_all=True, append_images=ims[1:], duration=int(1000 / fps), loop=0)
+        return final
+    finally:
+        env.close()
+
+
+# -- CLI ---------------------------------------------------------------------------------------------
+def parse_env_overrides(items: list[str]) -> dict:
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise ValueError(f"--env {it!r} must look like key=value")
+        k, v = it.split("=", 1)
+        out[k] = yaml.safe_load(v)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--policy", action="append", default=[], help="SB3 model.zip (repeatable)")
+    ap.add_argument("--baseline", action="append", default=[], choices=sorted(BASELINES))
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--features", default=None, help="override the env's features (vfe|oracle|geometry)")
+    ap.add_argument("--checkpoint", default=None, help="encoder checkpoint for the env")
+    ap.add_argument("--env", action="append", default=[], metavar="KEY=VALUE", help="env override")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--stochastic", dest="deterministic", action="store_false", default=None,
+                      help="sample policy actions")
+    mode.add_argument("--deterministic", dest="deterministic", action="store_true", help="argmax actions")
+    ap.add_argument("--video", default=None, help="record the first episode of the first agent here")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    if not args.policy and not args.baseline:
+        ap.error("give at least one --policy or --baseline")
+    run_cfg = run_config_of(args.policy[0]) if args.policy else {}
+    deterministic = args.deterministic
+    if deterministic is None:  # as the run was evaluated during training (default: deterministic)
+        deterministic = bool(run_cfg.get("eval", {}).get("deterministic", True))
+    kwargs = env_kwargs(run_cfg.get("env"), features=args.features, checkpoint=args.checkpoint,
+                        **parse_env_overrides(args.env))
+    agents = {}
+    for p in args.policy:
+        name = Path(p).parent.name if Path(p).name == "model.zip" else Path(p).stem
+        agents[name if name not in agents else p] = make_agent(p, args.seed)
+    for b in args.baseline:
+        agents[b] = make_agent(b, args.seed)
+    results = evaluate_agents(agents, kwargs, args.episodes, args.seed, deterministic=deterministic)
+    meta = {"split": kwargs["split"], "seed": args.seed, "episodes": args.episodes,
+            "features": kwargs.get("features", "vfe"), "env": kwargs, "policies": args.policy,
+            "baselines": args.baseline, "deterministic": deterministic}
+    if args.video:
+        first = next(iter(agents.values()))
+        meta["video"] = str(record_video(first, kwargs, args.seed, args.video, deterministic))
+    jpath, mpath = write_report(results, args.out, meta)
+    print(markdown_table(results))
+    print(f"wrote {jpath} and {mpath}" + (f" and {meta['video']}" if args.video else ""))
+
+
+if __name__ == "__main__":
+    main()

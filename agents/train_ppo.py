@@ -1,0 +1,409 @@
+"""Train PPO on ``VFEObjectSearch-v0`` with the landmark-set features extractor.
+
+    python agents/train_ppo.py [--config configs/ppo/default.yaml] [key=value ...] [--n-envs N]
+                               [--seed S] [--out DIR] [--resume]
+
+Every hyper-parameter lives in the YAML config; ``key=value`` overrides use dotted keys into it (the value
+is parsed as YAML), e.g. ``total_timesteps=2000 env.features=geometry ppo.learning_rate=1e-3``. Keys under
+``env`` are ``VFEObjectSearch-v0`` arguments (any field of ``vfe_env.EnvConfig``).
+
+The script reads top to bottom: config -> vector envs -> PPO -> callbacks -> learn -> save. Written to
+``--out`` (default: the config's ``out``):
+
+    config.yaml           the resolved config (with the command line)
+    model.zip             the final policy (SB3 ``PPO.load``-able)
+    checkpoints/          ppo_<steps>_steps.zip every ``checkpoint.freq`` env steps (``--resume`` uses the last)
+    tb/                   TensorBoard: SB3's rollout/train scalars, train_episodes/{success_rate,spl,soft_spl}
+                          over the last 100 training episodes, eval/{success_rate,spl,soft_spl,...}
+    train_episodes.csv    timestep, success, spl, soft_spl, length, return of every training episode
+    evals.json            every evaluation (timestep, mean and 95% t-interval of each metric) + the random agent
+    learning_curve.png    success rate and SPL vs timesteps: training episodes (rolling mean), eval points
+
+Evaluations run on the **eval split** (``split="eval"``: object instances unseen in training) on the
+same ``eval.episodes`` seeded episodes each time, at the start (untrained policy), every ``eval.freq``
+env steps and at the end; the random agent is evaluated once on the same episodes as a reference line.
+Files the script writes itself are written atomically (temp file + ``os.replace``); SB3's own
+checkpoints are saved to a temp name and renamed too.
+
+Pitfalls handled: the seed goes into ``PPO(seed=...)`` and ``make_vec_env(seed=...)``; with
+``n_envs > 1`` a ``SubprocVecEnv`` with ``start_method="spawn"`` is used, the env id is
+``"vfe_env:VFEObjectSearch-v0"`` so every spawned worker imports ``vfe_env`` (which registers it), env
+kwargs are plain picklable values, and the entry point sits under ``if __name__ == "__main__":``. No
+``VecNormalize``: the extractor rescales the bounded observation itself, masks are never normalised.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import io
+import json
+import math
+import os
+import re
+import sys
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+if __package__ in (None, ""):  # `python agents/train_ppo.py`: make `agents` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agents.evaluate import (  # noqa: E402
+    _atomic_write,
+    env_kwargs,
+    episode_seeds,
+    evaluate_agent,
+    make_env,
+    summarise,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = REPO / "configs" / "ppo" / "default.yaml"
+ENV_ENTRY = "vfe_env:VFEObjectSearch-v0"  # "module:id": each worker imports vfe_env first
+CKPT_RE = re.compile(r"ppo_(\d+)_steps\.zip$")
+
+
+# -- config ------------------------------------------------------------------------------------------
+def _yaml_value(text: str):
+    """A command-line value parsed as YAML; ``5e-4`` (a string to YAML 1.1) becomes a float."""
+    v = yaml.safe_load(text) if text != "" else None
+    if isinstance(v, str):
+        try:
+            return float(v)
+        except ValueError:
+            pass
+    return v
+
+
+def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> dict:
+    """The YAML file, then dotted ``key=value`` overrides (value parsed as YAML) -> config dict.
+
+    An override must name a key the file already has, except under ``env`` (any EnvConfig field) and
+    ``policy.extractor`` (any LandmarkSetExtractor argument).
+    """
+    path = Path(path or DEFAULT_CONFIG)
+    if not path.is_file():
+        raise FileNotFoundError(f"PPO config {path} does not exist")
+    cfg = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(cfg, dict):
+        raise ValueError(f"PPO config {path} must hold a mapping, got {type(cfg).__name__}")
+    for ov in overrides:
+        if "=" not in ov:
+            raise ValueError(f"override {ov!r} must look like key=value (e.g. ppo.learning_rate=1e-3)")
+        key, val = ov.split("=", 1)
+        parts = key.split(".")
+        node = cfg
+        for i, part in enumerate(parts[:-1]):
+            if not isinstance(node.get(part), dict):
+                if part in node or parts[0] not in ("env", "policy"):
+                    raise ValueError(f"override {ov!r}: {'.'.join(parts[:i + 1])} is not a section of {path}")
+                node[part] = {}
+            node = node[part]
+        open_section = parts[0] == "env" or parts[:2] == ["policy", "extractor"]
+        if parts[-1] not in node and not open_section:
+            raise ValueError(f"override {ov!r}: unknown key {key!r}; {path} has "
+                             f"{sorted(node) if isinstance(node, dict) else node}")
+        node[parts[-1]] = _yaml_value(val)
+    from vfe_env import EnvConfig
+
+    unknown = set(cfg.get("env", {})) - set(EnvConfig.__dataclass_fields__)
+    if unknown:
+        raise ValueError(f"{path}: env keys {sorted(unknown)} are not VFEObjectSearch-v0 arguments; "
+                         f"valid: {sorted(EnvConfig.__dataclass_fields__)}")
+    for section in ("env", "ppo", "policy", "eval", "checkpoint"):
+        if not isinstance(cfg.get(section), dict):
+            raise ValueError(f"{path}: section {section!r} missing or not a mapping")
+    for k, v in cfg["ppo"].items():  # `learning_rate: 3e-4` is a string to YAML 1.1
+        if isinstance(v, str):
+            cfg["ppo"][k] = _yaml_value(v)
+    return cfg
+
+
+# -- callbacks ---------------------------------------------------------------------------------------
+def _callbacks():
+    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+
+    class EpisodeStatsCallback(BaseCallback):
+        """Success / SPL / SoftSPL of training episodes from ``info`` at episode ends -> TensorBoard + CSV."""
+
+        def __init__(self, csv_path: Path, history: list[dict], window: int = 100):
+            super().__init__()
+            self.csv_path, self.history = csv_path, history
+            self.recent = deque(history[-window:], maxlen=window)
+
+        def _on_step(self) -> bool:
+            for done, info in zip(self.locals["dones"], self.locals["infos"]):
+                if not done:
+                    continue
+                ep = info.get("episode", {})
+                row = {"timestep": int(self.num_timesteps), "success": float(info.get("is_success", False)),
+                       "spl": float(info.get("spl", 0.0)), "soft_spl": float(info.get("soft_spl", 0.0)),
+                       "length": int(ep.get("l", info.get("steps", 0))), "return": float(ep.get("r", 0.0))}
+                self.history.append(row)
+                self.recent.append(row)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if self.recent:
+                for k in ("success", "spl", "soft_spl"):
+                    name = "success_rate" if k == "success" else k
+                    self.logger.record(f"train_episodes/{name}", float(np.mean([r[k] for r in self.recent])))
+                self.logger.record("train_episodes/count", len(self.history))
+            self.flush()
+
+        def flush(self):
+            buf = io.StringIO()
+            w = csv.DictWriter(buf, ["timestep", "success", "spl", "soft_spl", "length", "return"])
+            w.writeheader()
+            w.writerows(self.history)
+            _atomic_write(self.csv_path, buf.getvalue())
+
+        def _on_training_end(self) -> None:
+            self.flush()
+
+    class SearchEvalCallback(BaseCallback):
+        """EvalCallback-like: the same seeded eval-split episodes every ``freq`` env steps."""
+
+        def __init__(self, eval_env, seeds: list[int], freq: int, path: Path, evals: list[dict],
+                     deterministic: bool = True):
+            super().__init__()
+            self.eval_env, self.seeds, self.freq = eval_env, seeds, int(freq)
+            self.path, self.evals, self.deterministic = path, evals, deterministic
+            last = max((e["timestep"] for e in evals if e["agent"] == "ppo"), default=-1)
+            self.next_eval = 0 if last < 0 else last + self.freq
+
+        def evaluate(self):
+            t0 = time.perf_counter()
+            s = summarise(evaluate_agent(self.model, self.eval_env, self.seeds, self.deterministic))
+            self.evals.append({"agent": "ppo", "timestep": int(self.num_timesteps), **s})
+            for k in ("success", "spl", "soft_spl", "distance_to_goal", "episode_length", "return"):
+                name = "success_rate" if k == "success" else k
+                self.logger.record(f"eval/{name}", s[k]["mean"])
+            self.logger.record("eval/wall_s", time.perf_counter() - t0)
+            self.logger.dump(self.num_timesteps)
+            _atomic_write(self.path, json.dumps(self.evals, indent=2))
+            print(f"[eval] step {self.num_timesteps}: success {s['success']['mean']:.2f} "
+                  f"spl {s['spl']['mean']:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True)
+            self.next_eval = self.num_timesteps + self.freq
+
+        def _on_training_start(self) -> None:
+            if self.num_timesteps >= self.next_eval:
+                self.evaluate()
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self.next_eval:
+                self.evaluate()
+            return True
+
+        def _on_training_end(self) -> None:
+            if not any(e["agent"] == "ppo" and e["timestep"] == self.num_timesteps for e in self.evals):
+                self.evaluate()
+
+    class AtomicCheckpointCallback(CheckpointCallback):
+        """SB3's CheckpointCallback, saving to a temp name and renaming (no half-written zips)."""
+
+        def _on_step(self) -> bool:
+            if self.n_calls % self.save_freq == 0:
+                final = Path(self._checkpoint_path(extension="zip"))
+                tmp = final.with_name(f".partial_{final.name}")
+                self.model.save(tmp)
+                os.replace(tmp, final)
+                if self.verbose:
+                    print(f"Saving model checkpoint to {final}")
+            return True
+
+    return EpisodeStatsCallback, SearchEvalCallback, AtomicCheckpointCallback
+
+
+# -- learning curve ----------------------------------------------------------------------------------
+def plot_learning_curve(history: list[dict], evals: list[dict], path: Path, window: int = 50) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, key, title in ((axes[0], "success", "success rate"), (axes[1], "spl", "SPL")):
+        if history:
+            t = np.array([r["timestep"] for r in history])
+            v = np.array([r[key] for r in history], float)
+            w = max(1, min(window, len(v)))
+            roll = np.convolve(v, np.ones(w) / w, mode="valid")
+            ax.plot(t[w - 1:], roll, color="C0", label=f"train episodes (rolling mean of {w})")
+        ppo = [e for e in evals if e["agent"] == "ppo"]
+        if ppo:
+            t = np.array([e["timestep"] for e in ppo])
+            m = np.array([e[key]["mean"] for e in ppo])
+            err = np.array([[e[key]["mean"] - e[key]["ci_low"] for e in ppo],
+                            [e[key]["ci_high"] - e[key]["mean"] for e in ppo]])
+            ax.errorbar(t, m, yerr=err, fmt="o-", color="C1", capsize=3, label="eval split (95% t-CI)")
+        for e in evals:
+            if e["agent"] == "random":
+                ax.axhline(e[key]["mean"], color="grey", ls="--", label="random agent (eval split)")
+        ax.set_xlabel("timesteps")
+        ax.set_ylabel(title)
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".partial_{path.name}")
+    fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+# -- main --------------------------------------------------------------------------------------------
+def last_checkpoint(folder: Path) -> tuple[Path | None, int]:
+    found = [(int(m.group(1)), p) for p in folder.glob("ppo_*_steps.zip") if (m := CKPT_RE.search(p.name))]
+    if not found:
+        return None, 0
+    steps, p = max(found)
+    return p, steps
+
+
+def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str | None = None) -> dict:
+    """Train with a resolved config; returns {"model": path, "evals": [...], ...}."""
+    os.environ.setdefault("OMP_NUM_THREADS", str(cfg.get("torch_threads", 1)))  # spawned workers inherit it
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    from agents.baselines import RandomAgent
+    from agents.extractors import LandmarkSetExtractor
+
+    torch.set_num_threads(int(cfg.get("torch_threads", 1)))
+    out = Path(out)
+    ckpt_dir = out / "checkpoints"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    seed, n_envs, total = int(cfg["seed"]), int(cfg["n_envs"]), int(cfg["total_timesteps"])
+    cfg = copy.deepcopy(cfg)
+    cfg["command"] = command
+    _atomic_write(out / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
+
+    # envs: training split for learning, eval split (unseen instances) for evaluation. make_vec_env wraps
+    # each env in Monitor (info["episode"] at episode ends), so no VecMonitor on top (it would only
+    # overwrite the same statistics).
+    train_kw = env_kwargs(cfg["env"], split="train")
+    vec_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
+    vec_kwargs = {"start_method": "spawn"} if n_envs > 1 else None
+    venv = make_vec_env(ENV_ENTRY, n_envs=n_envs, seed=seed, env_kwargs=train_kw, vec_env_cls=vec_cls,
+                        vec_env_kwargs=vec_kwargs)
+    eval_env = make_env(env_kwargs(cfg["env"], split="eval"))
+    seeds = episode_seeds(int(cfg["eval"]["episodes"]), int(cfg["eval"]["seed"]))
+
+    # PPO with the landmark-set extractor
+    pol = cfg["policy"]
+    ext = dict(pol.get("extractor", {}))
+    for k in ("phi_hidden", "context_hidden", "cnn_channels"):
+        if k in ext:
+            ext[k] = tuple(ext[k])
+    policy_kwargs = {"features_extractor_class": LandmarkSetExtractor, "features_extractor_kwargs": ext,
+                     "net_arch": pol["net_arch"], "activation_fn": getattr(torch.nn, pol.get("activation", "Tanh"))}
+    ckpt, done_steps = last_checkpoint(ckpt_dir) if resume else (None, 0)
+    history: list[dict] = []
+    evals: list[dict] = []
+    if ckpt is not None:
+        model = PPO.load(ckpt, env=venv, device=cfg.get("device", "cpu"), tensorboard_log=str(out / "tb"))
+        model.set_random_seed(seed + done_steps)  # a fresh, reproducible stream for the continued run
+        done_steps = model.num_timesteps
+        if (out / "train_episodes.csv").is_file():
+            with open(out / "train_episodes.csv") as fh:
+                history = [{k: (float(v) if k not in ("timestep", "length") else int(float(v))) for k, v in r.items()}
+                           for r in csv.DictReader(fh) if int(float(r["timestep"])) <= done_steps]
+        if (out / "evals.json").is_file():
+            evals = [e for e in json.loads((out / "evals.json").read_text())
+                     if e["agent"] != "ppo" or e["timestep"] <= done_steps]
+        print(f"resuming from {ckpt} at {done_steps} timesteps", flush=True)
+    else:
+        if resume:
+            print(f"--resume: no checkpoint in {ckpt_dir}, starting from scratch", flush=True)
+        model = PPO("MultiInputPolicy", venv, seed=seed, device=cfg.get("device", "cpu"),
+                    policy_kwargs=policy_kwargs, tensorboard_log=str(out / "tb"), verbose=int(cfg.get("verbose", 0)),
+                    **cfg["ppo"])
+
+    if not any(e["agent"] == "random" for e in evals):  # reference line: the random agent, same episodes
+        s = summarise(evaluate_agent(RandomAgent(seed=seed), eval_env, seeds))
+        evals.append({"agent": "random", "timestep": 0, **s})
+
+    Stats, Eval, Checkpoint = _callbacks()
+    stats = Stats(out / "train_episodes.csv", history)
+    callbacks = [stats,
+                 Eval(eval_env, seeds, cfg["eval"]["freq"], out / "evals.json", evals,
+                      bool(cfg["eval"].get("deterministic", True))),
+                 Checkpoint(max(int(cfg["checkpoint"]["freq"]) // n_envs, 1), str(ckpt_dir), name_prefix="ppo")]
+    progress = bool(cfg.get("progress_bar", True))
+    if progress:
+        try:
+            import rich  # noqa: F401
+            import tqdm  # noqa: F401
+        except ImportError:
+            print("progress bar off: SB3's progress bar needs tqdm and rich", flush=True)
+            progress = False
+    t0 = time.perf_counter()
+    remaining = total - done_steps
+    interrupted = False
+    try:
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=callbacks, progress_bar=progress,
+                        reset_num_timesteps=ckpt is None, tb_log_name="PPO")
+    except KeyboardInterrupt:  # keep what was learnt: a checkpoint --resume can continue from
+        interrupted = True
+        p = ckpt_dir / f"ppo_{model.num_timesteps}_steps.zip"
+        model.save(ckpt_dir / ".partial_interrupt.zip")
+        os.replace(ckpt_dir / ".partial_interrupt.zip", p)
+        stats.flush()
+        print(f"interrupted: saved {p}; continue with --resume", flush=True)
+    wall = time.perf_counter() - t0
+    steps_run = model.num_timesteps - done_steps
+
+    tmp = out / ".partial_model.zip"
+    model.save(tmp)
+    os.replace(tmp, out / "model.zip")
+    _atomic_write(out / "evals.json", json.dumps(evals, indent=2))
+    plot_learning_curve(history, evals, out / "learning_curve.png")
+    summary = {"timesteps": int(model.num_timesteps), "wall_s": round(wall, 1),
+               "steps_per_s": round(steps_run / wall, 1) if wall > 0 and steps_run > 0 else None,
+               "train_episodes": len(history), "interrupted": interrupted,
+               "final_eval": next((e for e in reversed(evals) if e["agent"] == "ppo"), None),
+               "random_eval": next((e for e in evals if e["agent"] == "random"), None)}
+    _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
+    try:
+        venv.close()
+    except (EOFError, BrokenPipeError, ConnectionResetError):  # workers already gone after Ctrl-C
+        pass
+    eval_env.close()
+    fe, re_ = summary["final_eval"], summary["random_eval"]
+    print(f"done: {summary['timesteps']} steps in {wall:.0f} s ({summary['steps_per_s']} steps/s); eval success "
+          f"{fe['success']['mean'] if fe else math.nan:.2f} vs random {re_['success']['mean']:.2f}; wrote {out}",
+          flush=True)
+    return {"model": out / "model.zip", "out": out, "evals": evals, "summary": summary}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="Train PPO on VFEObjectSearch-v0 (see the module docstring).")
+    ap.add_argument("--config", default=str(DEFAULT_CONFIG))
+    ap.add_argument("overrides", nargs="*", help="dotted key=value, value parsed as YAML")
+    ap.add_argument("--n-envs", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT/checkpoints")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config, args.overrides)
+    if args.n_envs is not None:
+        cfg["n_envs"] = args.n_envs
+    if args.seed is not None:
+        cfg["seed"] = args.seed
+    out = args.out or cfg.get("out") or "runs/ppo/default"
+    cfg["out"] = str(out)
+    train(cfg, out, resume=args.resume, command=" ".join([Path(sys.argv[0]).name, *sys.argv[1:]]))
+
+
+if __name__ == "__main__":
+    main()

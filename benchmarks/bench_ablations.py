@@ -1,0 +1,111 @@
+"""Feature ablation: PPO with features="vfe", "geometry", "oracle", same budget and seeds; prints JSON.
+
+    python benchmarks/bench_ablations.py [--config configs/ppo/default.yaml] [--timesteps 16000]
+        [--seeds 0 1 2] [--features vfe geometry oracle] [--episodes 50] [--eval-seed 200000]
+        [--n-envs 2] [--checkpoint C] [--baselines] [--out runs/ablations] [key=value ...]
+
+For every (features, seed) it trains ``agents/train_ppo.py``'s :func:`train` with the config plus
+``env.features=<f> total_timesteps=<T> seed=<s>`` into ``OUT/<f>/seed<s>/``, then evaluates the final
+policy with ``agents/evaluate.py``'s functions on the **eval split**, on the same ``--episodes`` seeded
+episodes for every run (sampled or argmax actions as the config's ``eval.deterministic``). Per
+features mode it reports the pooled episodes (mean and 95 % Student-t interval, as evaluate.py)
+and the per-seed success rates with their across-seed t-interval. ``--baselines`` adds the random
+and heuristic agents under each features mode (the heuristic reads ``landmark_target``, so it can
+only explore with ``geometry``). Writes ``OUT/ablations.json`` and ``OUT/ablations.md``. Slow
+(minutes per run): not run in CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agents.evaluate import (  # noqa: E402
+    _atomic_write,
+    confidence_interval,
+    env_kwargs,
+    evaluate_agents,
+    load_policy,
+    make_agent,
+    markdown_table,
+    summarise,
+)
+from agents.train_ppo import DEFAULT_CONFIG, load_config, train  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default=str(DEFAULT_CONFIG))
+    ap.add_argument("--timesteps", type=int, default=None, help="training budget per run (default: the config's)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--features", nargs="+", default=["vfe", "geometry", "oracle"])
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--eval-seed", type=int, default=200000)
+    ap.add_argument("--n-envs", type=int, default=None)
+    ap.add_argument("--checkpoint", default=None, help="encoder checkpoint for vfe/oracle (default: bundled)")
+    ap.add_argument("--baselines", action="store_true")
+    ap.add_argument("--out", default="runs/ablations")
+    ap.add_argument("overrides", nargs="*", help="dotted key=value for the PPO config")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    rows, runs = {}, {}
+    t_start = time.perf_counter()
+    for feat in args.features:
+        pooled, per_seed = [], []
+        for seed in args.seeds:
+            ov = [*args.overrides, f"env.features={feat}"]
+            if args.timesteps is not None:
+                ov.append(f"total_timesteps={args.timesteps}")
+            if args.checkpoint and feat != "geometry":
+                ov.append(f"env.checkpoint={args.checkpoint}")
+            cfg = load_config(args.config, ov)
+            cfg["seed"] = seed
+            if args.n_envs is not None:
+                cfg["n_envs"] = args.n_envs
+            run_dir = out / feat / f"seed{seed}"
+            t0 = time.perf_counter()
+            res = train(cfg, run_dir, command=f"bench_ablations.py features={feat} seed={seed}")
+            kw = env_kwargs(cfg["env"], split="eval")
+            det = bool(cfg["eval"].get("deterministic", True))  # as the run's own evaluations
+            ev = evaluate_agents({f"{feat}/seed{seed}": load_policy(res["model"])}, kw, args.episodes,
+                                 args.eval_seed, deterministic=det)
+            eps = next(iter(ev.values()))["episodes"]
+            pooled += eps
+            s = summarise(eps)
+            per_seed.append(s["success"]["mean"])
+            runs[f"{feat}/seed{seed}"] = {"summary": s, "train": res["summary"],
+                                         "wall_s": round(time.perf_counter() - t0, 1), "dir": str(run_dir)}
+            if args.baselines and seed == args.seeds[0]:
+                for name, r in evaluate_agents({b: make_agent(b, seed) for b in ("random", "heuristic")}, kw,
+                                               args.episodes, args.eval_seed).items():
+                    rows[f"{name} ({feat})"] = {"summary": r["summary"], "episodes": r["episodes"]}
+        mean, lo, hi = confidence_interval(per_seed)
+        lo, hi = max(lo, 0.0), min(hi, 1.0)
+        rows[f"ppo ({feat})"] = {"summary": summarise(pooled), "episodes": pooled,
+                                 "success_across_seeds": {"per_seed": per_seed, "mean": mean, "ci_low": lo,
+                                                          "ci_high": hi}}
+    meta = {"config": args.config, "timesteps": args.timesteps, "seeds": args.seeds, "episodes": args.episodes,
+            "eval_seed": args.eval_seed, "split": "eval", "overrides": args.overrides,
+            "ci": "95% Student-t interval (scipy.stats.t.interval): over pooled episodes, and over seeds",
+            "wall_s": round(time.perf_counter() - t_start, 1)}
+    payload = {"meta": meta, "runs": runs,
+               "results": {k: {kk: vv for kk, vv in v.items() if kk != "episodes"} for k, v in rows.items()}}
+    _atomic_write(out / "ablations.json", json.dumps(payload, indent=2))
+    seeds_md = "\n".join(f"- {k}: success per seed {v['success_across_seeds']['per_seed']} -> "
+                         f"{v['success_across_seeds']['mean']:.3f} [{v['success_across_seeds']['ci_low']:.3f}, "
+                         f"{v['success_across_seeds']['ci_high']:.3f}]"
+                         for k, v in rows.items() if "success_across_seeds" in v)
+    md = (f"# Feature ablation (eval split, {args.episodes} episodes x {len(args.seeds)} seeds, "
+          f"budget {args.timesteps or 'config'} steps)\n\nmean [95% t-interval over pooled episodes]\n\n"
+          + markdown_table(rows) + "\nAcross seeds (95% t-interval):\n\n" + seeds_md + "\n")
+    _atomic_write(out / "ablations.md", md)
+    print(json.dumps(payload["results"], indent=2))
+
+
+if __name__ == "__main__":
+    main()

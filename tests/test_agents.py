@@ -1,0 +1,162 @@
+"""Agents: extractor invariances, baselines' interface, and the train / evaluate CLIs end to end (tiny)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import yaml
+
+import vfe_env
+from agents.baselines import HeuristicAgent, RandomAgent
+from agents.extractors import LandmarkSetExtractor, masked_pool
+from vfe_env.robot import MOVE_FORWARD, STOP, TURN_LEFT
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _space(**kw):
+    env = gym.make(vfe_env.ENV_ID, features="geometry", **kw)
+    space = env.observation_space
+    env.close()
+    return space
+
+
+def _random_obs(space, n, rng):
+    obs = {k: torch.as_tensor(rng.uniform(np.maximum(s.low, -3), np.minimum(s.high, 3), (n, *s.shape)),
+                              dtype=torch.float32) for k, s in space.spaces.items()}
+    obs["landmark_mask"] = torch.as_tensor(rng.random((n, space["landmark_mask"].shape[0])) < 0.6,
+                                           dtype=torch.float32)
+    obs["landmark_mask"][0] = 0.0  # one empty map
+    return obs
+
+
+@pytest.mark.parametrize("depth", [False, True])
+def test_extractor_permutation_invariant_and_masked(depth):
+    space = _space(include_depth=depth)
+    torch.manual_seed(0)
+    ext = LandmarkSetExtractor(space, features_dim=32).eval()
+    obs = _random_obs(space, 6, np.random.default_rng(0))
+    with torch.no_grad():
+        y = ext(obs)
+        assert y.shape == (6, 32) and torch.isfinite(y).all()
+        # permuting the slots changes nothing
+        perm = torch.randperm(space["landmark_mask"].shape[0])
+        permuted = {k: (v[:, perm] if k.startswith("landmark_") else v) for k, v in obs.items()}
+        torch.testing.assert_close(ext(permuted), y)
+        # what sits in masked-out slots changes nothing
+        junk = {k: v.clone() for k, v in obs.items()}
+        off = junk["landmark_mask"] == 0
+        for k in ("landmark_position", "landmark_logbelief", "landmark_feature"):
+            junk[k][off] = 7.0
+        junk["landmark_target"][off] = 1.0
+        torch.testing.assert_close(ext(junk), y)
+        # a valid landmark does change the output
+        more = {k: v.clone() for k, v in obs.items()}
+        more["landmark_mask"][0, 0] = 1.0
+        assert not torch.allclose(ext(more)[0], y[0])
+
+
+def test_masked_pool_empty_set_is_zero_not_nan():
+    h = torch.randn(2, 5, 3)
+    mask = torch.tensor([[0, 0, 0, 0, 0], [1, 0, 1, 0, 0]], dtype=torch.float32)
+    out = masked_pool(h, mask, weight=torch.zeros(2, 5))
+    assert out.shape == (2, 9) and torch.isfinite(out).all()
+    assert torch.all(out[0] == 0)
+    torch.testing.assert_close(out[1, :3], (h[1, 0] + h[1, 2]) / 2)
+    torch.testing.assert_close(out[1, 3:6], torch.maximum(h[1, 0], h[1, 2]))
+
+
+def _obs(space, landmarks=()):
+    o = {k: np.zeros(s.shape, np.float32) for k, s in space.spaces.items()}
+    o["target"][3] = 1.0
+    o["pose"][2] = 1.0
+    for slot, (x, y, b) in enumerate(landmarks):
+        o["landmark_position"][slot] = (x, y)
+        o["landmark_target"][slot] = b
+        o["landmark_mask"][slot] = 1.0
+    return o
+
+
+def test_baselines_predict_shapes_and_heuristic_rules():
+    space = _space()
+    single = space.sample()
+    batch = {k: np.stack([space[k].sample() for _ in range(3)]) for k in space.spaces}
+    for agent in (RandomAgent(seed=0), HeuristicAgent(seed=0)):
+        a, state = agent.predict(single)
+        assert np.asarray(a).shape == () and 0 <= int(a) < 4 and state is None
+        a, _ = agent.predict(batch, episode_start=np.ones(3, bool))
+        assert a.shape == (3,) and a.dtype.kind == "i" and ((0 <= a) & (a < 4)).all()
+    h = HeuristicAgent(seed=0)
+    assert h.predict(_obs(space, [(0.5, 0.1, 0.9), (0.3, 0.0, 0.05)]))[0] == STOP
+    h.reset()
+    assert h.predict(_obs(space, [(2.0, 0.0, 0.9)]))[0] == MOVE_FORWARD
+    h.reset()
+    assert h.predict(_obs(space, [(0.5, 2.0, 0.9)]))[0] == TURN_LEFT
+    h.reset()
+    assert h.predict(_obs(space, [(0.5, 0.0, 0.2)]))[0] != STOP  # low belief: explore, never STOP
+    # a blocked forward move (the pose did not change) leads to a turn
+    h.reset()
+    o = _obs(space)
+    acts = [int(h.predict(o, episode_start=np.array([i == 0]))[0]) for i in range(12)]
+    assert STOP not in acts and any(a in (2, 3) for a in acts[1:])
+
+
+def _run(args, timeout=120):
+    proc = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"{args[0]} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc.stdout
+
+
+@pytest.mark.slow
+def test_train_resume_and_evaluate_cli(tiny_checkpoint, tmp_path):
+    out = tmp_path / "ppo"
+    tiny = [f"env.checkpoint={tiny_checkpoint}", "env.room_size=[3.0, 3.0]", "env.n_objects=2", "env.max_steps=20",
+            "ppo.n_steps=64", "ppo.batch_size=32", "ppo.n_epochs=2", "eval.episodes=2", "eval.freq=128",
+            "checkpoint.freq=64", "progress_bar=false", "env.robot={image_width: 64, image_height: 48}"]
+    _run(["agents/train_ppo.py", "total_timesteps=128", *tiny, "--n-envs", "1", "--seed", "3", "--out", str(out)])
+    for name in ("model.zip", "config.yaml", "learning_curve.png", "evals.json", "train_episodes.csv",
+                 "summary.json", "checkpoints/ppo_128_steps.zip"):
+        assert (out / name).is_file(), name
+    assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["seed"] == 3 and cfg["env"]["checkpoint"] == str(tiny_checkpoint) and cfg["env"]["max_steps"] == 20
+    evals = json.loads((out / "evals.json").read_text())
+    assert {e["agent"] for e in evals} == {"random", "ppo"}
+    assert [e["timestep"] for e in evals if e["agent"] == "ppo"] == [0, 128]
+    assert set(evals[-1]) >= {"success", "spl", "soft_spl", "distance_to_goal", "episode_length"}
+    assert list(out.glob("tb/*/events.out.tfevents.*"))
+
+    # --resume continues from the last checkpoint with its timestep count
+    log = _run(["agents/train_ppo.py", "total_timesteps=192", *tiny, "--n-envs", "1", "--seed", "3",
+                "--out", str(out), "--resume"])
+    assert "resuming from" in log and "at 128 timesteps" in log
+    from stable_baselines3 import PPO
+
+    assert PPO.load(out / "model.zip", device="cpu").num_timesteps == 192
+    evals = json.loads((out / "evals.json").read_text())
+    assert [e["timestep"] for e in evals if e["agent"] == "ppo"] == [0, 128, 192]
+
+    ev = tmp_path / "eval"
+    _run(["agents/evaluate.py", "--policy", str(out / "model.zip"), "--baseline", "random", "--baseline", "heuristic",
+          "--episodes", "2", "--seed", "5", "--out", str(ev), "--video", str(ev / "episode.mp4")])
+    res = json.loads((ev / "results.json").read_text())
+    assert res["meta"]["split"] == "eval" and res["meta"]["env"]["checkpoint"] == str(tiny_checkpoint)
+    assert set(res["results"]) == {"ppo", "random", "heuristic"}
+    seeds = {name: [e["seed"] for e in r["episodes"]] for name, r in res["results"].items()}
+    assert all(s == [5, 6] for s in seeds.values())
+    targets = {name: [e["target_class"] for e in r["episodes"]] for name, r in res["results"].items()}
+    assert targets["ppo"] == targets["random"] == targets["heuristic"]  # the same episodes for every agent
+    for r in res["results"].values():
+        s = r["summary"]
+        assert s["n_episodes"] == 2
+        for key in ("success", "spl", "soft_spl", "distance_to_goal", "episode_length"):
+            assert s[key]["ci_low"] <= s[key]["mean"] <= s[key]["ci_high"]
+    md = (ev / "results.md").read_text()
+    assert "| heuristic |" in md and "SPL" in md and "SoftSPL" in md
+    video = Path(res["meta"]["video"])
+    assert video.is_file() and video.suffix in (".mp4", ".gif") and video.stat().st_size > 0
