@@ -27,8 +27,11 @@ Metrics (per sequence, then mean and 95 % t-interval over seeds):
   estimates after step t; match radius 1 m;
 * ``ate``: RMSE of the estimated positions of all poses; ``ms_step``: mean wall time of a step.
 
-Also: exact-vs-k-best marginal error on random frames, and the per-step cost at 10 landmarks in
-view and 5 detections a frame (+ the per-step cost early vs late in a long episode).
+Also: exact-vs-k-best marginal error on random frames, the per-step cost at 10 landmarks in
+view and 5 detections a frame (every mapper, and the semantic EM on its reference path
+``REFERENCE_PATH``: scipy M-step, no empty-frame skip, frame-by-frame E-step), and the per-step
+cost and problem sizes (variables per M-step solve, frames associated) in the first vs the last
+100 steps of a long episode (500 steps; 250 with ``--quick``).
 
 ``--features synthetic`` (default) uses the synthetic provider; ``--features encoder --data FILE``
 samples each detection's μ^{sC} from a random test single view of the true class, encoded by
@@ -299,8 +302,25 @@ def estep_cost(rng, reps=20):
     return out
 
 
+def _timing_summary(m, skip=0) -> dict:
+    t = m.timings[skip:]
+    def mean(k):
+        return float(np.mean([x[k] for x in t]))
+    return {"ms_step": mean("total_ms"), "e_step_ms": mean("e_step_ms"),
+            "m_step_ms": mean("m_step_ms"), "solve_variables_mean": mean("solve_variables"),
+            "solve_variables_max": int(max(x["solve_variables"] for x in t)),
+            "solve_iterations_mean": mean("solve_iterations"),
+            "associated_frames_mean": mean("associated_frames")}
+
+
+# the mapper without its fast paths (scipy least_squares M-step, full EM on empty frames,
+# frame-by-frame E-step): the reference the speed-ups are measured against, in the same run
+REFERENCE_PATH = {"solver": "scipy", "skip_empty_frames": False, "batch_estep": False}
+
+
 def step_cost_10x5(steps=60, seed=0):
-    """Per-step cost of every mapper with 10 landmarks in view and 5 detections a frame."""
+    """Per-step cost of every mapper with 10 landmarks in view and 5 detections a frame (+ the
+    semantic EM on its reference path, same frames: the ratio is the speed-up)."""
     rng = np.random.default_rng(seed)
     objs = np.stack([rng.uniform(1.0, 3.5, 10), rng.uniform(-1.5, 1.5, 10)], 1)
     means = rng.standard_normal((5, 8))
@@ -315,25 +335,39 @@ def step_cost_10x5(steps=60, seed=0):
     cfg = EMConfig(odometry_sigma=(0.01, 0.01, 0.005), sensor_range=4.0,
                    sensor_fov=np.deg2rad(120), clutter_density=0.05, birth_density=0.1)
     out = {}
-    for name, cls_ in METHODS.items():
-        m = cls_(cfg)
+    runs = [(name, cls_, cfg) for name, cls_ in METHODS.items()]
+    runs.append(("semantic_em_reference_path", SemanticEMMapper,
+                 dataclasses.replace(cfg, **REFERENCE_PATH)))
+    for name, cls_, c in runs:
+        m = cls_(c)
         m.reset()
         for f in frames:
             m.step(np.zeros(3), f)
-        tot = np.array([t["total_ms"] for t in m.timings])[10:]
-        out[name] = {"ms_step": float(tot.mean()), "landmarks": len(m.landmarks)}
+        out[name] = {**_timing_summary(m, 10), "landmarks": len(m.landmarks)}
+    out["semantic_em_speedup_vs_reference"] = (out["semantic_em_reference_path"]["ms_step"]
+                                               / out["semantic_em"]["ms_step"])
     return out
 
 
-def flatness(steps, seed=0):
-    """Semantic EM on a long episode: per-step time in the first vs the last quarter."""
+def flatness(steps, seed=0, window=100):
+    """Semantic EM on a long episode: per-step time and problem sizes (variables per M-step
+    solve, frames associated per step) in the first vs the last ``window`` steps."""
     sim = SimConfig(steps=steps, loops=steps / 100.0, clutter_rate=1.0, position_sigma=0.2)
     seq = simulate_sequence(seed, sim)
     m, _, _ = run_method("semantic_em", seq, mapper_config(sim))
-    tot = np.array([t["total_ms"] for t in m.timings])
-    q = len(tot) // 4
-    return {"steps": steps, "first_quarter_ms": float(tot[:q].mean()),
-            "last_quarter_ms": float(tot[-q:].mean())}
+    t = m.timings
+
+    def part(ts):
+        return {"ms_step": float(np.mean([x["total_ms"] for x in ts])),
+                "solve_variables_mean": float(np.mean([x["solve_variables"] for x in ts
+                                                       if x["solves"]] or [0])),
+                "solve_variables_max": int(max(x["solve_variables"] for x in ts)),
+                "associated_frames_mean": float(np.mean([x["associated_frames"] for x in ts]))}
+
+    first, last = part(t[:window]), part(t[-window:])
+    return {"steps": steps, f"first_{window}": first, f"last_{window}": last,
+            "last_over_first_ms": last["ms_step"] / first["ms_step"],
+            "landmarks_end": len(m.landmarks)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -423,8 +457,7 @@ def main(argv=None):
         "estep_cost_10lm_5det": estep_cost(rng, reps=5 if args.quick else 20),
         "step_cost_10lm_5det": step_cost_10x5(steps=30 if args.quick else 60),
     }
-    if not args.quick:
-        report["per_step_cost_long_episode"] = flatness(400)
+    report["per_step_cost_long_episode"] = flatness(250 if args.quick else 500)
     report["wall_s"] = time.perf_counter() - t0
     print(json.dumps(report, indent=1))
     if args.out:

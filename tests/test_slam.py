@@ -1,5 +1,6 @@
 """Tests of vfe.slam: E-step (permanent / k-best / brute force), M-step, mappers, simulation."""
 
+import dataclasses
 import itertools
 import math
 
@@ -26,8 +27,9 @@ from vfe.slam import (
     simulate_sequence,
     solve_window,
 )
+from vfe.slam.association import association_weights_grouped, window_log_likelihoods
 from vfe.slam.geometry import se2_between, world_to_robot
-from vfe.slam.optimise import sqrt_information
+from vfe.slam.optimise import solve_window_gn, sqrt_information
 
 
 def _random_frame(rng, k, m, p_gate=0.25):
@@ -354,3 +356,180 @@ def test_benchmark_encoder_path_fails_clearly_without_encoder():
     spec.loader.exec_module(bench)
     with pytest.raises(SystemExit, match="--data"):
         bench.main(["--features", "encoder"])
+
+
+# ------------------------------------------------------------------------------------ fast paths
+def _random_window(rng, n_poses, n_lm):
+    """A noisy window like the mapper's: every landmark has a factor or a prior."""
+    poses = np.zeros((n_poses, 3))
+    poses[0] = rng.normal(0, 1, 3)
+    for t in range(1, n_poses):
+        th = poses[t - 1, 2]
+        poses[t] = poses[t - 1] + [0.3 * np.cos(th), 0.3 * np.sin(th), rng.normal(0, 0.2)]
+    lms = poses[:, :2].mean(0) + rng.uniform(-3, 3, (n_lm, 2))
+    fp, fl, fz = [], [], []
+    for t in range(n_poses):
+        for j in range(n_lm):
+            if rng.random() < 0.5 or t == j % n_poses:
+                fp.append(t)
+                fl.append(j)
+                fz.append(world_to_robot(poses[t], lms[j:j + 1])[0] + rng.normal(0, 0.1, 2))
+    odo = np.array([se2_between(poses[t - 1], poses[t]) for t in range(1, n_poses)]).reshape(-1, 3)
+    odo = odo + rng.normal(0, 0.03, odo.shape)
+    nf = len(fp)
+    covs = np.array([np.diag(rng.uniform(0.01, 0.05, 2)) for _ in range(nf)]).reshape(nf, 2, 2)
+    si = np.sqrt(rng.uniform(0.01, 1.0, nf))[:, None, None] * sqrt_information(covs)
+    lpsi = np.array([np.diag(rng.uniform(1, 10, 2)) if rng.random() < 0.5 else np.zeros((2, 2))
+                     for _ in range(n_lm)]).reshape(n_lm, 2, 2)
+    return WindowProblem(
+        poses=poses + rng.normal(0, 0.05, poses.shape),
+        pose_prior_mean=poses[0] + rng.normal(0, 0.05, 3), pose_prior_sqrt_info=np.diag([20, 20, 50.]),
+        odometry=odo, odometry_sqrt_info=np.diag([20, 20, 50.]),
+        landmarks=lms + rng.normal(0, 0.2, lms.shape),
+        landmark_prior_mean=lms + rng.normal(0, 0.1, lms.shape), landmark_prior_sqrt_info=lpsi,
+        factor_pose=np.array(fp, dtype=np.int64), factor_landmark=np.array(fl, dtype=np.int64),
+        factor_z=np.array(fz).reshape(-1, 2), factor_sqrt_info=si)
+
+
+def test_gauss_newton_solver_matches_scipy_on_random_windows():
+    rng = np.random.default_rng(11)
+    for _ in range(25):
+        pr = _random_window(rng, int(rng.integers(1, 12)), int(rng.integers(0, 10)))
+        p_ref, l_ref, ref = solve_window(pr, max_nfev=200, tol=1e-12)
+        p_gn, l_gn, res = solve_window_gn(pr, max_iterations=100, tol=1e-12)
+        assert res.converged and res.n_variables == 3 * len(pr.poses) + 2 * len(pr.landmarks)
+        # the same optimum: GN's cost is never above scipy's, estimates agree to ~1e-7
+        assert res.cost <= ref.cost * (1 + 1e-9) + 1e-12
+        np.testing.assert_allclose(p_gn, p_ref, atol=3e-6)
+        np.testing.assert_allclose(l_gn, l_ref, atol=3e-6)
+    # noiseless window: exact recovery as for scipy
+    pr, poses, lms = _noiseless_window(np.random.default_rng(6))
+    p_est, l_est, res = solve_window_gn(pr)
+    np.testing.assert_allclose(p_est, poses, atol=1e-6)
+    np.testing.assert_allclose(l_est, lms, atol=1e-6)
+    assert res.cost < 1e-10 and res.iterations <= 10
+
+
+@pytest.mark.parametrize("method", ["auto", "exact", "kbest", "brute"])
+def test_grouped_association_equals_per_frame_association(method):
+    rng = np.random.default_rng(12)
+    for _ in range(80):
+        n_frames = int(rng.integers(1, 5))
+        ks = rng.integers(1, 6 if method != "brute" else 4, n_frames)
+        m = int(rng.integers(0, 8 if method != "brute" else 5))
+        n = int(ks.sum())
+        ll = rng.normal(0, 2, (n, m))
+        ll[rng.random((n, m)) < rng.uniform(0.2, 0.8)] = -np.inf
+        lb, lc = rng.normal(-1, 1, n), rng.normal(-1.5, 1, n)
+        group = np.repeat(np.arange(n_frames), ks)
+        kw = dict(method=method, k_best=5, exact_max_size=8)
+        w = association_weights_grouped(ll, lb, lc, group, **kw)
+        for g in range(n_frames):
+            sel = group == g
+            ref = association_weights(ll[sel], lb[sel], lc[sel], **kw).weights
+            np.testing.assert_allclose(w[sel], ref, atol=1e-9)
+            if method == "exact" and ks[g] <= 4 and m <= 5:
+                np.testing.assert_allclose(w[sel], brute_force_weights(ll[sel], lb[sel], lc[sel]),
+                                           atol=1e-9)
+
+
+def test_window_log_likelihoods_equal_per_frame_likelihoods():
+    rng = np.random.default_rng(13)
+    m, c = 6, 4
+    lm = rng.uniform(0, 3, (m, 2))
+    a = rng.normal(0, 0.1, (m, 2, 2))
+    lcov = a @ np.swapaxes(a, 1, 2) + 0.01 * np.eye(2)
+    rows = []
+    for f in range(3):
+        pose = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-np.pi, np.pi)])
+        k = int(rng.integers(1, 4))
+        z = world_to_robot(pose, lm[rng.choice(m, k)]) + rng.normal(0, 0.2, (k, 2))
+        dcov = np.array([np.diag(rng.uniform(0.01, 0.06, 2)) for _ in range(k)])
+        ll = rng.normal(-3, 2, (k, c))
+        ll[0] = np.nan if f == 1 else ll[0]  # a detection without semantics
+        lb = rng.normal(0, 1, (m, c))
+        lb -= np.logaddexp.reduce(lb, axis=1, keepdims=True)
+        var = rng.uniform(0, 0.02, m)
+        rows.append((pose, z, dcov, ll, lb, var))
+    for mode in ("belief", "label"):
+        kw = dict(birth_density=0.05, clutter_density=0.02, semantic_mode=mode)
+        out = window_log_likelihoods(
+            np.concatenate([np.tile(r[0], (len(r[1]), 1)) for r in rows]),
+            np.concatenate([r[1] for r in rows]), np.concatenate([r[2] for r in rows]), lm, lcov,
+            lm_var=np.concatenate([np.tile(r[5], (len(r[1]), 1)) for r in rows]),
+            det_class_loglik=np.concatenate([r[3] for r in rows]),
+            lm_class_logbelief=np.concatenate([np.tile(r[4], (len(r[1]), 1, 1)) for r in rows]), **kw)
+        ref = [frame_log_likelihoods(r[0], r[1], r[2], lm, lcov + r[5][:, None, None] * np.eye(2),
+                                     det_class_loglik=r[3], lm_class_logbelief=r[4], **kw)
+               for r in rows]
+        for got, want in zip(out, [np.concatenate(x) for x in zip(*ref)]):
+            np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
+
+
+def _run(cfg, seq):
+    m = SemanticEMMapper(cfg)
+    m.reset(seq.poses[0])
+    out = []
+    for u, d in zip(seq.odometry, seq.detections):
+        m.step(u, d)
+        out.append(m.last_assignment)
+    return m, out
+
+
+def test_fast_paths_match_reference_mapper():
+    """Batched E-step ≡ frame loop; GN M-step ≈ scipy M-step; same associations."""
+    sim = SimConfig(steps=25, clutter_rate=1.5)
+    seq = simulate_sequence(3, sim)
+    base = EMConfig(window=6, sensor_range=sim.sensor_range, sensor_fov=sim.sensor_fov,
+                    skip_empty_frames=False)
+    ref, a_ref = _run(dataclasses.replace(base, solver="scipy", batch_estep=False), seq)
+    for kw in (dict(solver="scipy"), dict(batch_estep=False), dict()):
+        m, a = _run(dataclasses.replace(base, **kw), seq)
+        assert a == a_ref
+        np.testing.assert_allclose(m.poses, ref.poses, atol=1e-6 if kw.get("solver") else 1e-5)
+        for x, y in zip(sorted(m.landmarks, key=lambda lm: lm.id),
+                        sorted(ref.landmarks, key=lambda lm: lm.id)):
+            assert x.id == y.id
+            np.testing.assert_allclose(x.position, y.position, atol=1e-5)
+            np.testing.assert_allclose(x.class_logbelief, y.class_logbelief, atol=1e-5)
+            np.testing.assert_allclose(x.feature_mean, y.feature_mean, atol=1e-5)
+
+
+def test_empty_frames_only_predict():
+    m = SemanticEMMapper(EMConfig())
+    m.step(np.zeros(3), [Detection([2.0, 0.0], 0.01 * np.eye(2), [0.0, 0.0])])
+    pose = m.pose
+    u = np.array([0.1, 0.02, 0.05])
+    m.step(u, [])
+    t = m.timings[-1]
+    assert t["solves"] == 0 and t["associated_frames"] == 0
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    np.testing.assert_allclose(m.pose, [pose[0] + c * u[0] - s * u[1], pose[1] + s * u[0] + c * u[1],
+                                        pose[2] + u[2]], atol=1e-12)
+    full = SemanticEMMapper(EMConfig(skip_empty_frames=False))
+    full.step(np.zeros(3), [Detection([2.0, 0.0], 0.01 * np.eye(2), [0.0, 0.0])])
+    full.step(u, [])
+    assert full.timings[-1]["solves"] == 2
+
+
+def test_problem_size_and_landmark_snapshots():
+    sim = SimConfig(steps=80, loops=0.8, clutter_rate=1.0)
+    seq = simulate_sequence(4, sim)
+    cfg = EMConfig(window=6, sensor_range=sim.sensor_range, sensor_fov=sim.sensor_fov)
+    m = SemanticEMMapper(cfg)
+    m.reset(seq.poses[0])
+    for u, d in zip(seq.odometry, seq.detections):
+        m.step(u, d)
+        t = m.timings[-1]
+        # variables per solve: at most the window's poses and the landmarks seen in it
+        assert t["solve_variables"] <= 3 * cfg.window + 2 * len(m._tracks) + 2 * len(d)
+        assert t["solves"] <= cfg.em_iterations
+    a, b = m.landmarks, m.landmarks
+    assert [x.id for x in a] == [x.id for x in b] and a[0] is not b[0]
+    a[0].position[:] = 1e6  # snapshots: mutating one does not touch the map
+    assert np.all(b[0].position != 1e6)
+    for lm in b:  # the unvalidated fast construction gives what the validated one would
+        ref = Landmark(lm.id, lm.position, lm.covariance, lm.class_logbelief, lm.feature_mean,
+                       lm.n_obs, lm.last_seen, lm.created)
+        np.testing.assert_allclose(ref.class_logbelief, lm.class_logbelief, atol=1e-12)
+        np.testing.assert_allclose(ref.covariance, lm.covariance, atol=1e-12)

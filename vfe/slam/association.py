@@ -46,12 +46,21 @@ exact_max_size`` is approximated by its k best joint assignments (Murty's algori
 ``scipy.optimize.linear_sum_assignment``), the weights being the normalised likelihoods of those
 assignments. :func:`brute_force_weights` enumerates 𝔻_t directly (tests only).
 
+Fast paths (exact): a one-detection component is a softmax over its options; several frames are
+associated in one call by :func:`association_weights_grouped` (exclusivity within a frame only),
+which solves every one-detection component of every frame in one vectorised pass and batches the
+small multi-detection components, by number of detections K_c, through a dynamic programme over
+the subsets of assigned detections (:func:`_dp_marginals`, O(M_c K_c 2^K_c) instead of Ryser's
+O(2^(K_c+M_c))); :func:`window_log_likelihoods` is :func:`frame_log_likelihoods` for the
+detections of several frames at once.
+
 Weights are returned as an array (K, M + 2): columns 0..M-1 the landmarks, column M birth
 (:data:`BIRTH`), column M + 1 clutter (:data:`CLUTTER`); each row sums to 1.
 """
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 from dataclasses import dataclass
@@ -68,11 +77,11 @@ CLUTTER = -1  # column index (from the end) of the clutter hypothesis
 # ---------------------------------------------------------------------------------------------
 # Permanents
 # ---------------------------------------------------------------------------------------------
-def _gray_code_rowsums(a: np.ndarray):
-    """Row sums r_i(S) of ``a`` (n×n) for the 2^n − 1 non-empty column subsets in Gray-code order.
-
-    Returns (rowsums (2^n−1, n), gray codes (2^n−1,), parity signs (−1)^{|S|} (2^n−1,))."""
-    n = a.shape[0]
+@functools.lru_cache(maxsize=32)
+def _gray_tables(n: int):
+    """Gray-code tables of size n (read-only, cached): changed column ``bit``, its ``sign``
+    (+1 added / −1 removed), the ``gray`` codes, the ``parity`` (−1)^{|S|} and the membership
+    matrix ``member[i, c] = [c ∈ S_i]``."""
     idx = np.arange(1, 1 << n, dtype=np.int64)
     low = idx & -idx
     bit = np.zeros_like(idx)
@@ -81,8 +90,20 @@ def _gray_code_rowsums(a: np.ndarray):
         bit[low == (1 << b)] = b
     gray = idx ^ (idx >> 1)
     sign = np.where((gray >> bit) & 1, 1.0, -1.0)  # column added (+) or removed (−)
-    rowsums = np.cumsum(sign[:, None] * a.T[bit], axis=0)
     parity = np.where(idx & 1, -1.0, 1.0)  # popcount(gray_i) ≡ i (mod 2)
+    member = ((gray[:, None] >> np.arange(n)) & 1).astype(float)
+    for arr in (bit, gray, sign, parity, member):
+        arr.flags.writeable = False
+    return bit, gray, sign, parity, member
+
+
+def _gray_code_rowsums(a: np.ndarray):
+    """Row sums r_i(S) of ``a`` (n×n) for the 2^n − 1 non-empty column subsets in Gray-code order.
+
+    Returns (rowsums (2^n−1, n), gray codes (2^n−1,), parity signs (−1)^{|S|} (2^n−1,))."""
+    n = a.shape[0]
+    bit, gray, sign, parity, _ = _gray_tables(n)
+    rowsums = np.cumsum(sign[:, None] * a.T[bit], axis=0)
     return rowsums, gray, parity
 
 
@@ -110,7 +131,7 @@ def permanent_with_gradient(a, rows: int):
     prefix = np.cumprod(np.hstack([ones, rowsums[:, :-1]]), axis=1)
     suffix = np.cumprod(np.hstack([ones, rowsums[:, :0:-1]]), axis=1)[:, ::-1]
     except_i = prefix[:, :rows] * suffix[:, :rows]
-    member = ((gray[:, None] >> np.arange(n)) & 1).astype(float)  # c ∈ S
+    member = _gray_tables(n)[4]  # c ∈ S
     grad = (coef[:, None] * except_i).T @ member
     return perm, grad
 
@@ -281,19 +302,22 @@ def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
         return AssociationResult(w, methods, sizes)
 
     adj = np.isfinite(loglik)
-    rows, cols = np.nonzero(adj)
-    graph = coo_matrix((np.ones(len(rows)), (rows, k + cols)), shape=(k + m, k + m))
-    _, comp = connected_components(graph, directed=False)
     dummy = np.zeros(k)
-    for c in np.unique(comp[:k]):
-        det = np.flatnonzero(comp[:k] == c)
-        lms = np.flatnonzero(comp[k:] == c)  # gated-out landmarks never share a component
+    for det, lms in _components(adj):
         if len(lms) == 0:
             dummy[det] = 1.0
             methods["trivial"] += 1
             continue
-        sub = loglik[np.ix_(det, lms)]
         sizes.append((len(det), len(lms)))
+        if len(det) == 1 and _closed_form_ok(len(lms), method, exact_max_size, k_best):
+            # one detection: the permanent reduces to a softmax over its options
+            row = loglik[det[0], lms]
+            lse = np.logaddexp(_logsumexp(row, 0), log_dummy[det[0]])
+            w[det[0], lms] = np.exp(row - lse)
+            dummy[det[0]] = np.exp(log_dummy[det[0]] - lse)
+            methods["exact"] += 1
+            continue
+        sub = loglik[np.ix_(det, lms)]
         res = None
         if method == "exact" or (method == "auto" and len(det) + len(lms) <= exact_max_size):
             res = _exact_component(sub, log_dummy[det])
@@ -307,6 +331,222 @@ def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
     w[:, m] = dummy * birth_share
     w[:, m + 1] = dummy * (1.0 - birth_share)
     return AssociationResult(w, methods, sizes)
+
+
+def _components(adj: np.ndarray):
+    """Connected components of the bipartite gate graph ``adj`` (K×M bool) that contain a
+    detection: list of (detection indices, landmark indices), ordered by smallest detection.
+    Small K: transitive closure of the detection–detection graph by boolean squaring; large K:
+    ``scipy.sparse.csgraph.connected_components``."""
+    k, m = adj.shape
+    if k == 0:
+        return []
+    if k <= 64:
+        a = adj.astype(np.float64)
+        reach = (a @ a.T) > 0
+        reach[np.diag_indices(k)] = True
+        while True:
+            nxt = (reach.astype(np.float64) @ reach) > 0
+            if np.array_equal(nxt, reach):
+                break
+            reach = nxt
+        label = np.argmax(reach, axis=1)  # smallest detection index of the component
+        out = []
+        for c in np.unique(label):
+            det = np.flatnonzero(label == c)
+            out.append((det, np.flatnonzero(adj[det].any(axis=0))))
+        return out
+    rows, cols = np.nonzero(adj)
+    graph = coo_matrix((np.ones(len(rows)), (rows, k + cols)), shape=(k + m, k + m))
+    _, comp = connected_components(graph, directed=False)
+    return [(np.flatnonzero(comp[:k] == c), np.flatnonzero(comp[k:] == c))
+            for c in np.unique(comp[:k])]  # gated-out landmarks never share a component
+
+
+@functools.lru_cache(maxsize=8)
+def _subset_tables(k: int):
+    """Tables of the subset DP over k detections: for every (S, d ∈ S) pair, S and S ∖ d; for
+    every d, the subsets without d and the same subsets with d; and the dummy product masks."""
+    n = 1 << k
+    sets = np.arange(n)
+    pair_s, pair_d = [], []
+    for d in range(k):
+        has = sets[(sets >> d) & 1 == 1]
+        pair_s.append(has)
+        pair_d.append(np.full(len(has), d))
+    pair_s = np.concatenate(pair_s)
+    pair_d = np.concatenate(pair_d)
+    pair_src = pair_s ^ (1 << pair_d)
+    scatter = np.zeros((len(pair_s), n))
+    scatter[np.arange(len(pair_s)), pair_s] = 1.0
+    without = np.stack([sets[(sets >> d) & 1 == 0] for d in range(k)])  # (k, n/2)
+    with_d = without | (1 << np.arange(k))[:, None]
+    unassigned = ((sets[:, None] >> np.arange(k)) & 1) == 0  # (n, k): d ∉ S
+    return pair_src, pair_d, scatter, without, with_d, unassigned
+
+
+def _dp_marginals(a: np.ndarray, b: np.ndarray):
+    """Exact association marginals of a batch of components by dynamic programming over the
+    subsets of assigned detections (the permanent of :func:`_exact_component`, organised
+    landmark by landmark): a (B, K, M) scaled likelihoods (0 = gated out / padding), b (B, K)
+    scaled dummy likelihoods. O(M · K · 2^K) per component instead of Ryser's O(2^(K+M) (K+M)).
+
+        F_j(S) = F_{j−1}(S) + Σ_{d∈S} F_{j−1}(S∖d) a_{dj}      (landmarks 1..j used by S)
+        G_j(S) = G_{j+1}(S) + Σ_{d∉S} a_{dj} G_{j+1}(S ∪ d),  G_{M+1}(S) = Π_{d∉S} b_d
+        Z = G_1(∅),  w_{dj} = a_{dj} Σ_{S∌d} F_{j−1}(S) G_{j+1}(S ∪ d) / Z.
+
+    Returns (w (B, K, M), dummy (B, K), Z (B,))."""
+    nb, k, m = a.shape
+    pair_src, pair_d, scatter, without, with_d, unassigned = _subset_tables(k)
+    n = 1 << k
+    fwd = np.zeros((m + 1, nb, n))
+    fwd[0, :, 0] = 1.0
+    for j in range(m):
+        f = fwd[j]
+        fwd[j + 1] = f + (f[:, pair_src] * a[:, pair_d, j]) @ scatter
+    bwd = np.empty((m + 1, nb, n))
+    bwd[m] = np.prod(np.where(unassigned[None], b[:, None, :], 1.0), axis=2)
+    for j in range(m - 1, -1, -1):
+        g = bwd[j + 1]
+        # G_j(S) = G_{j+1}(S) + Σ_{d∉S} a_dj G_{j+1}(S ∪ d): transpose of the forward scatter
+        bwd[j] = g + ((g @ scatter.T) * a[:, pair_d, j]) @ _gather_back(k)
+    z = bwd[0][:, 0]
+    # marginals: Σ_{S∌d} F_{j}(S) G_{j+1}(S ∪ d), j = 0..M-1 (F after j landmarks)
+    fs = fwd[:m][:, :, without]  # (M, B, K, n/2)
+    gs = bwd[1:][:, :, with_d]
+    w = a * np.transpose((fs * gs).sum(-1), (1, 2, 0)) / z[:, None, None]
+    dummy = 1.0 - w.sum(2)
+    return w, dummy, z
+
+
+@functools.lru_cache(maxsize=8)
+def _gather_back(k: int) -> np.ndarray:
+    """(pairs, 2^k) map of pair (S, d) to the subset S ∖ d (the backward DP's target)."""
+    pair_src, _, scatter, _, _, _ = _subset_tables(k)
+    out = np.zeros_like(scatter)
+    out[np.arange(len(pair_src)), pair_src] = 1.0
+    return out
+
+
+def _closed_form_ok(n_lms: int, method: str, exact_max_size: int, k_best: int) -> bool:
+    """Whether a one-detection component may use the closed form (it is exact; ``"kbest"`` and
+    ``"auto"`` above the exact size keep their k-best semantics when k is too small to be exact)."""
+    if method == "exact":
+        return True
+    if method == "auto":
+        return n_lms + 1 <= exact_max_size or k_best >= n_lms + 1
+    return k_best >= n_lms + 1  # kbest: the k best of n_lms + 1 options are all of them
+
+
+def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method: str = "auto",
+                                exact_max_size: int = 12, k_best: int = 50,
+                                dp_max_detections: int = 6) -> np.ndarray:
+    """Weights (N, M+2) of the detections of several frames at once: ``group[n]`` is the frame of
+    row n, and the one-detection-per-landmark constraint holds within a frame only. Identical to
+    calling :func:`association_weights` per frame. Rows that share none of their gated landmarks
+    with another row of their frame (the usual case) are one-detection components, solved in
+    closed form for all frames in one vectorised pass. The other components that the per-frame
+    call would solve exactly (and have at most ``dp_max_detections`` detections) are batched by
+    their number of detections through the exact subset DP :func:`_dp_marginals`; the rest
+    (k-best, larger components) go to :func:`association_weights` one component at a time."""
+    loglik = np.asarray(loglik, dtype=float)
+    n, m = loglik.shape
+    group = np.asarray(group, dtype=np.int64)
+    log_birth = np.asarray(log_birth, dtype=float)
+    log_clutter = np.asarray(log_clutter, dtype=float)
+    w = np.zeros((n, m + 2))
+    if n == 0:
+        return w
+    if method == "brute":
+        single = np.zeros(n, dtype=bool)
+    else:
+        adj = np.isfinite(loglik)
+        _, g = np.unique(group, return_inverse=True)
+        onehot = np.zeros((g.max() + 1, n))
+        onehot[g, np.arange(n)] = 1.0
+        count = (onehot @ adj)[g]  # (N, M): rows of the same frame gated to landmark j
+        single = ~np.any(adj & (count > 1.5), axis=1)
+        n_lms = adj.sum(1)
+        if method == "auto":
+            single &= (n_lms + 1 <= exact_max_size) | (k_best >= n_lms + 1)
+        elif method == "kbest":  # the k best of n_lms + 1 options are all of them: exact
+            single &= k_best >= n_lms + 1
+    if single.any():
+        ll = loglik[single]
+        ld = np.logaddexp(log_birth[single], log_clutter[single])
+        if m == 0:
+            lse = ld
+        else:
+            with np.errstate(divide="ignore"):
+                lse = np.logaddexp(_logsumexp(ll, 1), ld)
+        ws = np.zeros((len(ll), m + 2))
+        ws[:, :m] = np.exp(ll - lse[:, None])
+        dummy = np.exp(ld - lse)
+        share = np.exp(log_birth[single] - ld)
+        ws[:, m] = dummy * share
+        ws[:, m + 1] = dummy * (1.0 - share)
+        w[single] = ws
+    rest = np.flatnonzero(~single)
+    if len(rest) == 0:
+        return w
+    if method == "brute":
+        for gid in np.unique(group[rest]):
+            rows = rest[group[rest] == gid]
+            w[rows] = association_weights(loglik[rows], log_birth[rows], log_clutter[rows],
+                                          method=method).weights
+        return w
+    # multi-detection components: exact ones batched by size through the subset DP
+    log_dummy = np.logaddexp(log_birth, log_clutter)
+    batches: dict[int, list] = {}
+    # components of all remaining rows at once: gate graph restricted to rows of one frame
+    a = adj[rest].astype(np.float64)
+    same = group[rest][:, None] == group[rest][None, :]
+    reach = ((a @ a.T) > 0) & same
+    reach[np.diag_indices(len(rest))] = True
+    while True:
+        nxt = ((reach.astype(np.float64) @ reach) > 0)
+        if np.array_equal(nxt, reach):
+            break
+        reach = nxt
+    label = np.argmax(reach, axis=1)
+    for c in np.unique(label):
+        det = rest[label == c]
+        lms = np.flatnonzero(adj[det].any(axis=0))
+        kc, mc = len(det), len(lms)
+        exact = method == "exact" or (method == "auto" and kc + mc <= exact_max_size)
+        if exact and kc <= dp_max_detections:
+            batches.setdefault(kc, []).append((det, lms))
+            continue
+        w[det] = association_weights(loglik[det], log_birth[det], log_clutter[det],
+                                     method=method, exact_max_size=exact_max_size,
+                                     k_best=k_best).weights
+    dummy = np.zeros(n)
+    done = np.zeros(n, dtype=bool)
+    for kc, comps in batches.items():
+        mmax = max(len(lms) for _, lms in comps)
+        ll = np.full((len(comps), kc, mmax), -np.inf)
+        for i, (det, lms) in enumerate(comps):
+            ll[i, :, :len(lms)] = loglik[np.ix_(det, lms)]
+        dets = np.stack([det for det, _ in comps])
+        ld = log_dummy[dets]
+        sc = np.maximum(ll.max(axis=2), ld)  # row scale: entries in [0, 1]
+        wc, dc, z = _dp_marginals(np.exp(ll - sc[:, :, None]), np.exp(ld - sc))
+        ok = (z > 0) & np.isfinite(z) & (wc.min(axis=(1, 2)) >= -1e-7) & (dc.min(1) >= -1e-7)
+        for i, (det, lms) in enumerate(comps):
+            if not ok[i]:  # numerical trouble: the per-component path (Ryser, k-best fallback)
+                w[det] = association_weights(loglik[det], log_birth[det], log_clutter[det],
+                                             method=method, exact_max_size=exact_max_size,
+                                             k_best=k_best).weights
+                continue
+            w[np.ix_(det, lms)] = np.clip(wc[i, :, :len(lms)], 0.0, None)
+            dummy[det] = np.clip(dc[i], 0.0, None)
+            done[det] = True
+    if done.any():
+        share = np.exp(log_birth[done] - log_dummy[done])
+        w[done, m] = dummy[done] * share
+        w[done, m + 1] = dummy[done] * (1.0 - share)
+        w[done] /= w[done].sum(1, keepdims=True)
+    return w
 
 
 # ---------------------------------------------------------------------------------------------
@@ -380,3 +620,68 @@ def frame_log_likelihoods(pose, det_pos, det_cov, lm_pos, lm_cov, *, det_class_l
             loglik = loglik + sem
     return loglik, log_b, log_c
 
+
+
+def window_log_likelihoods(poses, det_pos, det_cov, lm_pos, lm_cov, *, lm_var=None,
+                           det_class_loglik=None, lm_class_logbelief=None,
+                           birth_density: float, clutter_density: float,
+                           gate_chi2: float = 13.82, use_semantics: bool = True,
+                           semantic_mode: str = "belief", semantic_temperature: float = 1.0,
+                           class_log_prior=None):
+    """:func:`frame_log_likelihoods` of the detections of several frames in one pass.
+
+    poses (N, 3): the pose of each detection's frame; det_pos (N, 2); det_cov (N, 2, 2); lm_pos
+    (M, 2); lm_cov (M, 2, 2); lm_var (N, M) or None: isotropic variance added to P_j for row n
+    (drift inflation, per frame); det_class_loglik (N, C) with NaN rows; lm_class_logbelief
+    (N, M, C) (the belief each row sees: per-frame cavity beliefs) or None (class prior).
+    Row n equals ``frame_log_likelihoods`` of its frame with covariances ``P_j + lm_var[n, j] I``
+    (2×2 algebra in closed form, no per-frame loop)."""
+    poses = np.asarray(poses, float).reshape(-1, 3)
+    det_pos = np.asarray(det_pos, float).reshape(-1, 2)
+    det_cov = np.asarray(det_cov, float).reshape(-1, 2, 2)
+    lm_pos = np.asarray(lm_pos, float).reshape(-1, 2)
+    lm_cov = np.asarray(lm_cov, float).reshape(-1, 2, 2)
+    k, m = len(det_pos), len(lm_pos)
+    c = np.cos(poses[:, 2])[:, None]
+    s = np.sin(poses[:, 2])[:, None]
+    dx = lm_pos[None, :, 0] - poses[:, 0:1]
+    dy = lm_pos[None, :, 1] - poses[:, 1:2]
+    r0 = det_pos[:, 0:1] - (c * dx + s * dy)  # innovation ν = s^p − R(θ)ᵀ(l − p)
+    r1 = det_pos[:, 1:2] - (c * dy - s * dx)
+    pa, pb, pd = lm_cov[None, :, 0, 0], lm_cov[None, :, 0, 1], lm_cov[None, :, 1, 1]
+    cc, ss, cs = c * c, s * s, c * s
+    s00 = cc * pa + 2 * cs * pb + ss * pd + det_cov[:, 0:1, 0]  # S = R_k + R(θ)ᵀ P R(θ)
+    s11 = ss * pa - 2 * cs * pb + cc * pd + det_cov[:, 1:2, 1]
+    s01 = (cc - ss) * pb + cs * (pd - pa) + det_cov[:, 0:1, 1]
+    if lm_var is not None:
+        s00 = s00 + lm_var
+        s11 = s11 + lm_var
+    det = s00 * s11 - s01 * s01
+    d2 = (s11 * r0 * r0 - 2 * s01 * r0 * r1 + s00 * r1 * r1) / det
+    loglik = -0.5 * d2 - 0.5 * np.log(det) - np.log(2 * np.pi)
+    loglik = np.where(d2 <= gate_chi2, loglik, -np.inf)
+    log_b = np.full(k, np.log(birth_density))
+    log_c = np.full(k, np.log(clutter_density))
+    if use_semantics and det_class_loglik is not None and k > 0:
+        ll = np.asarray(det_class_loglik, float).reshape(k, -1) * semantic_temperature
+        ncls = ll.shape[1]
+        has = ~np.any(np.isnan(ll), axis=1)
+        ll0 = np.where(has[:, None], ll, 0.0)
+        prior = (np.full(ncls, -np.log(ncls)) if class_log_prior is None
+                 else np.asarray(class_log_prior, float))
+        sem_new = np.where(has, _logsumexp(ll0 + prior[None], axis=1), 0.0)
+        log_b = log_b + sem_new
+        log_c = log_c + sem_new
+        if m > 0:
+            if lm_class_logbelief is None:
+                lb = np.broadcast_to(prior, (k, m, ncls))
+            else:
+                lb = np.asarray(lm_class_logbelief, float).reshape(k, m, ncls)
+            if semantic_mode == "belief":
+                sem = _logsumexp(ll0[:, None, :] + lb, axis=2)  # (N, M)
+            elif semantic_mode == "label":
+                sem = np.take_along_axis(ll0, np.argmax(lb, axis=2), axis=1)
+            else:
+                raise ValueError(f"semantic_mode must be 'belief' or 'label', got {semantic_mode!r}")
+            loglik = loglik + np.where(has[:, None], sem, 0.0)
+    return loglik, log_b, log_c

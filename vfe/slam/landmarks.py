@@ -136,6 +136,17 @@ class Landmark:
             self.class_logbelief = lb - np.logaddexp.reduce(lb)
         self.feature_mean = _vec("Landmark.feature_mean", self.feature_mean, allow_none=True)
 
+    @classmethod
+    def _trusted(cls, id, position, covariance, class_logbelief, feature_mean, n_obs, last_seen,
+                 created) -> Landmark:
+        """Construct without validation, from a mapper's own (already valid, normalised) arrays:
+        the mappers build every landmark of the map once or twice per step."""
+        lm = cls.__new__(cls)
+        lm.id, lm.position, lm.covariance = int(id), position, covariance
+        lm.class_logbelief, lm.feature_mean = class_logbelief, feature_mean
+        lm.n_obs, lm.last_seen, lm.created = n_obs, last_seen, created
+        return lm
+
     @property
     def class_belief(self) -> np.ndarray | None:
         """(C,) probabilities b(c)."""

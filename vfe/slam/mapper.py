@@ -20,6 +20,28 @@ the landmark without frame t's own contribution, so a detection does not vote fo
 :class:`MapperBase` holds everything that is not association (prediction, window bookkeeping,
 M-step, births, label/feature accumulation, marginalisation, pruning, timings); the baselines in
 :mod:`vfe.slam.baselines` only override :meth:`MapperBase._associate`.
+
+Per-step cost (the environment calls :meth:`MapperBase.step` once per frame, ≤ 10 landmarks,
+0–4 detections). Where the time went before (cProfile, env replay): ~55 % in
+``scipy.optimize.least_squares`` (≈1 ms fixed overhead per call, 2 calls per step), ~35 % in the
+E-step (one ``association_weights`` call per window frame and EM iteration, each with scipy's
+``connected_components`` and a Ryser permanent even for one-detection components), the rest in
+per-factor / per-landmark Python loops and 2×2 ``np.linalg`` calls. What it does now, each behind
+an :class:`EMConfig` flag whose default the benchmark shows is as good:
+
+* ``solver="gn"``: dense Levenberg–Marquardt on the normal equations with the analytic Jacobian,
+  warm-started (:func:`vfe.slam.optimise.solve_window_gn`; same optimum as scipy to ~1e-7);
+* ``batch_estep=True``: one vectorised likelihood pass over every detection of the frames being
+  associated, closed-form weights for one-detection components, the other exact components
+  batched through a subset DP (:func:`vfe.slam.association.association_weights_grouped`;
+  identical weights to the frame loop);
+* ``skip_empty_frames=True``: a frame without detections is prediction + window slide only;
+* always on (exact): cached per-frame factor blocks and R⁻¹, closed-form 2×2 inverses /
+  Cholesky factors, vectorised marginalisation / class evidence / feature means, and
+  :attr:`MapperBase.landmarks` built once per step.
+
+The per-step cost is bounded by the window (W poses, the landmarks seen in it), not by the
+episode: ``timings`` reports ``solve_variables`` per step (the benchmark's long-episode check).
 """
 
 from __future__ import annotations
@@ -29,10 +51,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .association import association_weights, frame_log_likelihoods
+from .association import (
+    association_weights,
+    association_weights_grouped,
+    frame_log_likelihoods,
+    window_log_likelihoods,
+)
 from .geometry import in_field_of_view, robot_to_world, se2_compose
 from .landmarks import Detection, Landmark, stack_detections
-from .optimise import WindowProblem, accumulate_class_evidence, solve_window, sqrt_information
+from .optimise import (
+    WindowProblem,
+    accumulate_class_evidence,
+    solve_window,
+    solve_window_gn,
+    sqrt_information,
+)
 
 
 @dataclass
@@ -63,7 +96,22 @@ class EMConfig:
     # confirmed, pruned if not re-observed); "birth": when w_birth ≥ birth_weight alone
     birth_rule: str = "unexplained"
     min_factor_weight: float = 1e-3  # detection factors with smaller weight are dropped
-    max_nfev: int = 20
+    max_nfev: int = 20  # most residual evaluations (scipy) / linearisations (gn) per M-step
+    # speed (the environment calls step() once per frame; see docs of each flag)
+    # solver: "gn" = Levenberg–Marquardt on the dense normal equations, warm-started
+    # (optimise.solve_window_gn, same optimum as "scipy" to ~1e-7, ~10-50× cheaper per call);
+    # "scipy" = scipy.optimize.least_squares TRF (optimise.solve_window), the reference
+    solver: str = "gn"
+    solver_tol: float = 1e-8  # relative step / cost-decrease tolerance of either solver
+    # skip_empty_frames: a frame without detections only predicts the pose (x_t = x_{t-1} ⊕ u_t)
+    # and slides the window; no E-step and no M-step (which would only re-fit the window after
+    # the marginalisation of its oldest frame: a small shift, caught up at the next detection).
+    # False: run the full EM on every frame.
+    skip_empty_frames: bool = True
+    # batch_estep: associate all frames of an EM iteration in one vectorised pass (likelihoods
+    # of every window detection against every landmark at once, closed-form weights for
+    # one-detection components); exactly the per-frame E-step, only faster. False: frame loop.
+    batch_estep: bool = True
     drift_inflation: bool = True  # inflate P_j by the odometry drift since l_j was last seen
     drift_max_steps: int = 100
     # landmark management
@@ -89,6 +137,10 @@ class EMConfig:
                              f"got {self.semantic_mode!r}")
         if self.association_method not in ("auto", "exact", "kbest", "brute"):
             raise ValueError(f"EMConfig.association_method invalid: {self.association_method!r}")
+        if self.solver not in ("gn", "scipy"):
+            raise ValueError(f"EMConfig.solver must be 'gn' or 'scipy', got {self.solver!r}")
+        if not self.solver_tol > 0:
+            raise ValueError(f"EMConfig.solver_tol must be > 0, got {self.solver_tol}")
         for name in ("em_iterations", "window", "exact_max_size", "k_best", "max_nfev"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"EMConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -108,6 +160,7 @@ class _Track:
     last_seen: int
     prior_info: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
     prior_mean: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    prior_sqrt: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))  # Lᵀ, LᵀL = prior_info
     out_class: np.ndarray | None = None  # class evidence of marginalised frames
     out_feat: np.ndarray | None = None  # Σ w μ of marginalised frames
     out_feat_w: float = 0.0
@@ -127,6 +180,46 @@ class _Frame:
     feat: np.ndarray | None  # (K, D)
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     w: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    rinv: np.ndarray | None = None  # (K, 2, 2) R_k⁻¹
+    ll0: np.ndarray | None = None  # (K, C) class log-likelihoods with NaN rows -> 0
+    feat0: np.ndarray | None = None  # (K, D) features with NaN rows -> 0
+    feat_ok: np.ndarray | None = None  # (K,) bool, the detection has a feature
+    factor_cache: tuple | None = None  # (w, ids, factors) of MapperBase._frame_factors
+
+
+def _inv2(a: np.ndarray) -> np.ndarray:
+    """Inverse of a stack (..., 2, 2) of 2×2 matrices in closed form."""
+    det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    out = np.empty_like(a)
+    out[..., 0, 0] = a[..., 1, 1]
+    out[..., 1, 1] = a[..., 0, 0]
+    out[..., 0, 1] = -a[..., 0, 1]
+    out[..., 1, 0] = -a[..., 1, 0]
+    return out / det[..., None, None]
+
+
+def _rotate_cov(theta, a: np.ndarray) -> np.ndarray:
+    """R(θ) a R(θ)ᵀ for a stack (n, 2, 2) and angles θ (n,) or a scalar."""
+    c, s = np.cos(theta), np.sin(theta)
+    r = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    return r @ a @ np.swapaxes(r, -1, -2)
+
+
+def _prior_sqrt_info(info: np.ndarray) -> np.ndarray:
+    """Upper Cholesky factors Lᵀ (Lᵀ L = Λ) of a stack (n, 2, 2) of landmark prior informations,
+    in closed form; zeros where Λ has zero trace (no prior)."""
+    a = info[:, 0, 0] + 1e-12
+    b = info[:, 0, 1]
+    d = info[:, 1, 1] + 1e-12
+    has = (info[:, 0, 0] + info[:, 1, 1]) > 0
+    l00 = np.sqrt(np.where(has, a, 1.0))
+    l10 = b / l00
+    l11 = np.sqrt(np.maximum(d - l10 * l10, 0.0))
+    out = np.zeros_like(info)
+    out[:, 0, 0] = np.where(has, l00, 0.0)
+    out[:, 0, 1] = np.where(has, l10, 0.0)
+    out[:, 1, 1] = np.where(has, l11, 0.0)
+    return out
 
 
 def _validate_pose(name, v):
@@ -162,6 +255,8 @@ class MapperBase:
         self._oldest_prior = (pose0.copy(), np.diag(1.0 / np.asarray(self.config.pose0_sigma)))
         self._timings: list[dict] = []
         self._last_assignment: list[int] = []
+        self._lm_cache = None
+        self._odo_sqrt_info = np.diag(1.0 / np.asarray(self.config.odometry_sigma, dtype=float))
 
     def step(self, odometry, detections: list[Detection]) -> None:
         """Process one keyframe: odometry (dx, dy, dyaw) in the previous robot frame, detections."""
@@ -179,11 +274,21 @@ class MapperBase:
         k = len(z)
         frame = _Frame(self._t, odometry, z, cov, sqrt_information(cov) if k else cov.copy(), ll,
                        feat, np.zeros(0, dtype=np.int64), np.tile([[0.0, 1.0]], (k, 1)))
+        if k:
+            frame.rinv = _inv2(cov)
+            if ll is not None:
+                frame.ll0 = np.where(np.isnan(ll), 0.0, ll)
+            if feat is not None:
+                frame.feat_ok = ~np.any(np.isnan(feat), axis=1)
+                frame.feat0 = np.where(frame.feat_ok[:, None], feat, 0.0)
         self._window.append(frame)
+        self._lm_cache = None
         if len(self._window) > self.config.window:
             self._marginalise(self._window.pop(0))
-        self._timing = {"e_step_ms": 0.0, "m_step_ms": 0.0}
-        self._process(frame)
+        self._timing = {"e_step_ms": 0.0, "m_step_ms": 0.0, "solves": 0, "solve_variables": 0,
+                        "solve_iterations": 0, "associated_frames": 0}
+        if k or not self.config.skip_empty_frames:
+            self._process(frame)
         self._bookkeeping(frame)
         self._timing["total_ms"] = 1e3 * (time.perf_counter() - t0)
         self._timings.append(self._timing)
@@ -199,14 +304,28 @@ class MapperBase:
 
     @property
     def landmarks(self) -> list[Landmark]:
-        ev = self._class_evidence()
-        out = []
-        for tid, tr in self._tracks.items():
+        """Snapshot of the map (fresh objects; the arrays are computed once per step)."""
+        if self._lm_cache is None:
+            ids = np.array(list(self._tracks), dtype=np.int64)
+            order = np.argsort(ids, kind="stable")
+            sorted_ids = ids[order]
+            ev = self._class_evidence_array(sorted_ids)
             lb = None
-            if tid in ev:
-                lb = ev[tid] + self._class_log_prior()
-            fm = self._feature_mean(tr)
-            out.append(Landmark(tid, tr.pos, tr.cov, lb, fm, tr.n_obs, tr.last_seen, tr.created))
+            if ev is not None:
+                lb = ev + self._class_log_prior()[None]
+                lb = lb - np.logaddexp.reduce(lb, axis=1, keepdims=True)
+            fm = self._feature_means(sorted_ids)
+            rows = np.empty(len(ids), dtype=np.int64)
+            rows[order] = np.arange(len(ids))
+            self._lm_cache = (ids, rows, lb, fm)
+        ids, rows, lb, fm = self._lm_cache
+        out = []
+        for tid, r in zip(ids.tolist(), rows.tolist()):
+            tr = self._tracks[tid]
+            out.append(Landmark._trusted(
+                tid, tr.pos.copy(), tr.cov.copy(), None if lb is None else lb[r].copy(),
+                None if fm is None or fm[1][r] <= 0 else fm[0][r] / fm[1][r], tr.n_obs,
+                tr.last_seen, tr.created))
         return out
 
     def landmark_positions(self, confirmed_only: bool = False) -> dict[int, np.ndarray]:
@@ -222,7 +341,10 @@ class MapperBase:
 
     @property
     def timings(self) -> list[dict]:
-        """Per-step timings (ms): e_step_ms, m_step_ms, total_ms."""
+        """Per-step timings (ms): e_step_ms, m_step_ms, total_ms; and problem sizes: solves
+        (M-steps run), solve_variables (variables of the last M-step's least squares, 0 if none),
+        solve_iterations (linearisations / residual evaluations, summed), associated_frames
+        (frames associated, summed over EM iterations)."""
         return list(self._timings)
 
     @property
@@ -242,17 +364,23 @@ class MapperBase:
         return False
 
     # -- EM loop ----------------------------------------------------------------------------------
+    def _associate_frames(self, frames: list, ids: np.ndarray) -> None:
+        """E-step of ``frames`` (all with detections) against the tracks ``ids``: sets f.ids, f.w.
+        Default: :meth:`_associate` frame by frame, with the class evidence before any update."""
+        class_ev = self._class_evidence()
+        for f in frames:
+            f.w = self._associate(f, ids, class_ev)
+            f.ids = ids
+
     def _process(self, frame: _Frame) -> None:
         for it in range(self._iterations()):
             targets = self._window if (it > 0 and self._reassociate()) else [frame]
             t0 = time.perf_counter()
             ids = np.array(sorted(self._tracks), dtype=np.int64)
-            class_ev = self._class_evidence()
-            for f in targets:
-                if len(f.z) == 0:
-                    continue
-                w = self._associate(f, ids, class_ev)
-                f.ids, f.w = ids, w
+            targets = [f for f in targets if len(f.z)]
+            if targets:
+                self._associate_frames(targets, ids)
+                self._timing["associated_frames"] += len(targets)
             self._births(frame)
             self._timing["e_step_ms"] += 1e3 * (time.perf_counter() - t0)
             t0 = time.perf_counter()
@@ -266,17 +394,24 @@ class MapperBase:
         ``n (σ_x² + σ_y²)/2 + n (d σ_θ)²`` (isotropic, d = distance from the robot). The marginalised
         landmark priors ignore the pose–landmark correlation, so without this term a landmark met
         again after a loop looks far more certain relative to the robot than it is."""
-        pos = np.array([self._tracks[i].pos for i in ids]).reshape(-1, 2)
-        cov = np.array([self._tracks[i].cov for i in ids]).reshape(-1, 2, 2)
-        cfg = self.config
-        if frame is not None and cfg.drift_inflation and len(ids):
-            sx, sy, sth = np.asarray(cfg.odometry_sigma, dtype=float)
-            n = np.array([min(max(frame.t - self._tracks[i].last_seen, 0), cfg.drift_max_steps)
-                          for i in ids], dtype=float)
-            d2 = np.sum((pos - self._poses[frame.t][:2]) ** 2, axis=1)
-            var = n * (0.5 * (sx**2 + sy**2) + d2 * sth**2)
+        trs = [self._tracks[int(i)] for i in ids]
+        pos = np.array([t.pos for t in trs]).reshape(-1, 2)
+        cov = np.array([t.cov for t in trs]).reshape(-1, 2, 2)
+        if frame is not None and self.config.drift_inflation and len(ids):
+            last = np.array([t.last_seen for t in trs], dtype=float)
+            var = self._drift_variance(pos, last, np.array([frame.t]),
+                                       self._poses[frame.t][None, :2])[0]
             cov = cov + var[:, None, None] * np.eye(2)[None]
         return pos, cov
+
+    def _drift_variance(self, pos, last_seen, t, xy) -> np.ndarray:
+        """Drift variance (R, M) of the tracks at ``pos`` (M, 2), last seen at ``last_seen`` (M,),
+        seen from frames at steps ``t`` (R,) and robot positions ``xy`` (R, 2)."""
+        cfg = self.config
+        sx, sy, sth = np.asarray(cfg.odometry_sigma, dtype=float)
+        n = np.clip(np.asarray(t, float)[:, None] - last_seen[None], 0, cfg.drift_max_steps)
+        d2 = ((pos[None, :, 0] - xy[:, 0:1]) ** 2 + (pos[None, :, 1] - xy[:, 1:2]) ** 2)
+        return n * (0.5 * (sx**2 + sy**2) + d2 * sth**2)
 
     def _births(self, frame: _Frame) -> None:
         if len(frame.z) == 0:
@@ -305,68 +440,88 @@ class MapperBase:
         frame.w = w
 
     # -- M-step -----------------------------------------------------------------------------------
+    def _frame_factors(self, f: _Frame):
+        """Detection factors of a frame for the M-step, cached until its weights change:
+        (track id (F,), z (F, 2), sqrt(w)·W (F, 2, 2), track ids of the columns with a factor (J,),
+        Σ_k w_kj R_k⁻¹ of those columns in the robot frame (J, 2, 2))."""
+        c = f.factor_cache
+        if c is not None and c[0] is f.w and c[1] is f.ids:
+            return c[2]
+        nid = len(f.ids)
+        out = None
+        if len(f.z) and nid:
+            wl = f.w[:, :nid]
+            ok = wl >= self.config.min_factor_weight
+            kk, jj = np.nonzero(ok)
+            if len(kk):
+                cols = np.flatnonzero(ok.any(axis=0))  # == columns with max w ≥ min_factor_weight
+                out = (f.ids[jj], f.z[kk], np.sqrt(wl[kk, jj])[:, None, None] * f.sqrt_info[kk],
+                       f.ids[cols], np.einsum("kj,kab->jab", wl[:, cols], f.rinv))
+        f.factor_cache = (f.w, f.ids, out)
+        return out
+
     def _m_step(self) -> None:
         cfg = self.config
         frames = self._window
-        fp, fl, fz, fs = [], [], [], []
-        lm_index: dict[int, int] = {}
-        for pi, f in enumerate(frames):
-            if len(f.z) == 0 or len(f.ids) == 0:
+        ft, fz, fs, ct, ca, nfac, ncol = [], [], [], [], [], [], []
+        for f in frames:
+            fac = self._frame_factors(f)
+            if fac is None:
+                nfac.append(0)
+                ncol.append(0)
                 continue
-            wl = f.w[:, :len(f.ids)]
-            kk, jj = np.nonzero(wl >= cfg.min_factor_weight)
-            for k, j in zip(kk, jj):
-                tid = int(f.ids[j])
-                if tid not in self._tracks:
-                    continue
-                li = lm_index.setdefault(tid, len(lm_index))
-                fp.append(pi)
-                fl.append(li)
-                fz.append(f.z[k])
-                fs.append(np.sqrt(wl[k, j]) * f.sqrt_info[k])
+            ft.append(fac[0])
+            fz.append(fac[1])
+            fs.append(fac[2])
+            ct.append(fac[3])
+            ca.append(fac[4])
+            nfac.append(len(fac[0]))
+            ncol.append(len(fac[3]))
+        if not ft:
+            return
         p = len(frames)
-        poses0 = np.array([self._poses[f.t] for f in frames])
-        lm_ids = sorted(lm_index, key=lm_index.get)
+        fp = np.repeat(np.arange(p), nfac)
+        cf = np.repeat(np.arange(p), ncol)
+        ft = np.concatenate(ft)
+        lm_ids, fl = np.unique(ft, return_inverse=True)
         nl = len(lm_ids)
-        lm0 = np.array([self._tracks[i].pos for i in lm_ids]).reshape(nl, 2)
-        prior_mean = np.array([self._tracks[i].prior_mean for i in lm_ids]).reshape(nl, 2)
-        prior_si = np.zeros((nl, 2, 2))
-        for a, i in enumerate(lm_ids):
-            info = self._tracks[i].prior_info
-            if np.trace(info) > 0:
-                prior_si[a] = np.linalg.cholesky(info + 1e-12 * np.eye(2)).T
+        trs = [self._tracks[int(i)] for i in lm_ids]
+        lm0 = np.array([t.pos for t in trs]).reshape(nl, 2)
+        prior_mean = np.array([t.prior_mean for t in trs]).reshape(nl, 2)
+        pinfo = np.array([t.prior_info for t in trs]).reshape(nl, 2, 2)
+        psqrt = np.array([t.prior_sqrt for t in trs]).reshape(nl, 2, 2)
+        poses0 = np.array([self._poses[f.t] for f in frames])
         odo = np.array([f.odom for f in frames[1:]]).reshape(p - 1, 3)
         pr = WindowProblem(
             poses=poses0, pose_prior_mean=self._oldest_prior[0],
             pose_prior_sqrt_info=self._oldest_prior[1], odometry=odo,
-            odometry_sqrt_info=np.diag(1.0 / np.asarray(cfg.odometry_sigma, dtype=float)),
-            landmarks=lm0, landmark_prior_mean=prior_mean, landmark_prior_sqrt_info=prior_si,
-            factor_pose=np.array(fp, dtype=np.int64), factor_landmark=np.array(fl, dtype=np.int64),
-            factor_z=np.array(fz).reshape(-1, 2), factor_sqrt_info=np.array(fs).reshape(-1, 2, 2))
-        poses, lms, _ = solve_window(pr, max_nfev=cfg.max_nfev)
+            odometry_sqrt_info=self._odo_sqrt_info,
+            landmarks=lm0, landmark_prior_mean=prior_mean,
+            landmark_prior_sqrt_info=psqrt, factor_pose=fp,
+            factor_landmark=fl.astype(np.int64), factor_z=np.concatenate(fz).reshape(-1, 2),
+            factor_sqrt_info=np.concatenate(fs).reshape(-1, 2, 2))
+        if cfg.solver == "gn":
+            poses, lms, res = solve_window_gn(pr, max_iterations=cfg.max_nfev, tol=cfg.solver_tol)
+            iters = res.iterations
+        else:
+            poses, lms, res = solve_window(pr, max_nfev=cfg.max_nfev, tol=cfg.solver_tol)
+            iters = int(res.nfev)
+        self._timing["solves"] += 1
+        self._timing["solve_variables"] = 3 * p + 2 * nl
+        self._timing["solve_iterations"] += iters
         for f, x in zip(frames, poses):
             self._poses[f.t] = x
         # landmark positions and covariances P_j = (Λ_prior + Σ w H_tᵀ R⁻¹ H_t)⁻¹
-        info = {i: self._tracks[i].prior_info.copy() for i in lm_ids}
-        for f in frames:
-            if len(f.z) == 0 or len(f.ids) == 0:
-                continue
-            th = self._poses[f.t][2]
-            c, s = np.cos(th), np.sin(th)
-            r = np.array([[c, -s], [s, c]])
-            rinv = np.linalg.inv(f.cov)  # (K, 2, 2)
-            for j, tid in enumerate(f.ids):
-                tid = int(tid)
-                if tid in info:
-                    wj = f.w[:, j]
-                    if wj.max() >= cfg.min_factor_weight:
-                        info[tid] += r @ np.einsum("k,kab->ab", wj, rinv) @ r.T
-        for a, i in enumerate(lm_ids):
-            tr = self._tracks[i]
-            tr.pos = lms[a]
-            if np.linalg.det(info[i]) > 1e-12:
-                tr.cov = np.linalg.inv(info[i])
-                tr.cov = 0.5 * (tr.cov + tr.cov.T)
+        rot = _rotate_cov(poses[cf, 2], np.concatenate(ca))
+        info = pinfo.copy()
+        np.add.at(info, np.searchsorted(lm_ids, np.concatenate(ct)), rot)
+        det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] * info[:, 1, 0]
+        cov = _inv2(info)
+        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        for a_, tr in enumerate(trs):
+            tr.pos = lms[a_]
+            if det[a_] > 1e-12:
+                tr.cov = cov[a_]
 
     # -- bookkeeping ------------------------------------------------------------------------------
     def _class_log_prior(self) -> np.ndarray:
@@ -384,60 +539,92 @@ class MapperBase:
             out[int(tid)] = ev[j]
         return out
 
+    @staticmethod
+    def _columns(ids: np.ndarray, f: _Frame):
+        """Rows of ``f.ids`` in the sorted track ids ``ids`` and a mask of those present."""
+        if len(ids) == 0:
+            return np.zeros(len(f.ids), dtype=np.int64), np.zeros(len(f.ids), dtype=bool)
+        rows = np.minimum(np.searchsorted(ids, f.ids), len(ids) - 1)
+        return rows, ids[rows] == f.ids
+
+    def _class_evidence_array(self, ids: np.ndarray, skip: _Frame | None = None):
+        """(M, C) Σ_{t,k} w_kj log p_ψ(μ_k | c) of the tracks ``ids`` (sorted), marginalised + window
+        frames (without ``skip``), or None before any class log-likelihood was seen."""
+        if self._n_classes is None:
+            return None
+        ev = np.zeros((len(ids), self._n_classes))
+        for r, tid in enumerate(ids.tolist()):
+            oc = self._tracks[tid].out_class
+            if oc is not None:
+                ev[r] = oc
+        for f in self._window:
+            if f is skip or f.ll0 is None or len(f.ids) == 0:
+                continue
+            rows, ok = self._columns(ids, f)
+            e = f.w[:, :len(f.ids)].T @ f.ll0
+            ev[rows[ok]] += e[ok]
+        return ev
+
     def _class_evidence(self) -> dict:
         """Σ_{t,k} w_kj log p_ψ(μ_k | c) for every track (marginalised + window frames)."""
         if self._n_classes is None:
             return {}
-        ev = {tid: (tr.out_class.copy() if tr.out_class is not None else np.zeros(self._n_classes))
-              for tid, tr in self._tracks.items()}
-        for f in self._window:
-            for tid, e in self._frame_class_evidence(f).items():
-                if tid in ev:
-                    ev[tid] += e
-        return ev
+        ids = np.array(sorted(self._tracks), dtype=np.int64)
+        ev = self._class_evidence_array(ids)
+        return {tid: ev[r] for r, tid in enumerate(ids.tolist())}
 
-    def _feature_mean(self, tr: _Track):
+    def _feature_means(self, ids: np.ndarray):
+        """(Σ w μ (M, D), Σ w (M,)) of the tracks ``ids`` (sorted), or None without features."""
         if self._feature_dim is None:
             return None
-        s = tr.out_feat.copy() if tr.out_feat is not None else np.zeros(self._feature_dim)
-        wsum = tr.out_feat_w
+        fs = np.zeros((len(ids), self._feature_dim))
+        fw = np.zeros(len(ids))
+        for r, tid in enumerate(ids.tolist()):
+            tr = self._tracks[tid]
+            if tr.out_feat is not None:
+                fs[r] = tr.out_feat
+            fw[r] = tr.out_feat_w
         for f in self._window:
-            if f.feat is None or len(f.ids) == 0:
+            if f.feat0 is None or len(f.ids) == 0:
                 continue
-            hit = np.flatnonzero(f.ids == tr.id)
-            if len(hit) == 0:
-                continue
-            w = f.w[:, hit[0]]
-            ok = ~np.any(np.isnan(f.feat), axis=1)
-            s += (w[ok, None] * f.feat[ok]).sum(0)
-            wsum += float(w[ok].sum())
-        return s / wsum if wsum > 0 else None
+            rows, ok = self._columns(ids, f)
+            w = f.w[:, :len(f.ids)] * f.feat_ok[:, None]
+            fs[rows[ok]] += (w.T @ f.feat0)[ok]
+            fw[rows[ok]] += w.sum(0)[ok]
+        return fs, fw
+
+    def _feature_mean(self, tr: _Track):
+        fm = self._feature_means(np.array([tr.id], dtype=np.int64))
+        if fm is None or fm[1][0] <= 0:
+            return None
+        return fm[0][0] / fm[1][0]
 
     def _marginalise(self, f: _Frame) -> None:
         """Fold a frame leaving the window into per-landmark priors and accumulators."""
         if len(f.z) and len(f.ids):
-            th = self._poses[f.t][2]
-            c, s = np.cos(th), np.sin(th)
-            r = np.array([[c, -s], [s, c]])
-            rinv = np.linalg.inv(f.cov)
-            ev = self._frame_class_evidence(f)
-            for j, tid in enumerate(f.ids):
-                tr = self._tracks.get(int(tid))
-                if tr is None:
-                    continue
-                wj = f.w[:, j]
-                if wj.sum() < self.config.min_factor_weight:
-                    continue
-                tr.prior_info = tr.prior_info + r @ np.einsum("k,kab->ab", wj, rinv) @ r.T
-                tr.prior_mean = tr.pos.copy()
-                tr.out_w += float(wj.sum())
-                if tr.id in ev:
-                    tr.out_class = ev[tr.id] + (tr.out_class if tr.out_class is not None else 0.0)
-                if f.feat is not None:
-                    ok = ~np.any(np.isnan(f.feat), axis=1)
-                    fs = (wj[ok, None] * f.feat[ok]).sum(0)
-                    tr.out_feat = fs if tr.out_feat is None else tr.out_feat + fs
-                    tr.out_feat_w += float(wj[ok].sum())
+            nid = len(f.ids)
+            wl = f.w[:, :nid]
+            wsum = wl.sum(0)
+            cols = np.flatnonzero(wsum >= self.config.min_factor_weight)
+            cols = [j for j in cols.tolist() if int(f.ids[j]) in self._tracks]
+            if cols:
+                info = _rotate_cov(self._poses[f.t][2],
+                                   np.einsum("kj,kab->jab", wl[:, cols], f.rinv))
+                ev = wl[:, cols].T @ f.ll0 if f.ll0 is not None else None
+                if f.feat0 is not None:
+                    wf = wl[:, cols] * f.feat_ok[:, None]
+                    fsum, fw = wf.T @ f.feat0, wf.sum(0)
+                for a, j in enumerate(cols):
+                    tr = self._tracks[int(f.ids[j])]
+                    tr.prior_info = tr.prior_info + info[a]
+                    tr.prior_sqrt = _prior_sqrt_info(tr.prior_info[None])[0]
+                    tr.prior_mean = tr.pos.copy()
+                    tr.out_w += float(wsum[j])
+                    if ev is not None:
+                        tr.out_class = ev[a] + (tr.out_class if tr.out_class is not None else 0.0)
+                    if f.feat0 is not None:
+                        tr.out_feat = fsum[a] if tr.out_feat is None else tr.out_feat + fsum[a]
+                        tr.out_feat_w += float(fw[a])
         oldest = self._window[0]
         sig = np.asarray(self.config.window_prior_sigma, dtype=float)
         self._oldest_prior = (self._poses[oldest.t].copy(), np.diag(1.0 / sig))
@@ -447,8 +634,10 @@ class MapperBase:
         # observation counts over the window + marginalised
         win_w: dict[int, float] = {}
         for f in self._window:
-            for j, tid in enumerate(f.ids):
-                win_w[int(tid)] = win_w.get(int(tid), 0.0) + float(f.w[:, j].sum())
+            if len(f.ids) == 0:
+                continue
+            for tid, ws in zip(f.ids.tolist(), f.w[:, :len(f.ids)].sum(0).tolist()):
+                win_w[tid] = win_w.get(tid, 0.0) + ws
         for tid, tr in self._tracks.items():
             tr.n_obs = tr.out_w + win_w.get(tid, 0.0)
         # hard assignment of the new frame
@@ -523,6 +712,7 @@ class MapperBase:
             ta.prior_mean = np.linalg.solve(pinfo, ta.prior_info @ ta.prior_mean
                                             + tb.prior_info @ tb.prior_mean)
         ta.prior_info = pinfo
+        ta.prior_sqrt = _prior_sqrt_info(pinfo[None])[0]
         for attr in ("out_class", "out_feat"):
             va, vb = getattr(ta, attr), getattr(tb, attr)
             setattr(ta, attr, vb if va is None else (va if vb is None else va + vb))
@@ -579,6 +769,56 @@ class SemanticEMMapper(MapperBase):
         if not self.config.use_semantics or a not in class_ev or b not in class_ev:
             return True
         return int(np.argmax(class_ev[a])) == int(np.argmax(class_ev[b]))
+
+    def _associate_frames(self, frames: list, ids: np.ndarray) -> None:
+        if not self.config.batch_estep:
+            return super()._associate_frames(frames, ids)
+        cfg = self.config
+        m = len(ids)
+        trs = [self._tracks[int(i)] for i in ids]
+        pos = np.array([t.pos for t in trs]).reshape(m, 2)
+        cov = np.array([t.cov for t in trs]).reshape(m, 2, 2)
+        nk = [len(f.z) for f in frames]
+        group = np.repeat(np.arange(len(frames)), nk)
+        fposes = np.array([self._poses[f.t] for f in frames])
+        z = np.concatenate([f.z for f in frames])
+        dcov = np.concatenate([f.cov for f in frames])
+        lm_var = None
+        if cfg.drift_inflation and m:
+            last = np.array([t.last_seen for t in trs], dtype=float)
+            lm_var = self._drift_variance(pos, last, np.array([f.t for f in frames]),
+                                          fposes[:, :2])[group]
+        det_ll = belief = prior = None
+        if cfg.use_semantics and self._n_classes is not None and any(
+                f.ll is not None for f in frames):
+            c = self._n_classes
+            det_ll = np.concatenate([f.ll if f.ll is not None else np.full((len(f.z), c), np.nan)
+                                     for f in frames])
+            prior = self._class_log_prior()
+            if m:
+                ev = self._class_evidence_array(ids)
+                cav = np.broadcast_to(ev, (len(frames), m, c)).copy()
+                for i, f in enumerate(frames):  # cavity: remove this frame's own votes
+                    if f.ll0 is not None and len(f.ids):
+                        rows, ok = self._columns(ids, f)
+                        cav[i, rows[ok]] -= (f.w[:, :len(f.ids)].T @ f.ll0)[ok]
+                cav += prior
+                cav -= np.logaddexp.reduce(cav, axis=2, keepdims=True)
+                belief = cav[group]
+        loglik, lb, lc = window_log_likelihoods(
+            fposes[group], z, dcov, pos, cov, lm_var=lm_var, det_class_loglik=det_ll,
+            lm_class_logbelief=belief, birth_density=cfg.birth_density,
+            clutter_density=cfg.clutter_density, gate_chi2=cfg.gate_chi2,
+            use_semantics=cfg.use_semantics, semantic_mode=cfg.semantic_mode,
+            semantic_temperature=cfg.semantic_temperature,
+            class_log_prior=None if cfg.class_log_prior is None else prior)
+        w = association_weights_grouped(loglik, lb, lc, group, method=cfg.association_method,
+                                        exact_max_size=cfg.exact_max_size, k_best=cfg.k_best)
+        start = 0
+        for f, k in zip(frames, nk):
+            f.w = w[start:start + k]
+            f.ids = ids
+            start += k
 
     def _associate(self, frame: _Frame, ids: np.ndarray, class_ev: dict) -> np.ndarray:
         cfg = self.config

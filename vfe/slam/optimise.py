@@ -30,10 +30,19 @@ because SciPy's grouped differencing has a large per-call overhead at this probl
 the problem a GTSAM/iSAM2 back-end would solve (analytic Jacobians, incremental elimination),
 but GTSAM is not a dependency-free installable wheel here, while SciPy already is a dependency of
 the library; for a window of ~10 poses and ~20 landmarks a batch solve takes milliseconds.
+
+:func:`solve_window_gn` is the mapper's default solver (``EMConfig.solver="gn"``): Levenberg–
+Marquardt on the dense normal equations ``(JᵀJ + λ diag(JᵀJ)) δ = −Jᵀr`` with the same analytic
+Jacobian, written into a dense matrix whose sparsity pattern (index arrays) is computed once per
+solve. A window has at most ``3W + 2L`` ≈ 50 variables, so the dense solve costs microseconds and
+the whole call is a few dozen NumPy operations per iteration instead of ``least_squares``'
+~1 ms fixed overhead; warm-started from the previous estimates it converges in 1–3 iterations.
+It reaches the same optimum as :func:`solve_window` (tests: random windows, 1e-7).
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -202,6 +211,194 @@ def solve_window(pr: WindowProblem, max_nfev: int = 30, tol: float = 1e-8,
     poses = res.x[:3 * p].reshape(p, 3).copy()
     poses[:, 2] = wrap_angle(poses[:, 2])
     return poses, res.x[3 * p:].reshape(-1, 2).copy(), res
+
+
+_COL3 = np.arange(3)[:, None]
+_COL2 = np.arange(2)[:, None]
+_ROW2 = np.arange(2)[None, :]
+_ROW3 = np.arange(3)[None, :]
+
+
+@functools.lru_cache(maxsize=64)
+def _odometry_gather(p: int) -> np.ndarray:
+    """(6, p − 1) gather indices of the odometry factors (pose t−1 → pose t)."""
+    a = 3 * np.arange(p - 1)
+    out = np.stack([a, a + 1, a + 2, a + 3, a + 4, a + 5])
+    out.flags.writeable = False
+    return out
+
+
+class _GNStructure:
+    """Index arrays of the dense Jacobian of one window (they depend on the graph, not on x).
+
+    Odometry and detection factors are linearised together: both are ``R(θ_a)ᵀ(q − p_a)`` for a
+    pose a and a point q (the next pose's position, or a landmark), completed for odometry by the
+    heading difference ``θ_b − θ_a``. Every such factor gets a 3-vector error
+    ``e = (h − z_xy, wrap(θ_b − θ_a − z_θ))`` and a 3×3 square-root information (a detection's
+    third row and column are zero, and its θ_b slot points at a scratch column), so one gather,
+    one ``stack`` and one batched matmul give all residuals and Jacobian blocks."""
+
+    def __init__(self, pr: WindowProblem):
+        p, nl = len(pr.poses), len(pr.landmarks)
+        self.p, self.nl = p, nl
+        self.nv = nv = 3 * p + 2 * nl
+        nc = nv + 1  # + scratch column
+        lp_sqrt = np.asarray(pr.landmark_prior_sqrt_info, float).reshape(nl, 2, 2)
+        self.lp = np.flatnonzero(np.abs(lp_sqrt).reshape(nl, 4).sum(1) > 0)
+        fp = np.asarray(pr.factor_pose, dtype=np.int64).reshape(-1)
+        fl = np.asarray(pr.factor_landmark, dtype=np.int64).reshape(-1)
+        no, nlp, nf = p - 1, len(self.lp), len(fp)
+        self.n = n = no + nf
+        # gather indices into x, rows (p_ax, p_ay, θ_a, q_x, q_y, θ_b); detections: θ_b = θ_a
+        idx = np.empty((6, n), dtype=np.int64)
+        idx[:, :no] = _odometry_gather(p)
+        if nf:
+            idx[0:3, no:] = 3 * fp + _COL3
+            idx[3:5, no:] = 3 * p + 2 * fl + _COL2
+            idx[5, no:] = idx[2, no:]
+        self.idx = idx
+        z = np.zeros((n, 3))
+        z[:no] = np.asarray(pr.odometry, float).reshape(no, 3)
+        z[no:, :2] = np.asarray(pr.factor_z, float).reshape(nf, 2)
+        self.z = z
+        sq = np.zeros((n, 3, 3))
+        sq[:no] = np.asarray(pr.odometry_sqrt_info, float)
+        sq[no:, :2, :2] = np.asarray(pr.factor_sqrt_info, float).reshape(nf, 2, 2)
+        self.sq = sq
+        self.r_lp = 3
+        self.r_f = 3 + 2 * nlp
+        self.nr = self.r_f + 3 * n
+        j0 = np.zeros((self.nr, nc))
+        j0[0:3, 0:3] = pr.pose_prior_sqrt_info
+        self.lp_sqrt = lp_sqrt[self.lp]
+        if nlp:
+            rr = 3 + 2 * np.arange(nlp)[:, None, None] + _COL2[None]
+            j0[rr, 3 * p + 2 * self.lp[:, None, None] + _ROW2[None]] = self.lp_sqrt
+        self.j0 = j0
+        cols = idx.T.copy()
+        cols[no:, 5] = nv  # scratch
+        rows = self.r_f + 3 * np.arange(n)[:, None] + _ROW3  # (n, 3)
+        self.flat = (rows[:, :, None] * nc + cols[:, None, :]).ravel()
+        self.zeros = np.zeros(n)
+        self.ones = np.ones(n)
+        self.lp_mean = np.asarray(pr.landmark_prior_mean, float).reshape(nl, 2)[self.lp]
+        self.prior_mean = np.asarray(pr.pose_prior_mean, float)
+        self.prior_si = np.asarray(pr.pose_prior_sqrt_info, float)
+
+    def residuals(self, x, jacobian: bool = True):
+        """r (nr,) and, with ``jacobian``, the dense J (nr, nv + 1) (last column: scratch, not a
+        variable) of the window cost at x; ½‖r‖² equals the cost of :func:`_residuals`."""
+        p = self.p
+        r = np.empty(self.nr)
+        e0 = x[:3] - self.prior_mean
+        e0[2] = (e0[2] + np.pi) % (2.0 * np.pi) - np.pi
+        r[0:3] = self.prior_si @ e0
+        if len(self.lp):
+            e = x[3 * p:].reshape(-1, 2)[self.lp] - self.lp_mean
+            r[self.r_lp:self.r_f] = np.einsum("lab,lb->la", self.lp_sqrt, e).ravel()
+        if self.n == 0:
+            return r, (self.j0.copy() if jacobian else None)
+        v = x[self.idx]
+        c, s = np.cos(v[2]), np.sin(v[2])
+        dx, dy = v[3] - v[0], v[4] - v[1]
+        h0 = c * dx + s * dy
+        h1 = c * dy - s * dx
+        e = np.stack([h0, h1, v[5] - v[2]], axis=1) - self.z
+        e[:, 2] = (e[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+        r[self.r_f:] = (self.sq @ e[:, :, None]).ravel()
+        if not jacobian:
+            return r, None
+        z, o = self.zeros, self.ones
+        # d e / d (p_ax, p_ay, θ_a, q_x, q_y, θ_b)
+        k = np.stack([-c, -s, h1, c, s, z, s, -c, -h0, -s, c, z, z, z, -o, z, z, o],
+                     axis=1).reshape(-1, 3, 6)
+        jac = self.j0.copy()
+        jac.ravel()[self.flat] = (self.sq @ k).ravel()
+        return r, jac
+
+
+@dataclass
+class GNResult:
+    """What :func:`solve_window_gn` did: ``x`` (solution), ``cost`` (½‖r‖²), ``iterations``
+    (linearisations), ``n_variables``, ``n_residuals``, ``converged``."""
+
+    x: np.ndarray
+    cost: float
+    iterations: int
+    n_variables: int
+    n_residuals: int
+    converged: bool
+
+
+def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e-8,
+                    damping: float = 1e-6):
+    """Solve the window problem by Levenberg–Marquardt on the dense normal equations.
+
+    Each iteration linearises at x (residual and analytic Jacobian in one pass), solves
+    ``(JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀ r`` and accepts the step if the cost decreases (λ ← λ/10),
+    else rejects it and retries with λ ← 10λ from the same linearisation. It stops when the step
+    is below ``tol·(tol + ‖x‖∞)`` (max norm) or the relative cost decrease is below ``tol``.
+    Starting from the previous window's solution plus the odometry prediction of the new pose,
+    1–3 iterations are typical. Returns (poses (P, 3), landmarks (L, 2), :class:`GNResult`)."""
+    st = _GNStructure(pr)
+    p = st.p
+    nv = st.nv
+    x = np.concatenate([np.asarray(pr.poses, float).ravel(),
+                        np.asarray(pr.landmarks, float).ravel()])
+    r, jac = st.residuals(x)
+    cost = 0.5 * float(r @ r)
+    lam = damping
+    it, converged = 1, False
+    step_tol = tol * (tol + np.max(np.abs(x), initial=0.0))
+    model_tol = np.sqrt(tol) * (1.0 + np.max(np.abs(x), initial=0.0))
+    while True:
+        jv = jac[:, :nv]
+        h = jv.T @ jv
+        g = jv.T @ r
+        dh = np.diag(h).copy()
+        dh[dh <= 0] = 1.0
+        accepted = final = False
+        while True:
+            hd = h.copy()
+            hd.flat[::nv + 1] += lam * dh
+            try:
+                step = -np.linalg.solve(hd, g)
+            except np.linalg.LinAlgError:
+                step = None
+            if step is not None:
+                smax = np.max(np.abs(step), initial=0.0)
+                # predicted decrease of the Gauss–Newton model: −gᵀδ − ½ δᵀHδ
+                pred = -float(g @ step) - 0.5 * float(step @ (h @ step))
+                if smax <= step_tol or (smax <= model_tol and 0 <= pred <= tol * cost):
+                    # converged: the step is negligible, or small with a negligible predicted
+                    # decrease (the quadratic model is exact to that order): take it, no check
+                    x, cost, accepted, final = x + step, max(cost - max(pred, 0.0), 0.0), True, True
+                    break
+                x_new = x + step
+                r_new, jac_new = st.residuals(x_new)
+                cost_new = 0.5 * float(r_new @ r_new)
+                if cost_new <= cost:
+                    accepted = True
+                    break
+            lam *= 10.0
+            if lam > 1e12:
+                break
+        if not accepted or final:  # converged (or no descent direction left: a minimum)
+            converged = True
+            break
+        decrease = cost - cost_new
+        x, r, jac, cost = x_new, r_new, jac_new, cost_new
+        lam = max(lam / 10.0, 1e-12)
+        if decrease <= tol * max(cost, 1e-300):
+            converged = True
+            break
+        if it >= max_iterations:
+            break
+        it += 1
+    poses = x[:3 * p].reshape(p, 3).copy()
+    poses[:, 2] = wrap_angle(poses[:, 2])
+    res = GNResult(x, cost, it, st.nv, st.nr, converged)
+    return poses, x[3 * p:].reshape(-1, 2).copy(), res
 
 
 def accumulate_class_evidence(weights, class_loglik) -> np.ndarray:
