@@ -80,9 +80,20 @@ class VFEEncoder:
     """
 
     def __init__(self, model, checkpoint: dict, device: str | torch.device = "cpu", batch_size: int = 256,
-                 source: str | Path | None = None):
-        self.model = model.to(device).eval()
+                 source: str | Path | None = None, precision: str = "auto"):
+        if precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
         self.device = torch.device(device)
+        if precision == "auto":
+            from vfe.train import bf16_supported
+
+            precision = "bf16" if self.device.type == "cpu" and bf16_supported() else "fp32"
+        #: "bf16": autocast + channels_last_3d (about 1.5-2x faster on CPUs with AMX / AVX-512 bf16);
+        #: the last encoder layer (μ, σ) always runs in fp32.
+        self.precision = precision
+        self.model = model.to(self.device).eval()
+        if precision == "bf16":
+            self.model = self.model.to(memory_format=torch.channels_last_3d)
         self.batch_size = int(batch_size)
         self.meta = dict(checkpoint.get("meta") or {})
         self.metrics = dict(checkpoint.get("metrics") or {})
@@ -117,7 +128,13 @@ class VFEEncoder:
     def _batches(self, grids):
         t = self._as_batch(grids)
         for i in range(0, len(t), self.batch_size):
-            yield t[i:i + self.batch_size].to(self.device)
+            x = t[i:i + self.batch_size].to(self.device)
+            if self.precision == "bf16":
+                x = x.contiguous(memory_format=torch.channels_last_3d)
+            yield x
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     # -- the API -------------------------------------------------------------------------------------
     def encode(self, grids) -> Encoding:
@@ -126,7 +143,8 @@ class VFEEncoder:
         sigmas = {f: [] for f in FACTORS}
         with torch.inference_mode():
             for x in self._batches(grids):
-                out = self.model.encoder(x)
+                with self._autocast():
+                    out = self.model.encoder(x)
                 for f in FACTORS:
                     mus[f].append(out["mu"][f].float().cpu())
                     sigmas[f].append(out["sigma"][f].float().cpu())
@@ -169,9 +187,11 @@ class VFEEncoder:
         outs = []
         with torch.inference_mode():
             for x in self._batches(grids):
-                enc = self.model.encoder(x)
-                z = torch.cat([enc["mu"][f] for f in FACTORS], dim=1)
-                outs.append(torch.sigmoid(self.model.decoder(z).float())[:, 0].cpu())
+                with self._autocast():
+                    enc = self.model.encoder(x)
+                    z = torch.cat([enc["mu"][f] for f in FACTORS], dim=1)
+                    logits = self.model.decoder(z)
+                outs.append(torch.sigmoid(logits.float())[:, 0].cpu())
         g = self.grid
         return torch.cat(outs).numpy() if outs else np.zeros((0, g, g, g), np.float32)
 
@@ -204,7 +224,7 @@ class VFEEncoder:
 
 
 def load_encoder(path: str | os.PathLike | None = None, device: str | torch.device = "cpu",
-                 batch_size: int = 256) -> VFEEncoder:
+                 batch_size: int = 256, precision: str = "auto") -> VFEEncoder:
     """Load a trained VFE encoder.
 
     Args:
@@ -212,10 +232,12 @@ def load_encoder(path: str | os.PathLike | None = None, device: str | torch.devi
             None for the default bundled one (:data:`DEFAULT_CHECKPOINT`).
         device: torch device to run on ("cpu", "cuda", ...).
         batch_size: the largest batch sent through the network at once.
+        precision: "fp32", "bf16" (autocast + channels_last_3d) or "auto" (bf16 on CPUs that support
+            it, fp32 elsewhere).
     """
     file = resolve_checkpoint(path)
     try:
         model, state = load_model(file, device=device)
     except CheckpointError:
         raise
-    return VFEEncoder(model, state, device=device, batch_size=batch_size, source=file)
+    return VFEEncoder(model, state, device=device, batch_size=batch_size, source=file, precision=precision)

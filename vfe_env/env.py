@@ -45,6 +45,8 @@ class EnvConfig:
     features: str = "vfe"  # "vfe" | "oracle" | "geometry"
     checkpoint: str | None = None  # encoder checkpoint (None = bundled default for the source)
     device: str = "cpu"
+    torch_threads: int | None = 1  # torch.set_num_threads in this process (None: leave it); small batches
+    # run fastest on one thread, and two threads on a busy 2-core machine were measured 20-60x slower
     n_slots: int = 8
     max_steps: int = 500
     success_distance: float = 1.0
@@ -169,6 +171,10 @@ class VFEObjectSearchEnv(gym.Env):
         self._items = self._mesh_items()
         self._meshes: dict[str, object] = {}
 
+        if cfg.torch_threads is not None:
+            import torch
+
+            torch.set_num_threads(int(cfg.torch_threads))
         self.encoder = None
         if cfg.features != "geometry":
             ckpt = cfg.checkpoint if cfg.checkpoint is not None else (
