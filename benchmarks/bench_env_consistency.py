@@ -7,7 +7,8 @@ The encoder's MLE accuracy on single views cut from environment renders of **eva
 objects (unseen instances), against its accuracy on the dataset's test single views (clean views,
 untranslated, as :mod:`vfe.evaluate` measures it). Env views are collected under a random
 exploration policy; accuracy is reported over all detections and over those whose object lies
-wholly inside the image (not touching its border), per class, and by distance.
+wholly inside the image and not hidden behind a nearer object ("complete views": the only ones
+that give class evidence in the environment by default), per class, and by distance.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def main():
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    kw = {"features": "vfe", "split": "eval"}
+    # every view is encoded here ("all"), and accuracy is reported for all and for complete views
+    kw = {"features": "vfe", "split": "eval", "semantic_views": "all"}
     if args.checkpoint:
         kw["checkpoint"] = args.checkpoint
     if args.modelnet_root:
@@ -48,7 +50,7 @@ def main():
         for v, ll in zip(per.last_views, per.last_loglik):
             true.append(cls[v.body])
             pred.append(int(np.argmax(ll)))
-            trunc.append(v.truncated)
+            trunc.append(not v.complete)
             dist.append(float(np.hypot(*v.position)))
 
     for ep in range(args.episodes):
@@ -64,8 +66,8 @@ def main():
     ok = true == pred
     out = {"checkpoint": str(u.encoder.source), "episodes": args.episodes, "env_views": int(len(true)),
            "env_accuracy_all": float(ok.mean()),
-           "env_accuracy_whole_in_view": float(ok[~trunc].mean()) if (~trunc).any() else None,
-           "env_views_whole_in_view": int((~trunc).sum()),
+           "env_accuracy_complete_views": float(ok[~trunc].mean()) if (~trunc).any() else None,
+           "env_complete_views": int((~trunc).sum()),
            "env_accuracy_by_distance": {f"{a}-{b} m": float(ok[(dist >= a) & (dist < b)].mean())
                                         for a, b in [(0, 1.5), (1.5, 2.5), (2.5, 4), (4, 99)]
                                         if ((dist >= a) & (dist < b)).any()},
@@ -77,9 +79,9 @@ def main():
         out["dataset_test_accuracy"] = ref["mle"]["accuracy"]
         out["dataset_test_samples"] = ref["samples"]
         out["gap_points_all"] = round(100 * (out["dataset_test_accuracy"] - out["env_accuracy_all"]), 2)
-        if out["env_accuracy_whole_in_view"] is not None:
-            out["gap_points_whole_in_view"] = round(
-                100 * (out["dataset_test_accuracy"] - out["env_accuracy_whole_in_view"]), 2)
+        if out["env_accuracy_complete_views"] is not None:
+            out["gap_points_complete_views"] = round(
+                100 * (out["dataset_test_accuracy"] - out["env_accuracy_complete_views"]), 2)
     print(json.dumps(out, indent=2))
 
 

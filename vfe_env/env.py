@@ -57,6 +57,7 @@ class EnvConfig:
     include_depth: bool = False
     depth_obs_size: tuple[int, int] = (24, 32)
     min_pixels: int = 60
+    semantic_views: str = "complete"  # "complete": class evidence only from whole, unoccluded views; "all"
     loglik_clip: float = 30.0
     placement_clearance: float = 0.45
     robot: RobotConfig = field(default_factory=RobotConfig)
@@ -109,6 +110,12 @@ class VFEObjectSearchEnv(gym.Env):
     | ``landmark_mask``     | (K,)       | {0, 1}         | 1 where the slot holds a landmark                        |
     | ``pose``              | (4,)       | [-20, 20]      | estimated (x, y, cos yaw, sin yaw) in the start frame     |
     | ``depth`` (optional)  | (1, h, w)  | [0, 1]         | depth / depth_max, downsampled (``include_depth=True``)  |
+
+    By default (``semantic_views="complete"``) only views of a whole object — not cut by the image
+    border, not hidden behind a nearer object — carry class evidence, because the VAE was trained on
+    whole-object views (measured: 87 % MLE accuracy on complete env views of unseen objects against
+    88 % on the dataset's test views, 57 % over all views; ``benchmarks/bench_env_consistency.py``);
+    partial views still update landmark positions.
 
     ``features="oracle"`` replaces the encoded evidence by the true class of each detection
     (log-likelihood 0 for it, −20 for the others; feature = that class's prior mean), and
@@ -186,7 +193,8 @@ class VFEObjectSearchEnv(gym.Env):
         self.feature_dim = self.encoder.cfg.latent_sizes["class"] if self.encoder is not None else 16
         self.camera = cfg.robot.camera
         self.perception = Perception(self.encoder, self.camera, features=cfg.features,
-                                     min_pixels=cfg.min_pixels, n_classes=self.n_classes)
+                                     min_pixels=cfg.min_pixels, n_classes=self.n_classes,
+                                     semantic_views=cfg.semantic_views)
         mapper_cfg = replace(cfg.mapper, use_semantics=cfg.features != "geometry",
                              sensor_range=cfg.mapper.sensor_range or cfg.robot.depth_max,
                              sensor_fov=cfg.mapper.sensor_fov or math.radians(self.camera.fov_x))

@@ -33,6 +33,11 @@ class ObjectView:
     position: np.ndarray  # (2,) centroid of the visible points in the robot frame (x fwd, y left)
     n_pixels: int
     truncated: bool = False  # the object touches the image border (only part of it is in view)
+    occluded: bool = False  # a nearer object hides part of it
+
+    @property
+    def complete(self) -> bool:
+        return not (self.truncated or self.occluded)
 
 
 def _det_covariance(position: np.ndarray, base: float, per_metre: float) -> np.ndarray:
@@ -42,6 +47,18 @@ def _det_covariance(position: np.ndarray, base: float, per_metre: float) -> np.n
     c, s = math.cos(bearing), math.sin(bearing)
     rot = np.array([[c, -s], [s, c]])
     return rot @ np.diag([(base + per_metre * r) ** 2, base**2]) @ rot.T
+
+
+def _occluded(depth: np.ndarray, seg: np.ndarray, mask: np.ndarray, others: set[int], margin: float = 0.05) -> bool:
+    """True if a pixel next to the object's mask shows another object nearer than the object there."""
+    from scipy import ndimage
+
+    ring = ndimage.binary_dilation(mask) & ~mask
+    if not others or not ring.any():
+        return False
+    near_obj = ndimage.grey_erosion(np.where(mask, depth, np.inf), size=3)  # nearest object depth around
+    cand = ring & np.isin(seg, list(others)) & (depth < near_obj - margin)
+    return bool(cand.any())
 
 
 class Perception:
@@ -55,11 +72,15 @@ class Perception:
             (positions only).
         min_pixels: fewer valid pixels and the object is skipped.
         position_sigma, position_sigma_per_m: detection position noise model.
+        semantic_views: "complete" (default) gives class evidence only for views of a whole object —
+            not cut by the image border, not hidden behind a nearer object — because the VAE was
+            trained on whole-object views; other views become geometry-only detections. "all" gives
+            every view class evidence.
     """
 
     def __init__(self, encoder, camera, features: str = "vfe", min_pixels: int = 60,
                  position_sigma: float = 0.15, position_sigma_per_m: float = 0.05,
-                 oracle_margin: float = 20.0, n_classes: int | None = None):
+                 oracle_margin: float = 20.0, n_classes: int | None = None, semantic_views: str = "complete"):
         if features not in FEATURE_MODES:
             raise ValueError(f"features must be one of {FEATURE_MODES}, got {features!r}")
         if features != "geometry" and encoder is None:
@@ -71,6 +92,9 @@ class Perception:
         self.position_sigma = float(position_sigma)
         self.position_sigma_per_m = float(position_sigma_per_m)
         self.oracle_margin = float(oracle_margin)
+        if semantic_views not in ("complete", "all"):
+            raise ValueError(f"semantic_views must be 'complete' or 'all', got {semantic_views!r}")
+        self.semantic_views = semantic_views
         self.n_classes = n_classes if encoder is None else len(encoder.classes)
         self.grid = 32 if encoder is None else encoder.grid
         self.feature_dim = 0 if encoder is None else encoder.cfg.latent_sizes["class"]
@@ -102,7 +126,7 @@ class Perception:
             border = rows.min() == 0 or cols.min() == 0 or rows.max() == mask.shape[0] - 1 or \
                 cols.max() == mask.shape[1] - 1
             out.append(ObjectView(body=body, grid=sv.grid, position=pts[:, :2].mean(axis=0), n_pixels=sv.n_points,
-                                  truncated=bool(border)))
+                                  truncated=bool(border), occluded=_occluded(depth, seg, mask, wanted - {body})))
         return out
 
     def detect(self, depth, seg, cam_pose_robot, bodies: list[int], true_class: dict[int, int]):
@@ -112,22 +136,26 @@ class Perception:
         views = self.views(depth, seg, cam_pose_robot, bodies)
         t1 = time.perf_counter()
         self.timings["voxelize"] = t1 - t0
+        sem = [k for k, v in enumerate(views) if self.semantic_views == "all" or v.complete]
         loglik = feats = None
-        if views and self.features == "vfe":
-            enc = self.encoder.encode(np.stack([v.grid for v in views]))
+        if sem and self.features == "vfe":
+            enc = self.encoder.encode(np.stack([views[k].grid for k in sem]))
             feats = enc.mu_class
             loglik = self.encoder.class_log_likelihood(enc)
-        elif views and self.features == "oracle":
-            cls = np.array([true_class[v.body] for v in views])
-            loglik = np.full((len(views), self.n_classes), -self.oracle_margin)
-            loglik[np.arange(len(views)), cls] = 0.0
+        elif sem and self.features == "oracle":
+            cls = np.array([true_class[views[k].body] for k in sem])
+            loglik = np.full((len(sem), self.n_classes), -self.oracle_margin)
+            loglik[np.arange(len(sem)), cls] = 0.0
             feats = self._prior_means[cls]
         self.timings["encode"] = time.perf_counter() - t1
-        self.last_views, self.last_loglik = views, loglik
+        self.last_views = [views[k] for k in sem]
+        self.last_loglik = loglik
+        row = {k: i for i, k in enumerate(sem)}
         dets = []
         for k, v in enumerate(views):
             cov = _det_covariance(v.position, self.position_sigma, self.position_sigma_per_m)
+            i = row.get(k)
             dets.append(Detection(position=v.position, covariance=cov,
-                                  class_loglik=None if loglik is None else loglik[k],
-                                  feature=None if feats is None else feats[k]))
+                                  class_loglik=None if loglik is None or i is None else loglik[i],
+                                  feature=None if feats is None or i is None else feats[i]))
         return dets, [v.body for v in views]
