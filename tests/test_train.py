@@ -159,12 +159,13 @@ def test_bad_inputs(data_path, tmp_path):
 
 
 def test_ddp_two_cpu_processes(data_path, tmp_path):
-    torchrun = shutil.which("torchrun")
-    if torchrun is None:
+    if shutil.which("torchrun") is None:
         pytest.skip("torchrun is not on PATH")
     out = tmp_path / "ddp"
     env = {**os.environ, "VFE_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-    cmd = [torchrun, "--standalone", "--nproc_per_node=2", "-m", "vfe.train", "--config", str(TINY),
+    # torchrun's own module with this interpreter (a `torchrun` on PATH may belong to another Python)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "vfe.train", "--config", str(TINY),
            f"data.path={data_path}", f"train.out_dir={out}", "train.batch_size=4", "train.max_steps=3"]
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     log = "\n".join(ln for ln in r.stderr.splitlines() if "distributed/run.py" not in ln)

@@ -561,4 +561,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # Under torchrun, leave without interpreter finalisation: the process group is already
+        # destroyed and every file is closed, but gloo's C++ worker threads can still be torn down
+        # during finalisation and abort the process ("terminate called without an active exception",
+        # SIGABRT; seen here in roughly one run in ten on a loaded machine, cf. pytorch/pytorch#179291).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
