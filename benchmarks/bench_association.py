@@ -314,8 +314,10 @@ def _timing_summary(m, skip=0) -> dict:
 
 
 # the mapper without its fast paths (scipy least_squares M-step, full EM on empty frames,
-# frame-by-frame E-step): the reference the speed-ups are measured against, in the same run
-REFERENCE_PATH = {"solver": "scipy", "skip_empty_frames": False, "batch_estep": False}
+# frame-by-frame E-step, every window frame re-associated): the reference the speed-ups are
+# measured against, in the same run
+REFERENCE_PATH = {"solver": "scipy", "skip_empty_frames": False, "batch_estep": False,
+                  "reassociate_tol": None}
 
 
 def step_cost_10x5(steps=60, seed=0):

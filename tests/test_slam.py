@@ -480,8 +480,9 @@ def test_fast_paths_match_reference_mapper():
     """Batched E-step ≡ frame loop; GN M-step ≈ scipy M-step; same associations."""
     sim = SimConfig(steps=25, clutter_rate=1.5)
     seq = simulate_sequence(3, sim)
+    # the exact fast paths only (the approximations have their own tests below)
     base = EMConfig(window=6, sensor_range=sim.sensor_range, sensor_fov=sim.sensor_fov,
-                    skip_empty_frames=False)
+                    skip_empty_frames=False, reassociate_tol=None, solver_step_tol_abs=0.0)
     ref, a_ref = _run(dataclasses.replace(base, solver="scipy", batch_estep=False), seq)
     for kw in (dict(solver="scipy"), dict(batch_estep=False), dict()):
         m, a = _run(dataclasses.replace(base, **kw), seq)
@@ -533,3 +534,48 @@ def test_problem_size_and_landmark_snapshots():
                        lm.n_obs, lm.last_seen, lm.created)
         np.testing.assert_allclose(ref.class_logbelief, lm.class_logbelief, atol=1e-12)
         np.testing.assert_allclose(ref.covariance, lm.covariance, atol=1e-12)
+
+
+def test_gn_absolute_step_tolerance_stays_near_the_optimum():
+    """solver_step_tol_abs: fewer linearisations, estimates within a fraction of the noise."""
+    rng = np.random.default_rng(21)
+    for _ in range(15):
+        pr = _random_window(rng, int(rng.integers(2, 12)), int(rng.integers(1, 10)))
+        p_ref, l_ref, ref = solve_window_gn(pr, max_iterations=100, tol=1e-12)
+        p_fast, l_fast, res = solve_window_gn(pr, max_iterations=100, tol=1e-8,
+                                              step_tol_abs=1e-3)
+        assert res.converged and res.iterations <= ref.iterations
+        np.testing.assert_allclose(p_fast, p_ref, atol=2e-4)
+        np.testing.assert_allclose(l_fast, l_ref, atol=2e-4)
+        assert res.cost <= ref.cost * (1 + 1e-4) + 1e-9
+
+
+def test_reassociate_tolerance_matches_full_reassociation():
+    """reassociate_tol: cached weights of frames that did not move; tol = 0 re-associates every
+    frame that moved at all (≡ the reference), the default skips frames yet keeps the result."""
+    sim = SimConfig(steps=40, clutter_rate=1.5)
+    seq = simulate_sequence(5, sim)
+    base = EMConfig(window=6, sensor_range=sim.sensor_range, sensor_fov=sim.sensor_fov,
+                    reassociate_tol=None)
+    ref, a_ref = _run(base, seq)
+    zero, a_zero = _run(dataclasses.replace(base, reassociate_tol=0.0), seq)
+    assert a_zero == a_ref
+    np.testing.assert_allclose(zero.poses, ref.poses, atol=1e-6)
+    fast, a_fast = _run(dataclasses.replace(base, reassociate_tol=EMConfig().reassociate_tol), seq)
+    n_ref = sum(t["associated_frames"] for t in ref.timings)
+    n_fast = sum(t["associated_frames"] for t in fast.timings)
+    assert n_fast < n_ref
+    agree = np.mean([x == y for a, b in zip(a_fast, a_ref) for x, y in zip(a, b)])
+    assert agree >= 0.97
+    assert np.sqrt(np.mean(np.sum((fast.poses[:, :2] - ref.poses[:, :2]) ** 2, 1))) < 0.05
+    # a landmark born in the gate of an old frame's detection makes that frame stale
+    m = SemanticEMMapper(dataclasses.replace(base, reassociate_tol=10.0))
+    m.step(np.zeros(3), [Detection([2.0, 0.0], 0.01 * np.eye(2), [0.0, 0.0])])
+    m.step(np.zeros(3), [Detection([2.0, 0.0], 0.01 * np.eye(2), [0.0, 0.0])])
+    old = m._window[-1]
+    assert not m._stale_frames([old], 10.0)[0]
+    tid = max(m._tracks) + 1
+    m._tracks[tid] = dataclasses.replace(m._tracks[max(m._tracks)], id=tid, created=m._t + 1)
+    assert m._stale_frames([old], 10.0)[0]
+    m._tracks[tid].pos = np.array([50.0, 50.0])  # far from every detection: not stale
+    assert not m._stale_frames([old], 10.0)[0]

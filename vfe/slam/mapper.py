@@ -36,6 +36,12 @@ an :class:`EMConfig` flag whose default the benchmark shows is as good:
   batched through a subset DP (:func:`vfe.slam.association.association_weights_grouped`;
   identical weights to the frame loop);
 * ``skip_empty_frames=True``: a frame without detections is prediction + window slide only;
+* ``reassociate_tol=0.25`` (approximate): the re-association pass keeps the cached weights of a
+  window frame whose predicted landmark positions h(x_t, l_j) moved by < 0.25 σ since its last
+  E-step and that no new landmark can reach (10×5 benchmark: 11 → 8 frames associated per step;
+  ``--quick`` association accuracy unchanged);
+* ``solver_step_tol_abs=1e-3`` (approximate): GN stops after an accepted step ≤ 1e-3 m/rad
+  (10×5: 5.1 → 3.7 linearisations per step; estimates within 2e-4 of the tight optimum);
 * always on (exact): cached per-frame factor blocks and R⁻¹, closed-form 2×2 inverses /
   Cholesky factors, vectorised marginalisation / class evidence / feature means, and
   :attr:`MapperBase.landmarks` built once per step.
@@ -112,6 +118,21 @@ class EMConfig:
     # of every window detection against every landmark at once, closed-form weights for
     # one-detection components); exactly the per-frame E-step, only faster. False: frame loop.
     batch_estep: bool = True
+    # reassociate_tol (in detection σ = sqrt(min_k tr R_k / 2) of the frame; None = off): in the
+    # re-association pass (EM iteration ≥ 1 with reassociate_window) a window frame keeps its
+    # cached weights unless, since its last E-step, the predicted robot-frame position
+    # h(x_t, l_j) of a landmark it weights (w ≥ min_factor_weight) moved by more than this
+    # (relative pose-landmark motion: a common shift of the window does not count), a landmark
+    # it weighted was removed/merged, or a landmark unknown to it was born within a
+    # conservative gate of one of its detections; the newest frame is always re-associated.
+    # A shift of tol·σ changes a log-likelihood by ≤ tol·(r/σ) nats. None: every window frame,
+    # every iteration. (The cavity class belief of an old frame also changes by the new
+    # frame's votes; that alone does not trigger a re-association.)
+    reassociate_tol: float | None = 0.25
+    # solver_step_tol_abs (metres / radians; 0 = off): the "gn" solver stops after an accepted
+    # step whose largest component is ≤ this (quadratic convergence: what is left is far below
+    # it), tied to the measurement noise (σ ≥ 0.05 m, odometry ≥ 0.005 per step). Not for scipy.
+    solver_step_tol_abs: float = 1e-3
     drift_inflation: bool = True  # inflate P_j by the odometry drift since l_j was last seen
     drift_max_steps: int = 100
     # landmark management
@@ -139,6 +160,12 @@ class EMConfig:
             raise ValueError(f"EMConfig.association_method invalid: {self.association_method!r}")
         if self.solver not in ("gn", "scipy"):
             raise ValueError(f"EMConfig.solver must be 'gn' or 'scipy', got {self.solver!r}")
+        if self.reassociate_tol is not None and not self.reassociate_tol >= 0:
+            raise ValueError(f"EMConfig.reassociate_tol must be >= 0 or None, "
+                             f"got {self.reassociate_tol}")
+        if not self.solver_step_tol_abs >= 0:
+            raise ValueError(f"EMConfig.solver_step_tol_abs must be >= 0, "
+                             f"got {self.solver_step_tol_abs}")
         if not self.solver_tol > 0:
             raise ValueError(f"EMConfig.solver_tol must be > 0, got {self.solver_tol}")
         for name in ("em_iterations", "window", "exact_max_size", "k_best", "max_nfev"):
@@ -185,6 +212,9 @@ class _Frame:
     feat0: np.ndarray | None = None  # (K, D) features with NaN rows -> 0
     feat_ok: np.ndarray | None = None  # (K,) bool, the detection has a feature
     factor_cache: tuple | None = None  # (w, ids, factors) of MapperBase._frame_factors
+    # state at the last E-step (EMConfig.reassociate_tol): (ids object, all track ids (sorted),
+    # detections in the world (K, 2), weighted track ids, their positions)
+    assoc_state: tuple | None = None
 
 
 def _inv2(a: np.ndarray) -> np.ndarray:
@@ -373,19 +403,94 @@ class MapperBase:
             f.ids = ids
 
     def _process(self, frame: _Frame) -> None:
+        tol = self.config.reassociate_tol
         for it in range(self._iterations()):
             targets = self._window if (it > 0 and self._reassociate()) else [frame]
             t0 = time.perf_counter()
             ids = np.array(sorted(self._tracks), dtype=np.int64)
             targets = [f for f in targets if len(f.z)]
+            if tol is not None and len(targets) > 1:
+                need = self._stale_frames(targets, tol)
+                targets = [f for f, q in zip(targets, need) if q or f is frame]
             if targets:
                 self._associate_frames(targets, ids)
                 self._timing["associated_frames"] += len(targets)
             self._births(frame)
+            if tol is not None and targets:
+                self._snapshot(targets)
             self._timing["e_step_ms"] += 1e3 * (time.perf_counter() - t0)
             t0 = time.perf_counter()
             self._m_step()
             self._timing["m_step_ms"] += 1e3 * (time.perf_counter() - t0)
+
+    def _track_state(self):
+        ids = np.array(sorted(self._tracks), dtype=np.int64)
+        trs = [self._tracks[int(i)] for i in ids]
+        pos = np.array([t.pos for t in trs]).reshape(-1, 2)
+        return ids, trs, pos
+
+    @staticmethod
+    def _to_robot(poses, pts):
+        """h(x_n, l_n) for rows of poses (n, 3) and points (n, 2)."""
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        dx, dy = pts[:, 0] - poses[:, 0], pts[:, 1] - poses[:, 1]
+        return np.stack([c * dx + s * dy, c * dy - s * dx], axis=1)
+
+    def _snapshot(self, frames: list) -> None:
+        """Remember what the E-step of ``frames`` saw (for :meth:`_stale_frames`)."""
+        ids, _, pos = self._track_state()
+        mfw = self.config.min_factor_weight
+        for f in frames:
+            nid = len(f.ids)
+            wid = f.ids[(f.w[:, :nid] >= mfw).any(axis=0)]
+            rows = np.searchsorted(ids, wid)
+            h = self._to_robot(np.broadcast_to(self._poses[f.t], (len(wid), 3)), pos[rows])
+            sig2 = 0.5 * float(np.min(f.cov[:, 0, 0] + f.cov[:, 1, 1]))
+            f.assoc_state = (f.ids, self._t, wid, h, sig2)
+
+    def _stale_frames(self, frames: list, tol: float) -> np.ndarray:
+        """Which of ``frames`` may have stale cached weights (``EMConfig.reassociate_tol``)."""
+        n = len(frames)
+        need = np.zeros(n, dtype=bool)
+        ids, trs, pos = self._track_state()
+        fi, tids, hs, thr, snap_t = [], [], [], np.zeros(n), np.zeros(n)
+        for i, f in enumerate(frames):
+            st = f.assoc_state
+            if st is None or st[0] is not f.ids:
+                need[i] = True
+                continue
+            fi.append(np.full(len(st[2]), i))
+            tids.append(st[2])
+            hs.append(st[3])
+            thr[i] = tol * tol * st[4]
+            snap_t[i] = st[1]
+        if fi and len(ids):
+            fi, tids, hs = np.concatenate(fi), np.concatenate(tids), np.concatenate(hs)
+            rows = np.minimum(np.searchsorted(ids, tids), len(ids) - 1)
+            gone = ids[rows] != tids
+            need[fi[gone]] = True
+            poses = np.array([self._poses[f.t] for f in frames])
+            d2 = np.sum((self._to_robot(poses[fi], pos[rows]) - hs) ** 2, axis=1)
+            need[fi[d2 > thr[fi]]] = True
+        if len(ids):
+            created = np.array([t.created for t in trs], dtype=float)
+            newer = (created[None] > snap_t[:, None]) & ~need[:, None]  # (n, M)
+            cand = np.flatnonzero(newer.any(axis=1))
+            if len(cand):
+                # conservative gate: d² ≤ χ² (tr R_k + tr P_j) ≥ d² S⁻¹ d for S = R_k + P_j
+                sub = [frames[i] for i in cand]
+                nk = [len(f.z) for f in sub]
+                g = np.repeat(np.arange(len(sub)), nk)
+                z = np.concatenate([f.z for f in sub])
+                dtr = np.concatenate([f.cov[:, 0, 0] + f.cov[:, 1, 1] for f in sub])
+                ntr = np.array([t.cov[0, 0] + t.cov[1, 1] for t in trs])
+                poses = np.array([self._poses[f.t] for f in sub])[g]
+                m = len(ids)
+                h = self._to_robot(np.repeat(poses, m, axis=0), np.tile(pos, (len(z), 1)))
+                d2 = np.sum((z[:, None] - h.reshape(len(z), m, 2)) ** 2, axis=2)
+                hit = (d2 <= self.config.gate_chi2 * (dtr[:, None] + ntr[None])) & newer[cand][g]
+                need[cand[np.unique(g[hit.any(axis=1)])]] = True
+        return need
 
     def _track_arrays(self, ids, frame: _Frame | None = None):
         """Positions (M, 2) and covariances (M, 2, 2) of the tracks ``ids``. With ``frame`` (for
@@ -501,7 +606,8 @@ class MapperBase:
             factor_landmark=fl.astype(np.int64), factor_z=np.concatenate(fz).reshape(-1, 2),
             factor_sqrt_info=np.concatenate(fs).reshape(-1, 2, 2))
         if cfg.solver == "gn":
-            poses, lms, res = solve_window_gn(pr, max_iterations=cfg.max_nfev, tol=cfg.solver_tol)
+            poses, lms, res = solve_window_gn(pr, max_iterations=cfg.max_nfev, tol=cfg.solver_tol,
+                                              step_tol_abs=cfg.solver_step_tol_abs)
             iters = res.iterations
         else:
             poses, lms, res = solve_window(pr, max_nfev=cfg.max_nfev, tol=cfg.solver_tol)

@@ -331,7 +331,7 @@ class GNResult:
 
 
 def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e-8,
-                    damping: float = 1e-6):
+                    damping: float = 1e-6, step_tol_abs: float = 0.0):
     """Solve the window problem by Levenberg–Marquardt on the dense normal equations.
 
     Each iteration linearises at x (residual and analytic Jacobian in one pass), solves
@@ -339,7 +339,14 @@ def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e
     else rejects it and retries with λ ← 10λ from the same linearisation. It stops when the step
     is below ``tol·(tol + ‖x‖∞)`` (max norm) or the relative cost decrease is below ``tol``.
     Starting from the previous window's solution plus the odometry prediction of the new pose,
-    1–3 iterations are typical. Returns (poses (P, 3), landmarks (L, 2), :class:`GNResult`)."""
+    1–3 iterations are typical.
+
+    ``step_tol_abs`` (metres / radians, 0 = off) is an absolute stop tied to the measurement
+    noise: an accepted step whose largest component is ≤ it ends the solve without another
+    linearisation (Gauss–Newton converges quadratically near the optimum, so what is left after
+    such a step is far below it), and a computed step ≤ it is taken without a cost check.
+    The Jacobian at a trial point is only formed once the step is accepted.
+    Returns (poses (P, 3), landmarks (L, 2), :class:`GNResult`)."""
     st = _GNStructure(pr)
     p = st.p
     nv = st.nv
@@ -349,7 +356,7 @@ def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e
     cost = 0.5 * float(r @ r)
     lam = damping
     it, converged = 1, False
-    step_tol = tol * (tol + np.max(np.abs(x), initial=0.0))
+    step_tol = max(tol * (tol + np.max(np.abs(x), initial=0.0)), step_tol_abs)
     model_tol = np.sqrt(tol) * (1.0 + np.max(np.abs(x), initial=0.0))
     while True:
         jv = jac[:, :nv]
@@ -375,7 +382,7 @@ def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e
                     x, cost, accepted, final = x + step, max(cost - max(pred, 0.0), 0.0), True, True
                     break
                 x_new = x + step
-                r_new, jac_new = st.residuals(x_new)
+                r_new, _ = st.residuals(x_new, jacobian=False)
                 cost_new = 0.5 * float(r_new @ r_new)
                 if cost_new <= cost:
                     accepted = True
@@ -387,14 +394,15 @@ def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e
             converged = True
             break
         decrease = cost - cost_new
-        x, r, jac, cost = x_new, r_new, jac_new, cost_new
+        x, r, cost = x_new, r_new, cost_new
         lam = max(lam / 10.0, 1e-12)
-        if decrease <= tol * max(cost, 1e-300):
+        if decrease <= tol * max(cost, 1e-300) or smax <= step_tol_abs:
             converged = True
             break
         if it >= max_iterations:
             break
         it += 1
+        _, jac = st.residuals(x)
     poses = x[:3 * p].reshape(p, 3).copy()
     poses[:, 2] = wrap_angle(poses[:, 2])
     res = GNResult(x, cost, it, st.nv, st.nr, converged)
