@@ -6,7 +6,8 @@ r"""Front end: EM semantic SLAM with probabilistic data association (paper Sec. 
 2. EM over the sliding window of the last W keyframes, ``em_iterations`` times:
    E-step  w^t_{kj} ∝ Σ_{D∈𝔻_t(k,j)} Π_k p(s^p_k | x_t, l^p_{β_k}) p_ψ(μ^{sC}_k | l^c_{β_k})
            (Eq. 9, :mod:`vfe.slam.association`), for the new frame in the first iteration and for
-           every frame of the window afterwards (``reassociate_window``);
+           every frame of the window afterwards (``reassociate_window``; only the frames whose
+           weights may be stale, ``reassociate_tol``, stopping early when none is);
    births  a detection whose birth weight is ≥ ``birth_weight`` starts a landmark at its position;
    M-step  𝒳, l^p = argmin Σ −w log p(s^p | x, l^p) over the window (Eq. 10,
            :mod:`vfe.slam.optimise`), l^c_j = argmin_c Σ −w log p_ψ(μ | c);
@@ -36,12 +37,14 @@ an :class:`EMConfig` flag whose default the benchmark shows is as good:
   batched through a subset DP (:func:`vfe.slam.association.association_weights_grouped`;
   identical weights to the frame loop);
 * ``skip_empty_frames=True``: a frame without detections is prediction + window slide only;
-* ``reassociate_tol=0.25`` (approximate): the re-association pass keeps the cached weights of a
-  window frame whose predicted landmark positions h(x_t, l_j) moved by < 0.25 σ since its last
-  E-step and that no new landmark can reach (10×5 benchmark: 11 → 8 frames associated per step;
-  ``--quick`` association accuracy unchanged);
-* ``solver_step_tol_abs=1e-3`` (approximate): GN stops after an accepted step ≤ 1e-3 m/rad
-  (10×5: 5.1 → 3.7 linearisations per step; estimates within 2e-4 of the tight optimum);
+* ``reassociate_tol=0.5`` (approximate): the re-association pass keeps the cached weights of a
+  window frame whose predicted landmark positions h(x_t, l_j) moved by < 0.5 σ since its last
+  E-step and that no new landmark can reach; with no stale frame the EM loop stops (fixed
+  point). 10×5 benchmark: 11 → 3 frames associated per step, the second M-step mostly skipped;
+  ``--quick`` association accuracy unchanged or higher (0.25 and 1.0 measured alike);
+* ``solver_step_tol_abs=1e-3`` (approximate): GN stops after an accepted step ≤ 1e-3 m/rad and
+  forms the Jacobian at a trial point only once it is accepted (10×5: 5.1 → 2.9 linearisations
+  per step, with the tolerance above; estimates within 2e-4 of the tight optimum);
 * always on (exact): cached per-frame factor blocks and R⁻¹, closed-form 2×2 inverses /
   Cholesky factors, vectorised marginalisation / class evidence / feature means, and
   :attr:`MapperBase.landmarks` built once per step.
@@ -124,11 +127,13 @@ class EMConfig:
     # h(x_t, l_j) of a landmark it weights (w ≥ min_factor_weight) moved by more than this
     # (relative pose-landmark motion: a common shift of the window does not count), a landmark
     # it weighted was removed/merged, or a landmark unknown to it was born within a
-    # conservative gate of one of its detections; the newest frame is always re-associated.
+    # conservative gate of one of its detections (the newest frame too, against its first
+    # E-step of this step); when no frame is stale the EM loop stops (a fixed point: the
+    # weights, hence the M-step, would not change).
     # A shift of tol·σ changes a log-likelihood by ≤ tol·(r/σ) nats. None: every window frame,
     # every iteration. (The cavity class belief of an old frame also changes by the new
     # frame's votes; that alone does not trigger a re-association.)
-    reassociate_tol: float | None = 0.25
+    reassociate_tol: float | None = 0.5
     # solver_step_tol_abs (metres / radians; 0 = off): the "gn" solver stops after an accepted
     # step whose largest component is ≤ this (quadratic convergence: what is left is far below
     # it), tied to the measurement noise (σ ≥ 0.05 m, odometry ≥ 0.005 per step). Not for scipy.
@@ -409,9 +414,12 @@ class MapperBase:
             t0 = time.perf_counter()
             ids = np.array(sorted(self._tracks), dtype=np.int64)
             targets = [f for f in targets if len(f.z)]
-            if tol is not None and len(targets) > 1:
+            if tol is not None and it > 0 and targets:
                 need = self._stale_frames(targets, tol)
-                targets = [f for f, q in zip(targets, need) if q or f is frame]
+                targets = [f for f, q in zip(targets, need) if q]
+                if not targets and len(frame.z):  # no weight would change: a fixed point
+                    self._timing["e_step_ms"] += 1e3 * (time.perf_counter() - t0)
+                    break
             if targets:
                 self._associate_frames(targets, ids)
                 self._timing["associated_frames"] += len(targets)
