@@ -7,7 +7,7 @@ r"""Front end: EM semantic SLAM with probabilistic data association (paper Sec. 
    E-step  w^t_{kj} ∝ Σ_{D∈𝔻_t(k,j)} Π_k p(s^p_k | x_t, l^p_{β_k}) p_ψ(μ^{sC}_k | l^c_{β_k})
            (Eq. 9, :mod:`vfe.slam.association`), for the new frame in the first iteration and for
            every frame of the window afterwards (``reassociate_window``; only the frames whose
-           weights may be stale, ``reassociate_tol``, stopping early when none is);
+           weights may be stale, ``reassociate_tol``, and the new frame);
    births  a detection whose birth weight is ≥ ``birth_weight`` starts a landmark at its position;
    M-step  𝒳, l^p = argmin Σ −w log p(s^p | x, l^p) over the window (Eq. 10,
            :mod:`vfe.slam.optimise`), l^c_j = argmin_c Σ −w log p_ψ(μ | c);
@@ -39,9 +39,9 @@ an :class:`EMConfig` flag whose default the benchmark shows is as good:
 * ``skip_empty_frames=True``: a frame without detections is prediction + window slide only;
 * ``reassociate_tol=0.5`` (approximate): the re-association pass keeps the cached weights of a
   window frame whose predicted landmark positions h(x_t, l_j) moved by < 0.5 σ since its last
-  E-step and that no new landmark can reach; with no stale frame the EM loop stops (fixed
-  point). 10×5 benchmark: 11 → 3 frames associated per step, the second M-step mostly skipped;
-  ``--quick`` association accuracy unchanged or higher (0.25 and 1.0 measured alike);
+  E-step (and whose R + P_j changed by < 50 %) and that no new landmark can reach; the new
+  frame is always re-associated. 10×5 benchmark: 11 → ~5 frames associated per step; default
+  benchmark accuracy within 0.002 of re-associating every frame (0.1 σ: same; 0.25 σ alike);
 * ``solver_step_tol_abs=1e-3`` (approximate): GN stops after an accepted step ≤ 1e-3 m/rad and
   forms the Jacobian at a trial point only once it is accepted (10×5: 5.1 → 2.9 linearisations
   per step, with the tolerance above; estimates within 2e-4 of the tight optimum);
@@ -125,11 +125,12 @@ class EMConfig:
     # re-association pass (EM iteration ≥ 1 with reassociate_window) a window frame keeps its
     # cached weights unless, since its last E-step, the predicted robot-frame position
     # h(x_t, l_j) of a landmark it weights (w ≥ min_factor_weight) moved by more than this
-    # (relative pose-landmark motion: a common shift of the window does not count), a landmark
+    # (relative pose-landmark motion: a common shift of the window does not count), or the
+    # trace of its innovation covariance R + P_j changed by more than this fraction, a landmark
     # it weighted was removed/merged, or a landmark unknown to it was born within a
-    # conservative gate of one of its detections (the newest frame too, against its first
-    # E-step of this step); when no frame is stale the EM loop stops (a fixed point: the
-    # weights, hence the M-step, would not change).
+    # conservative gate of one of its detections; the newest frame is always re-associated
+    # (letting it keep its first E-step too, a fixed-point stop, lost 0.012 accuracy at clutter
+    # 2.5/frame in the default benchmark).
     # A shift of tol·σ changes a log-likelihood by ≤ tol·(r/σ) nats. None: every window frame,
     # every iteration. (The cavity class belief of an old frame also changes by the new
     # frame's votes; that alone does not trigger a re-association.)
@@ -414,12 +415,11 @@ class MapperBase:
             t0 = time.perf_counter()
             ids = np.array(sorted(self._tracks), dtype=np.int64)
             targets = [f for f in targets if len(f.z)]
-            if tol is not None and it > 0 and targets:
+            if tol is not None and len(targets) > 1:
+                # the newest frame always: its first E-step saw the predicted pose and not the
+                # landmarks its own detections started (measured: skipping it costs accuracy)
                 need = self._stale_frames(targets, tol)
-                targets = [f for f, q in zip(targets, need) if q]
-                if not targets and len(frame.z):  # no weight would change: a fixed point
-                    self._timing["e_step_ms"] += 1e3 * (time.perf_counter() - t0)
-                    break
+                targets = [f for f, q in zip(targets, need) if q or f is frame]
             if targets:
                 self._associate_frames(targets, ids)
                 self._timing["associated_frames"] += len(targets)
@@ -454,14 +454,16 @@ class MapperBase:
             rows = np.searchsorted(ids, wid)
             h = self._to_robot(np.broadcast_to(self._poses[f.t], (len(wid), 3)), pos[rows])
             sig2 = 0.5 * float(np.min(f.cov[:, 0, 0] + f.cov[:, 1, 1]))
-            f.assoc_state = (f.ids, self._t, wid, h, sig2)
+            ptr = np.array([self._tracks[int(i)].cov.trace() for i in wid.tolist()])
+            f.assoc_state = (f.ids, self._t, wid, h, sig2, ptr)
 
     def _stale_frames(self, frames: list, tol: float) -> np.ndarray:
         """Which of ``frames`` may have stale cached weights (``EMConfig.reassociate_tol``)."""
         n = len(frames)
         need = np.zeros(n, dtype=bool)
         ids, trs, pos = self._track_state()
-        fi, tids, hs, thr, snap_t = [], [], [], np.zeros(n), np.zeros(n)
+        fi, tids, hs, ptrs = [], [], [], []
+        thr, snap_t, rtr = np.zeros(n), np.zeros(n), np.zeros(n)
         for i, f in enumerate(frames):
             st = f.assoc_state
             if st is None or st[0] is not f.ids:
@@ -470,16 +472,22 @@ class MapperBase:
             fi.append(np.full(len(st[2]), i))
             tids.append(st[2])
             hs.append(st[3])
+            ptrs.append(st[5])
             thr[i] = tol * tol * st[4]
+            rtr[i] = 2.0 * st[4]
             snap_t[i] = st[1]
         if fi and len(ids):
             fi, tids, hs = np.concatenate(fi), np.concatenate(tids), np.concatenate(hs)
+            ptrs = np.concatenate(ptrs)
             rows = np.minimum(np.searchsorted(ids, tids), len(ids) - 1)
             gone = ids[rows] != tids
             need[fi[gone]] = True
             poses = np.array([self._poses[f.t] for f in frames])
             d2 = np.sum((self._to_robot(poses[fi], pos[rows]) - hs) ** 2, axis=1)
             need[fi[d2 > thr[fi]]] = True
+            # the innovation covariance S = R + P_j changed (a young landmark's P shrinks fast)
+            ptr_now = np.array([trs[r].cov.trace() for r in rows.tolist()])
+            need[fi[np.abs(ptr_now - ptrs) > tol * (rtr[fi] + ptrs)]] = True
         if len(ids):
             created = np.array([t.created for t in trs], dtype=float)
             newer = (created[None] > snap_t[:, None]) & ~need[:, None]  # (n, M)
