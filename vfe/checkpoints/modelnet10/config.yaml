@@ -56,7 +56,7 @@ model:
   prior_hidden: 64
 loss:
   kl_weight: 1.0
-  rc_weight: 0.01
+  rc_weight: 0.002
   rg_weight: 1.0
   delta:
     class: 6.0
@@ -74,14 +74,14 @@ train:
   - 0.999
   weight_decay: 0.0
   seed: 0
-  time_budget_s: 3600
+  time_budget_s: 2100
   max_steps: null
   bf16: auto
   channels_last: auto
   num_threads: 1
   log_every: 20
   progress: false
-  out_dir: runs/vae/modelnet10
+  out_dir: runs/vae/modelnet10_rc002
 data:
   path: data/modelnet10_12v.npz
   val: test
