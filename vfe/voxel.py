@@ -79,11 +79,13 @@ class GridFrame:
 
 @dataclass(frozen=True)
 class SingleView:
-    """A single-view grid s° (G, G, G) bool, its frame, and the number of points it came from."""
+    """A single-view grid s° (G, G, G) bool, its frame, the number of points it came from and their
+    centroid (3,) in the camera pose's world frame (the detection position s^p uses it)."""
 
     grid: np.ndarray
     frame: GridFrame
     n_points: int
+    centroid: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 def occupancy(coords: np.ndarray, grid: int) -> np.ndarray:
@@ -146,7 +148,8 @@ def single_view(depth: np.ndarray, mask: np.ndarray, camera: Camera, world_from_
     if len(pts) < min_points:
         raise EmptyViewError(f"only {len(pts)} valid object pixels (need {min_points})")
     frame = frame_from_points(pts, np.asarray(world_from_camera)[:3, 3], grid=grid, pad=pad)
-    return SingleView(grid=occupancy(frame.world_to_grid(pts), grid), frame=frame, n_points=len(pts))
+    return SingleView(grid=occupancy(frame.world_to_grid(pts), grid), frame=frame, n_points=len(pts),
+                      centroid=tuple(float(v) for v in pts.mean(axis=0)))
 
 
 def sample_surface(mesh, count: int = 100_000, seed: int = 0) -> np.ndarray:

@@ -119,13 +119,10 @@ class Perception:
                                  min_points=self.min_pixels)
             except EmptyViewError:
                 continue  # too few finite depth pixels (e.g. NaN or out of range)
-            from vfe.camera import backproject
-
-            pts = backproject(depth, self.camera, cam_pose_robot, mask)
             rows, cols = np.nonzero(mask)
             border = rows.min() == 0 or cols.min() == 0 or rows.max() == mask.shape[0] - 1 or \
                 cols.max() == mask.shape[1] - 1
-            out.append(ObjectView(body=body, grid=sv.grid, position=pts[:, :2].mean(axis=0), n_pixels=sv.n_points,
+            out.append(ObjectView(body=body, grid=sv.grid, position=np.asarray(sv.centroid[:2]), n_pixels=sv.n_points,
                                   truncated=bool(border), occluded=_occluded(depth, seg, mask, wanted - {body})))
         return out
 
