@@ -4,11 +4,12 @@ Every mesh that reaches the voxelizer or the environment is expressed in the **o
 
 * metres, z up (gravity), the object standing on the plane z = 0;
 * its footprint centred on the origin in x and y;
-* its long horizontal side along x, its "front" (the side a person faces: a sofa's seat, a
-  monitor's screen, a dresser's drawers) looking towards -y.
+* for procedural shapes, the long horizontal side along x and the "front" (the side a person faces:
+  a sofa's seat, a monitor's screen, a dresser's drawers) towards -y.
 
-ModelNet meshes come in arbitrary units (upright along +z, aligned per class); :func:`to_object_frame`
-scales them so that their largest extent equals the class's nominal size. Procedural meshes are built
+ModelNet meshes come in arbitrary units (upright along +z, aligned per class, but with their own yaw
+convention, e.g. bathtubs long along y); :func:`to_object_frame` scales them so that their largest
+extent equals the class's nominal size and keeps their yaw. Procedural meshes are built
 in this frame directly, with sizes drawn from :data:`SIZE_RANGES`.
 """
 
