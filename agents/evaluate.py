@@ -43,6 +43,7 @@ if __package__ in (None, ""):  # `python agents/evaluate.py`: make `agents` impo
 
 import vfe_env  # noqa: E402,F401  (registers the env id)
 from agents.baselines import BASELINES  # noqa: E402
+from vfe.fileio import atomic_write_text  # noqa: E402
 
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "episode_length", "return")
 METRIC_TITLES = {"success": "Success", "spl": "SPL", "soft_spl": "SoftSPL", "distance_to_goal": "Dist. to goal (m)",
@@ -184,12 +185,7 @@ def evaluate_agents(agents: dict, kwargs: dict, episodes: int, seed: int, determ
 
 # -- reports -----------------------------------------------------------------------------------------
 def _atomic_write(path: Path, text: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 def markdown_table(results: dict) -> str:

@@ -21,11 +21,11 @@ key                 meaning
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import torch
 
+from vfe.fileio import atomic_path
 from vfe.model import VFE, VFEConfig
 
 CHECKPOINT_FORMAT = "vfe-checkpoint-1"
@@ -39,15 +39,8 @@ def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
     """Write ``state`` (a dict as in the module docstring; ``format`` is added) to ``path`` atomically:
     a temporary file in the same folder, then ``os.replace``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save({"format": CHECKPOINT_FORMAT, **state}, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -29,11 +29,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from vfe.fileio import atomic_path
 
 FORMAT_VERSION = 1
 SPLITS = ("train", "test")
@@ -66,21 +67,9 @@ def unpack_grids(packed: np.ndarray, grid: int) -> np.ndarray:
 
 
 def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
-    """Write ``arrays`` to ``path`` via a temporary file in the same folder and ``os.replace``, so
-    that a reader never sees a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
-    os.close(fd)
-    try:
+    """Write ``arrays`` to ``path`` atomically (:func:`vfe.fileio.atomic_path`)."""
+    with atomic_path(path, suffix=".tmp.npz") as tmp:
         np.savez(tmp, **arrays)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 @dataclass

@@ -27,13 +27,13 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from vfe.dataset import VoxelDataset
+from vfe.fileio import atomic_write_text
 
 
 def test_samples(ds: VoxelDataset, split: str = "test", include_noisy: bool = False) -> np.ndarray:
@@ -204,7 +204,7 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
     }
     vp = enc.viewpoint(code)
     result["viewpoint_accuracy"] = float((vp == ds.label_viewpoint[idx]).mean())
-    prior = enc._prior_class.numpy()
+    prior = enc.prior_means("class")
     result["prior_distances"] = prior_distances(prior)
     objects = ds.model_index[idx]
     result["retrieval"] = retrieval(code.mu_C, labels, objects)
@@ -242,12 +242,7 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
 
 def write_json(path: Path, obj) -> None:
     """Atomic JSON write."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2))
 
 
 def summary_line(r: dict) -> dict:
