@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vfe.checkpoint import CheckpointError, load_model
+from vfe.checkpoint import load_model
 from vfe.model import FACTORS
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -105,6 +105,15 @@ class VFEEncoder:
         with torch.inference_mode():
             self._prior_class = self.model.prior_means("class").float()  # (C, Z_c)
             self._prior_view = self.model.prior_means("viewpoint").float()  # (V, Z_v)
+
+    def prior_means(self, factor: str = "class") -> np.ndarray:
+        """(L_ω, Z_ω) prior means μ^ω of a factor ("class", "instance", "viewpoint", "translation")."""
+        if factor == "class":
+            return self._prior_class.numpy().copy()
+        if factor == "viewpoint":
+            return self._prior_view.numpy().copy()
+        with torch.inference_mode():
+            return self.model.prior_means(factor).float().cpu().numpy()
 
     # -- input checking ------------------------------------------------------------------------------
     def _as_batch(self, grids) -> torch.Tensor:
@@ -236,8 +245,5 @@ def load_encoder(path: str | os.PathLike | None = None, device: str | torch.devi
             it, fp32 elsewhere).
     """
     file = resolve_checkpoint(path)
-    try:
-        model, state = load_model(file, device=device)
-    except CheckpointError:
-        raise
+    model, state = load_model(file, device=device)  # CheckpointError / FileNotFoundError name the file
     return VFEEncoder(model, state, device=device, batch_size=batch_size, source=file, precision=precision)

@@ -119,7 +119,9 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
         if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
             break
     clf = LoadedClassifier(model, input_kind, ds.classes)
-    centre = np.full(len(test_idx), ds.translation_max * (2 * ds.translation_max + 1) + ds.translation_max)
+    from vfe.evaluate import centre_translation
+
+    centre = np.full(len(test_idx), centre_translation(ds))
     grids = ds.single_views(test_idx, centre) if input_kind == "single" else ds.full_shapes(test_idx, centre)
     acc = float((clf.predict(grids) == ds.label_class[test_idx]).mean())
     metrics = {"input": input_kind, "test_accuracy": acc, "epochs": len(history), "history": history,

@@ -99,7 +99,7 @@ class Perception:
         self.grid = 32 if encoder is None else encoder.grid
         self.feature_dim = 0 if encoder is None else encoder.cfg.latent_sizes["class"]
         if encoder is not None and features == "oracle":
-            self._prior_means = encoder._prior_class.numpy()
+            self._prior_means = encoder.prior_means("class")
         self.timings = {"voxelize": 0.0, "encode": 0.0}
         self.last_views: list[ObjectView] = []  # the last frame's views and class log-likelihoods,
         self.last_loglik: np.ndarray | None = None  # kept for evaluation (benchmarks/bench_env_consistency.py)

@@ -577,6 +577,19 @@ def innovation_mahalanobis(pose, det_pos, det_cov, lm_pos, lm_cov):
     return d2, det
 
 
+def _detection_semantics(det_class_loglik, k: int, temperature: float, class_log_prior):
+    """The semantic part shared by the per-frame and the batched likelihoods: (has (K,) bool,
+    tempered log-likelihoods with NaN rows -> 0 (K, C), log class prior (C,), the class-marginal
+    semantic factor of a birth / clutter hypothesis (K,))."""
+    ll = np.asarray(det_class_loglik, float).reshape(k, -1) * temperature
+    ncls = ll.shape[1]
+    has = ~np.any(np.isnan(ll), axis=1)
+    ll0 = np.where(has[:, None], ll, 0.0)
+    prior = np.full(ncls, -np.log(ncls)) if class_log_prior is None else np.asarray(class_log_prior, float)
+    sem_new = np.where(has, _logsumexp(ll0 + prior[None], axis=1), 0.0)
+    return has, ll0, prior, sem_new
+
+
 def frame_log_likelihoods(pose, det_pos, det_cov, lm_pos, lm_cov, *, det_class_loglik=None,
                           lm_class_logbelief=None, birth_density: float, clutter_density: float,
                           gate_chi2: float = 13.82, use_semantics: bool = True,
@@ -596,13 +609,9 @@ def frame_log_likelihoods(pose, det_pos, det_cov, lm_pos, lm_cov, *, det_class_l
     log_b = np.full(k, np.log(birth_density))
     log_c = np.full(k, np.log(clutter_density))
     if use_semantics and det_class_loglik is not None and k > 0:
-        ll = np.asarray(det_class_loglik, float).reshape(k, -1) * semantic_temperature
-        ncls = ll.shape[1]
-        has = ~np.any(np.isnan(ll), axis=1)
-        ll0 = np.where(has[:, None], ll, 0.0)
-        prior = (np.full(ncls, -np.log(ncls)) if class_log_prior is None
-                 else np.asarray(class_log_prior, float))
-        sem_new = np.where(has, _logsumexp(ll0 + prior[None], axis=1), 0.0)
+        has, ll0, prior, sem_new = _detection_semantics(det_class_loglik, k, semantic_temperature,
+                                                        class_log_prior)
+        ncls = ll0.shape[1]
         log_b = log_b + sem_new
         log_c = log_c + sem_new
         if m > 0:
@@ -663,13 +672,9 @@ def window_log_likelihoods(poses, det_pos, det_cov, lm_pos, lm_cov, *, lm_var=No
     log_b = np.full(k, np.log(birth_density))
     log_c = np.full(k, np.log(clutter_density))
     if use_semantics and det_class_loglik is not None and k > 0:
-        ll = np.asarray(det_class_loglik, float).reshape(k, -1) * semantic_temperature
-        ncls = ll.shape[1]
-        has = ~np.any(np.isnan(ll), axis=1)
-        ll0 = np.where(has[:, None], ll, 0.0)
-        prior = (np.full(ncls, -np.log(ncls)) if class_log_prior is None
-                 else np.asarray(class_log_prior, float))
-        sem_new = np.where(has, _logsumexp(ll0 + prior[None], axis=1), 0.0)
+        has, ll0, prior, sem_new = _detection_semantics(det_class_loglik, k, semantic_temperature,
+                                                        class_log_prior)
+        ncls = ll0.shape[1]
         log_b = log_b + sem_new
         log_c = log_c + sem_new
         if m > 0:
