@@ -6,11 +6,12 @@ model:
 loss:
   # The paper's weights are all 1, but its L^rc is a sum over 32³ voxels (~1e5 here) and drowns the
   # KL term: the encoded μ^{sc} then stay far from the class priors and MLE accuracy stays near chance.
-  # Measured on procedural data, 450 steps of batch 32, MLE accuracy on 800 test views: rc_weight 1 ->
-  # 0.31, 0.1 -> 0.35, 0.03 -> 0.50, 0.01 -> 0.81 (reconstruction IoU about equal, 0.04-0.06 at that
-  # point). With Adam the decoder's updates do not depend on this weight (it is its only loss); only the
-  # encoder's balance between KL and L^rc does. (Another measurement, 8000 samples × 8 epochs: kl_weight
-  # 1 -> 0.29, kl_weight 30 -> 0.70.) On ModelNet10 a one-hour run at rc_weight 0.01 peaked at 78.8 %
+  # `python scripts/loss_weight_sweep.py --rc-weight W` (procedural data, 450 steps of batch 32, MLE
+  # accuracy on 800 random test views): W = 1 -> 0.21, 0.1 -> 0.45, 0.03 -> 0.52, 0.01 -> 0.71,
+  # 0.002 -> 0.85. With Adam the decoder's updates do not depend on this weight (it is its only loss); only the
+  # encoder's balance between KL and L^rc does. (Another measurement, `python -m vfe.train --config configs/vae/procedural.yaml
+  # loss.kl_weight=K loss.rc_weight=1 train.epochs=8 data.train_max_samples=8000 data.val_max_samples=800`:
+  # K = 1 -> 0.29, K = 30 -> 0.70.) On ModelNet10 a one-hour run at rc_weight 0.01 peaked at 78.8 %
   # (epoch 1) and fell to 73.5 % as reconstruction improved (IoU 0.32); a 35-minute run at 0.002 reached
   # 82.4 % MLE, retrieval AUC/mAP 75.0/73.5 but IoU 0.11 (both on the 60 dev test models). The bundled
   # modelnet10 checkpoint is the 0.002 run: the choice between the two was made on those test numbers.
