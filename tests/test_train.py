@@ -82,19 +82,34 @@ def test_checkpoint_round_trip(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))  # atomic write leaves no temporary file
 
 
-def test_resume_continues_exactly(data_path, tmp_path):
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_resume_continues_exactly(data_path, tmp_path, schedule):
+    sched = f"train.lr_schedule={schedule}"
     full = tmp_path / "full"
-    train(_cfg(data_path, full, "train.epochs=2"))
+    train(_cfg(data_path, full, "train.epochs=2", sched))
     part = tmp_path / "part"
-    s1 = train(_cfg(data_path, part, "train.epochs=2", "train.max_steps=4"))  # stops mid-epoch 1
+    s1 = train(_cfg(data_path, part, "train.epochs=2", "train.max_steps=4", sched))  # stops mid-epoch 1
     assert s1["stopped"] == "max_steps" and s1["step"] == 4
     assert load_checkpoint(part / "last.pt")["batch_in_epoch"] == 4
+    # the cosine schedule is a function of the global step over the configured epochs; a resumed
+    # run must be told the same epochs to continue it exactly
+    if schedule == "cosine":
+        s2 = train(_cfg(data_path, part, "train.epochs=2", "train.max_steps=6", sched), resume=True)
+        s3 = train(_cfg(data_path, part, "train.epochs=2", "train.max_steps=8", sched), resume=True)
+        s4 = train(_cfg(data_path, part, "train.epochs=2", sched), resume=True)
+        assert (s2["step"], s3["step"], s4["step"], s4["epoch"]) == (6, 8, 12, 2)
+        _assert_same_run(full, part)
+        return
     s2 = train(_cfg(data_path, part, "train.epochs=1"), resume=True)  # to the end of epoch 1
     assert s2["step"] == 6 and s2["epoch"] == 1
     s3 = train(_cfg(data_path, part, "train.epochs=2", "train.max_steps=8"), resume=True)  # from a boundary
     assert s3["step"] == 8 and s3["epoch"] == 1
     s4 = train(_cfg(data_path, part, "train.epochs=2"), resume=True)
     assert s4["step"] == 12 and s4["epoch"] == 2
+    _assert_same_run(full, part)
+
+
+def _assert_same_run(full, part):
     a, b = _train_rows(full), _train_rows(part)
     assert [r["step"] for r in a] == [r["step"] for r in b]
     for ra, rb in zip(a, b):
@@ -103,6 +118,30 @@ def test_resume_continues_exactly(data_path, tmp_path):
     sa = load_checkpoint(full / "last.pt")["model"]
     sb = load_checkpoint(part / "last.pt")["model"]
     assert all(torch.allclose(sa[k].float(), sb[k].float(), atol=1e-5) for k in sa)
+
+
+def test_lr_schedule_values():
+    from vfe.train import lr_schedule
+
+    f = lr_schedule({"lr": 1e-3, "lr_min": 1e-5, "lr_schedule": "cosine"}, 100)
+    assert f(0) == pytest.approx(1e-3) and f(50) == pytest.approx(0.5 * (1e-3 + 1e-5))
+    assert f(100) == pytest.approx(1e-5) and f(1000) == pytest.approx(1e-5)
+    assert lr_schedule({"lr": 2e-3, "lr_schedule": "constant"}, 10)(7) == 2e-3
+    with pytest.raises(ValueError, match="lr_schedule"):
+        lr_schedule({"lr": 1e-3, "lr_schedule": "step"}, 10)
+
+
+def test_init_from_starts_fresh_with_loaded_weights(data_path, tmp_path):
+    a = tmp_path / "a"
+    train(_cfg(data_path, a))
+    b = tmp_path / "b"
+    s = train(_cfg(data_path, b, f"train.init_from={a / 'last.pt'}", "train.lr=0", "train.max_steps=1"))
+    assert s["step"] == 1  # a fresh run: step and epoch counted from zero
+    wa, wb = load_checkpoint(a / "last.pt")["model"], load_checkpoint(b / "last.pt")["model"]
+    convs = [k for k in wa if k.endswith("weight") and wa[k].dim() == 5]
+    assert convs and all(torch.equal(wa[k], wb[k]) for k in convs)  # lr 0: the loaded weights unchanged
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        train(_cfg(data_path, tmp_path / "c", f"train.init_from={tmp_path / 'missing.pt'}"))
 
 
 def test_time_budget_stops_and_saves(data_path, tmp_path):

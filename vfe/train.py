@@ -58,6 +58,10 @@ DEFAULTS: dict = {
         "epochs": 10,
         "batch_size": 32,           # per rank; total batch = batch_size × world size
         "lr": 1e-3,
+        "lr_schedule": "constant",  # "constant" or "cosine": lr → lr_min over epochs × steps/epoch,
+        "lr_min": 0.0,              #  a function of the global step, so --resume continues it exactly
+        "init_from": None,          # checkpoint whose model weights start a fresh run (not a resume:
+                                    # optimizer, step and epoch start anew); ignored with --resume
         "betas": [0.9, 0.999],
         "weight_decay": 0.0,
         "seed": 0,
@@ -178,10 +182,11 @@ def bf16_supported() -> bool:
     try:
         if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
             return False
-        conv = nn.Conv3d(1, 2, 3, padding=1)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            y = conv(torch.zeros(1, 1, 4, 4, 4))
-        y.float().sum().backward()
+        with torch.random.fork_rng(devices=[]):  # the probe's weight init must not move the seeded RNG
+            conv = nn.Conv3d(1, 2, 3, padding=1)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                y = conv(torch.zeros(1, 1, 4, 4, 4))
+            y.float().sum().backward()
         return True
     except Exception:
         return False
@@ -268,6 +273,17 @@ def _to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool):
         x = x.contiguous(memory_format=torch.channels_last_3d)
     labels = {k: torch.from_numpy(v) for k, v in ds.labels(idx).items()}
     return x, target, labels
+
+
+def lr_schedule(tc: dict, total_steps: int):
+    """The learning rate as a function of the global step (0-based) for ``train.lr_schedule``."""
+    lr, lr_min, kind = float(tc["lr"]), float(tc.get("lr_min") or 0.0), tc.get("lr_schedule") or "constant"
+    if kind == "constant":
+        return lambda step: lr
+    if kind == "cosine":
+        total = max(1, int(total_steps))
+        return lambda step: lr_min + 0.5 * (lr - lr_min) * (1.0 + math.cos(math.pi * min(step, total) / total))
+    raise ValueError(f"train.lr_schedule must be 'constant' or 'cosine', got {kind!r}")
 
 
 def split_indices(ds: VoxelDataset, data_cfg: dict, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -404,6 +420,13 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
             print(f"vfe.train: checkpoint has {len(rngs)} RNG states for world size {dd.world}; "
                   f"continuing with fresh seeds (not bit-identical)", file=sys.stderr)
 
+    elif tc.get("init_from"):
+        init = load_checkpoint(tc["init_from"], expected_model_config=mcfg)
+        model.load_state_dict(init["model"])
+        if dd.main:
+            print(f"vfe.train: model weights from {tc['init_from']} (step {init.get('step', '?')})",
+                  file=sys.stderr)
+
     train_idx, val_idx = split_indices(ds, dc, seed)
     per_rank = int(tc["batch_size"])
     if len(train_idx) < 2 * dd.world:
@@ -416,6 +439,7 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
         raise CheckpointError(f"checkpoint {resume_path} was trained with a total batch of "
                               f"{state['total_batch']} (batch_size × world size), this run has {total_batch}: "
                               f"the position in the epoch would not carry over")
+    lr_at = lr_schedule(tc, int(tc["epochs"]) * steps_per_epoch)
     net = _TrainModule(model, loss_cfg)
     if dd.enabled:
         net = nn.parallel.DistributedDataParallel(net)
@@ -483,6 +507,8 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
                 terms = net(x, target, labels)
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step)
             opt.step()
             step += 1
             acc += torch.tensor([float(terms[k].detach()) for k in TERMS] + [float(terms["iou"])],
