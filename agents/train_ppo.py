@@ -100,11 +100,11 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
         node = cfg
         for i, part in enumerate(parts[:-1]):
             if not isinstance(node.get(part), dict):
-                if part in node or parts[0] not in ("env", "policy"):
+                if part in node or parts[0] not in ("env", "policy", "bc"):
                     raise ValueError(f"override {ov!r}: {'.'.join(parts[:i + 1])} is not a section of {path}")
                 node[part] = {}
             node = node[part]
-        open_section = parts[0] == "env" or parts[:2] == ["policy", "extractor"]
+        open_section = parts[0] == "env" or parts[:2] in (["policy", "extractor"], ["bc", "teacher"])
         if parts[-1] not in node and not open_section:
             raise ValueError(f"override {ov!r}: unknown key {key!r}; {path} has "
                              f"{sorted(node) if isinstance(node, dict) else node}")
@@ -115,6 +115,8 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
     if unknown:
         raise ValueError(f"{path}: env keys {sorted(unknown)} are not VFEObjectSearch-v0 arguments; "
                          f"valid: {sorted(EnvConfig.__dataclass_fields__)}")
+    if cfg.get("bc") is not None and not isinstance(cfg["bc"], dict):
+        raise ValueError(f"{path}: section 'bc' must be a mapping")
     for section in ("env", "ppo", "policy", "eval", "checkpoint"):
         if not isinstance(cfg.get(section), dict):
             raise ValueError(f"{path}: section {section!r} missing or not a mapping")
@@ -243,8 +245,9 @@ def plot_learning_curve(history: list[dict], evals: list[dict], path: Path, wind
                             [e[key]["ci_high"] - e[key]["mean"] for e in ppo]])
             ax.errorbar(t, m, yerr=err, fmt="o-", color="C1", capsize=3, label="eval split (95% t-CI)")
         for e in evals:
-            if e["agent"] == "random":
-                ax.axhline(e[key]["mean"], color="grey", ls="--", label="random agent (eval split)")
+            if e["agent"] in ("random", "heuristic"):
+                ax.axhline(e[key]["mean"], color="grey" if e["agent"] == "random" else "C2", ls="--",
+                           label=f"{e['agent']} agent (eval split)")
         ax.set_xlabel("timesteps")
         ax.set_ylabel(title)
         ax.set_ylim(-0.05, 1.05)
@@ -267,6 +270,39 @@ def last_checkpoint(folder: Path) -> tuple[Path | None, int]:
     return p, steps
 
 
+def bc_warm_start(model, cfg: dict, train_kw: dict, out: Path) -> dict:
+    """Behaviour-cloning warm start (config section ``bc``, see :mod:`agents.imitation`):
+    ``bc.episodes`` teacher episodes on the training split (seeds ``bc.seed + i``, disjoint from the
+    eval seeds), then ``bc.epochs`` of supervised pre-training of actor and critic. Writes bc.json."""
+    from agents.baselines import HeuristicAgent
+    from agents.imitation import collect_demonstrations, pretrain_policy
+
+    bc = cfg["bc"]
+    t0 = time.perf_counter()
+    teacher = HeuristicAgent(seed=int(cfg["seed"]), **dict(bc.get("teacher") or {}))
+    env = make_env(train_kw)
+    try:
+        demos = collect_demonstrations(env, teacher, episode_seeds(int(bc["episodes"]), int(bc.get("seed", 50_000))),
+                                       gamma=float(cfg["ppo"].get("gamma", 0.99)))
+    finally:
+        env.close()
+    t_collect = time.perf_counter() - t0
+    eps = demos["episodes"]
+    print(f"[bc] {len(eps)} teacher episodes, {len(demos['actions'])} steps in {t_collect:.0f} s: "
+          f"success {np.mean([e['success'] for e in eps]):.2f} spl {np.mean([e['spl'] for e in eps]):.3f}",
+          flush=True)
+    hist = pretrain_policy(model.policy, demos, epochs=int(bc.get("epochs", 10)),
+                           batch_size=int(bc.get("batch_size", 256)), lr=float(bc.get("learning_rate", 1e-3)),
+                           vf_coef=float(bc.get("vf_coef", 0.5)), seed=int(cfg["seed"]))
+    report = {"teacher": "heuristic", "teacher_kwargs": dict(bc.get("teacher") or {}),
+              "episodes": len(eps), "steps": int(len(demos["actions"])),
+              "teacher_success": float(np.mean([e["success"] for e in eps])),
+              "teacher_spl": float(np.mean([e["spl"] for e in eps])),
+              "collect_s": round(t_collect, 1), "epochs": hist, "wall_s": round(time.perf_counter() - t0, 1)}
+    _atomic_write(out / "bc.json", json.dumps(report, indent=2))
+    return report
+
+
 def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str | None = None) -> dict:
     """Train with a resolved config; returns {"model": path, "evals": [...], ...}."""
     os.environ.setdefault("OMP_NUM_THREADS", str(cfg.get("torch_threads", 1)))  # spawned workers inherit it
@@ -275,7 +311,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    from agents.baselines import RandomAgent
+    from agents.baselines import HeuristicAgent, RandomAgent
     from agents.extractors import LandmarkSetExtractor
 
     torch.set_num_threads(int(cfg.get("torch_threads", 1)))
@@ -328,9 +364,15 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
                     policy_kwargs=policy_kwargs, tensorboard_log=str(out / "tb"), verbose=int(cfg.get("verbose", 0)),
                     **cfg["ppo"])
 
-    if not any(e["agent"] == "random" for e in evals):  # reference line: the random agent, same episodes
-        s = summarise(evaluate_agent(RandomAgent(seed=seed), eval_env, seeds))
-        evals.append({"agent": "random", "timestep": 0, **s})
+    bc_cfg = cfg.get("bc") or {}
+    if ckpt is None and int(bc_cfg.get("episodes", 0)) > 0:
+        bc_warm_start(model, cfg, train_kw, out)
+
+    # reference lines on the same episodes: the random agent and the scripted heuristic
+    for name, ref in (("random", lambda: RandomAgent(seed=seed)), ("heuristic", lambda: HeuristicAgent(seed=seed))):
+        if not any(e["agent"] == name for e in evals):
+            s = summarise(evaluate_agent(ref(), eval_env, seeds))
+            evals.append({"agent": name, "timestep": 0, **s})
 
     Stats, Eval, Checkpoint = _callbacks()
     stats = Stats(out / "train_episodes.csv", history)
@@ -372,7 +414,8 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
                "steps_per_s": round(steps_run / wall, 1) if wall > 0 and steps_run > 0 else None,
                "train_episodes": len(history), "interrupted": interrupted,
                "final_eval": next((e for e in reversed(evals) if e["agent"] == "ppo"), None),
-               "random_eval": next((e for e in evals if e["agent"] == "random"), None)}
+               "random_eval": next((e for e in evals if e["agent"] == "random"), None),
+               "heuristic_eval": next((e for e in evals if e["agent"] == "heuristic"), None)}
     _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
     try:
         venv.close()

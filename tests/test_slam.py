@@ -510,7 +510,7 @@ def test_empty_frames_only_predict():
     full = SemanticEMMapper(EMConfig(skip_empty_frames=False))
     full.step(np.zeros(3), [Detection([2.0, 0.0], 0.01 * np.eye(2), [0.0, 0.0])])
     full.step(u, [])
-    assert full.timings[-1]["solves"] == 2
+    assert full.timings[-1]["solves"] == full.config.em_iterations
 
 
 def test_problem_size_and_landmark_snapshots():
@@ -555,8 +555,9 @@ def test_reassociate_tolerance_matches_full_reassociation():
     frame that moved at all (≡ the reference), the default skips frames yet keeps the result."""
     sim = SimConfig(steps=40, clutter_rate=1.5)
     seq = simulate_sequence(5, sim)
+    # the two-iteration schedule (re-association in the second E-step of every step)
     base = EMConfig(window=6, sensor_range=sim.sensor_range, sensor_fov=sim.sensor_fov,
-                    reassociate_tol=None)
+                    reassociate_tol=None, em_iterations=2, incremental_em=False)
     ref, a_ref = _run(base, seq)
     zero, a_zero = _run(dataclasses.replace(base, reassociate_tol=0.0), seq)
     assert a_zero == a_ref
@@ -579,3 +580,16 @@ def test_reassociate_tolerance_matches_full_reassociation():
     assert m._stale_frames([old], 10.0)[0]
     m._tracks[tid].pos = np.array([50.0, 50.0])  # far from every detection: not stale
     assert not m._stale_frames([old], 10.0)[0]
+
+
+def test_incremental_em_reassociates_the_window_in_one_iteration():
+    """incremental_em: one EM iteration per step whose E-step also revisits stale window frames;
+    without it a one-iteration step only associates the new frame."""
+    sim = SimConfig(steps=30, clutter_rate=1.0)
+    seq = simulate_sequence(2, sim)
+    base = EMConfig(window=6, sensor_range=sim.sensor_range, sensor_fov=sim.sensor_fov, em_iterations=1)
+    inc, _ = _run(base, seq)
+    new_only, _ = _run(dataclasses.replace(base, incremental_em=False), seq)
+    assert max(t["associated_frames"] for t in new_only.timings) == 1
+    assert max(t["associated_frames"] for t in inc.timings) > 1
+    assert all(t["solves"] <= 1 for t in inc.timings)

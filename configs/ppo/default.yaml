@@ -55,6 +55,15 @@ policy:
     cnn_channels: [8, 16]
     cnn_dim: 32
 
+bc:                       # behaviour-cloning warm start (agents/imitation.py); episodes 0 = off
+  episodes: 0             # teacher (HeuristicAgent) episodes on the training split
+  seed: 50000             # their seeds: seed + i (the eval episodes use eval.seed + i)
+  epochs: 10
+  batch_size: 256
+  learning_rate: 1.0e-3
+  vf_coef: 0.5            # weight of the critic's regression on the teacher's discounted returns
+  teacher: {}             # HeuristicAgent keyword arguments
+
 eval:                     # on split="eval" (unseen object instances), same seeded episodes each time
   freq: 10000             # env steps between evaluations (plus one at the start and one at the end)
   episodes: 20

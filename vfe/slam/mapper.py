@@ -3,11 +3,13 @@ r"""Front end: EM semantic SLAM with probabilistic data association (paper Sec. 
 :class:`SemanticEMMapper` runs, for every keyframe t,
 
 1. prediction  x_t = x_{t−1} ⊕ u_t   (odometry u_t = (dx, dy, dθ) in the frame of x_{t−1});
-2. EM over the sliding window of the last W keyframes, ``em_iterations`` times:
+2. EM over the sliding window of the last W keyframes, ``em_iterations`` times (default once:
+   ``incremental_em``, the iterations carry on from step to step):
    E-step  w^t_{kj} ∝ Σ_{D∈𝔻_t(k,j)} Π_k p(s^p_k | x_t, l^p_{β_k}) p_ψ(μ^{sC}_k | l^c_{β_k})
-           (Eq. 9, :mod:`vfe.slam.association`), for the new frame in the first iteration and for
-           every frame of the window afterwards (``reassociate_window``; only the frames whose
-           weights may be stale, ``reassociate_tol``, and the new frame);
+           (Eq. 9, :mod:`vfe.slam.association`), for the new frame and every frame of the window
+           (``reassociate_window``; only the frames whose weights may be stale,
+           ``reassociate_tol``, and the new frame; without ``incremental_em`` the first
+           iteration sees only the new frame);
    births  a detection whose birth weight is ≥ ``birth_weight`` starts a landmark at its position;
    M-step  𝒳, l^p = argmin Σ −w log p(s^p | x, l^p) over the window (Eq. 10,
            :mod:`vfe.slam.optimise`), l^c_j = argmin_c Σ −w log p_ψ(μ | c);
@@ -45,6 +47,12 @@ an :class:`EMConfig` flag whose default the benchmark shows is as good:
 * ``solver_step_tol_abs=1e-3`` (approximate): GN stops after an accepted step ≤ 1e-3 m/rad and
   forms the Jacobian at a trial point only once it is accepted (10×5: 5.1 → 2.9 linearisations
   per step, with the tolerance above; estimates within 2e-4 of the tight optimum);
+* ``em_iterations=1, incremental_em=True`` (a schedule, not an approximation of one step's EM):
+  each step runs one E-step over the new and the stale window frames and one M-step, so the
+  window's EM iterations continue across steps instead of being repeated twice within each.
+  Synthetic sweep of `benchmarks/bench_association.py` (5 seeds), association accuracy vs the
+  two-iteration schedule: σ 0.1: 0.971 vs 0.970, σ 0.2: 0.947 vs 0.942, σ 0.3: 0.902 vs 0.880,
+  no clutter: 0.979 vs 0.971, clutter 2.5: 0.919 vs 0.937; per-step time 1.6–2.2× lower;
 * always on (exact): cached per-frame factor blocks and R⁻¹, closed-form 2×2 inverses /
   Cholesky factors, vectorised marginalisation / class evidence / feature means, and
   :attr:`MapperBase.landmarks` built once per step.
@@ -97,8 +105,15 @@ class EMConfig:
     exact_max_size: int = 12  # exact permanent when M_c + K_c ≤ this, else k-best
     k_best: int = 50
     # EM / window
-    em_iterations: int = 2
+    em_iterations: int = 1
     reassociate_window: bool = True
+    # incremental_em: the first E-step of a step also re-associates the window's frames (those
+    # that reassociate_tol finds stale), with the estimates of the previous step's M-step, so
+    # each step is one full window EM iteration and the iterations continue across steps
+    # (incremental EM over the sliding window, Neal & Hinton 1998). With em_iterations = 1 this
+    # halves the cost; `benchmarks/bench_association.py` compares it with the two-iteration
+    # schedule (False: the first E-step sees only the new frame).
+    incremental_em: bool = True
     window: int = 10  # keyframes in the optimisation window
     birth_weight: float = 0.5
     # "unexplained": a landmark starts when w_birth + w_clutter ≥ birth_weight (tentative until
@@ -411,7 +426,8 @@ class MapperBase:
     def _process(self, frame: _Frame) -> None:
         tol = self.config.reassociate_tol
         for it in range(self._iterations()):
-            targets = self._window if (it > 0 and self._reassociate()) else [frame]
+            again = it > 0 or getattr(self.config, "incremental_em", False)
+            targets = self._window if (again and self._reassociate()) else [frame]
             t0 = time.perf_counter()
             ids = np.array(sorted(self._tracks), dtype=np.int64)
             targets = [f for f in targets if len(f.z)]
@@ -454,7 +470,7 @@ class MapperBase:
             rows = np.searchsorted(ids, wid)
             h = self._to_robot(np.broadcast_to(self._poses[f.t], (len(wid), 3)), pos[rows])
             sig2 = 0.5 * float(np.min(f.cov[:, 0, 0] + f.cov[:, 1, 1]))
-            ptr = np.array([self._tracks[int(i)].cov.trace() for i in wid.tolist()])
+            ptr = np.array([c[0, 0] + c[1, 1] for c in (self._tracks[int(i)].cov for i in wid.tolist())])
             f.assoc_state = (f.ids, self._t, wid, h, sig2, ptr)
 
     def _stale_frames(self, frames: list, tol: float) -> np.ndarray:
@@ -486,7 +502,7 @@ class MapperBase:
             d2 = np.sum((self._to_robot(poses[fi], pos[rows]) - hs) ** 2, axis=1)
             need[fi[d2 > thr[fi]]] = True
             # the innovation covariance S = R + P_j changed (a young landmark's P shrinks fast)
-            ptr_now = np.array([trs[r].cov.trace() for r in rows.tolist()])
+            ptr_now = np.array([c[0, 0] + c[1, 1] for c in (trs[r].cov for r in rows.tolist())])
             need[fi[np.abs(ptr_now - ptrs) > tol * (rtr[fi] + ptrs)]] = True
         if len(ids):
             created = np.array([t.created for t in trs], dtype=float)
@@ -736,10 +752,13 @@ class MapperBase:
                 if f.feat0 is not None:
                     wf = wl[:, cols] * f.feat_ok[:, None]
                     fsum, fw = wf.T @ f.feat0, wf.sum(0)
+                trs = [self._tracks[int(f.ids[j])] for j in cols]
+                new_info = np.array([tr.prior_info for tr in trs]) + info
+                new_sqrt = _prior_sqrt_info(new_info)  # one closed-form batch for all columns
                 for a, j in enumerate(cols):
-                    tr = self._tracks[int(f.ids[j])]
-                    tr.prior_info = tr.prior_info + info[a]
-                    tr.prior_sqrt = _prior_sqrt_info(tr.prior_info[None])[0]
+                    tr = trs[a]
+                    tr.prior_info = new_info[a]
+                    tr.prior_sqrt = new_sqrt[a]
                     tr.prior_mean = tr.pos.copy()
                     tr.out_w += float(wsum[j])
                     if ev is not None:
