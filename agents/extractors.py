@@ -7,7 +7,7 @@ the observation space, returning a ``(B, features_dim)`` tensor.
                          confidence, target one-hot]                         # (B, K, D_in)
     φ:            x_k -> h_k (MLP, shared by all slots)                      # (B, K, D_in) -> (B, K, H)
     pooling:      masked mean, masked max, belief-weighted mean over slots   # (B, K, H) -> (B, 3H)
-    context:      MLP([target, pose])                                        # (B, C + 4) -> (B, E)
+    context:      MLP([target, pose (, last_action, collided)])              # (B, C + 4 (+ 5)) -> (B, E)
     depth (opt.): small CNN                                                  # (B, 1, h, w) -> (B, G)
     head:         Linear + ReLU of the concatenation                         # -> (B, features_dim)
 
@@ -96,7 +96,10 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
         d_in = 2 + 1 + self.n_classes + 1 + self.feature_dim + 1 + self.n_classes
         self.phi = _mlp([d_in, *phi_hidden])  # (B, K, d_in) -> (B, K, H)
         h = phi_hidden[-1]
-        self.context = _mlp([self.n_classes + 4, *context_hidden])  # (B, C + 4) -> (B, E)
+        # the previous action and collision flag join the context when the env provides them
+        self.history_keys = tuple(k for k in ("last_action", "collided") if k in sp)
+        n_hist = sum(int(sp[k].shape[0]) for k in self.history_keys)
+        self.context = _mlp([self.n_classes + 4 + n_hist, *context_hidden])  # (B, C + 4 (+ 5)) -> (B, E)
         n_cat = (3 if self.target_pool else 2) * h + context_hidden[-1]
         self.cnn = None
         if "depth" in sp:
@@ -125,7 +128,8 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
         pooled = masked_pool(h, mask, obs["landmark_target"] if self.target_pool else None)  # (B, 3H)
         pose = obs["pose"] * torch.tensor([1 / self.position_scale, 1 / self.position_scale, 1.0, 1.0],
                                           dtype=obs["pose"].dtype, device=obs["pose"].device)
-        parts = [pooled, self.context(torch.cat([obs["target"], pose], dim=-1))]  # (B, C + 4) -> (B, E)
+        ctx = [obs["target"], pose, *(obs[k] for k in self.history_keys)]
+        parts = [pooled, self.context(torch.cat(ctx, dim=-1))]  # (B, C + 4 (+ 5)) -> (B, E)
         if self.cnn is not None:
             parts.append(self.cnn(obs["depth"]))  # (B, 1, h, w) -> (B, G)
         return self.head(torch.cat(parts, dim=-1))  # (B, features_dim)

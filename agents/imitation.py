@@ -99,7 +99,7 @@ def pretrain_policy(policy, demos: dict, epochs: int = 10, batch_size: int = 256
             m = len(idx)
             tot["nll"] += float(-logp.detach().mean()) * m
             tot["acc"] += float((pred == acts[idx]).float().mean()) * m
-            tot["value_mse"] += float(v_loss) * m
+            tot["value_mse"] += float(v_loss.detach()) * m
         row = {"epoch": ep + 1, **{k: v / n for k, v in tot.items()}, "wall_s": time.perf_counter() - t0}
         history.append(row)
         log(f"[bc] epoch {ep + 1}/{epochs}: nll {row['nll']:.3f} action acc {row['acc']:.3f} "

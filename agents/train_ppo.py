@@ -219,7 +219,45 @@ def _callbacks():
                     print(f"Saving model checkpoint to {final}")
             return True
 
-    return EpisodeStatsCallback, SearchEvalCallback, AtomicCheckpointCallback
+    class CriticWarmupCallback(BaseCallback):
+        """Freeze the actor (shared features extractor, policy MLP, action head) for the first
+        ``steps`` env steps so PPO's first updates fit only the value head to the student's own
+        returns; then train everything (PIRLNav's critic warm-up after behaviour cloning)."""
+
+        def __init__(self, steps: int):
+            super().__init__()
+            self.steps, self.frozen = int(steps), False
+
+        def _actor_params(self):
+            pol = self.model.policy
+            mods = [pol.features_extractor, pol.mlp_extractor.policy_net, pol.action_net]
+            if not pol.share_features_extractor:
+                mods = [pol.pi_features_extractor, pol.mlp_extractor.policy_net, pol.action_net]
+            return [p for m in mods for p in m.parameters()]
+
+        def _set(self, frozen: bool) -> None:
+            for p in self._actor_params():
+                p.requires_grad_(not frozen)
+            self.frozen = frozen
+
+        def _on_training_start(self) -> None:
+            if self.num_timesteps < self.steps:
+                self._set(True)
+                print(f"[bc] critic warm-up: actor frozen until {self.steps} steps", flush=True)
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if self.frozen and self.num_timesteps >= self.steps:
+                self._set(False)
+                print(f"[bc] critic warm-up over at {self.num_timesteps} steps: training the actor", flush=True)
+
+        def _on_training_end(self) -> None:
+            if self.frozen:
+                self._set(False)
+
+    return EpisodeStatsCallback, SearchEvalCallback, AtomicCheckpointCallback, CriticWarmupCallback
 
 
 # -- learning curve ----------------------------------------------------------------------------------
@@ -374,12 +412,14 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
             s = summarise(evaluate_agent(ref(), eval_env, seeds))
             evals.append({"agent": name, "timestep": 0, **s})
 
-    Stats, Eval, Checkpoint = _callbacks()
+    Stats, Eval, Checkpoint, CriticWarmup = _callbacks()
     stats = Stats(out / "train_episodes.csv", history)
     callbacks = [stats,
                  Eval(eval_env, seeds, cfg["eval"]["freq"], out / "evals.json", evals,
                       bool(cfg["eval"].get("deterministic", True))),
                  Checkpoint(max(int(cfg["checkpoint"]["freq"]) // n_envs, 1), str(ckpt_dir), name_prefix="ppo")]
+    if int(bc_cfg.get("episodes", 0)) > 0 and int(bc_cfg.get("critic_warmup_steps", 0)) > 0:
+        callbacks.append(CriticWarmup(int(bc_cfg["critic_warmup_steps"])))
     progress = bool(cfg.get("progress_bar", True))
     if progress:
         try:

@@ -343,44 +343,59 @@ def step_cost_10x5(steps=60, seed=0):
     # the schedule before incremental EM: two EM iterations per step, the first on the new frame
     runs.append(("semantic_em_two_iterations", SemanticEMMapper,
                  dataclasses.replace(cfg, em_iterations=2, incremental_em=False)))
+    render = RenderClock()
     for name, cls_, c in runs:
         m = cls_(c)
         m.reset()
         for f in frames:
             m.step(np.zeros(3), f)
+            if name == "semantic_em":
+                render.tick()  # interleaved: load on a shared machine hits both alike
         out[name] = {**_timing_summary(m, 10), "landmarks": len(m.landmarks)}
     out["semantic_em_speedup_vs_reference"] = (out["semantic_em_reference_path"]["ms_step"]
                                                / out["semantic_em"]["ms_step"])
     out["semantic_em_speedup_vs_two_iterations"] = (out["semantic_em_two_iterations"]["ms_step"]
                                                     / out["semantic_em"]["ms_step"])
-    render = env_render_ms()
-    if render is not None:
-        out["env_render_ms"] = render
-        out["semantic_em_over_env_render"] = out["semantic_em"]["ms_step"] / render
+    if render.times:
+        out["env_render_ms"] = render.mean_ms(skip=10)
+        out["semantic_em_over_env_render"] = out["semantic_em"]["ms_step"] / out["env_render_ms"]
+    render.close()
     return out
 
 
-def env_render_ms(steps: int = 150, seed: int = 0) -> float | None:
-    """Mean render time (ms) of a ``VFEObjectSearch-v0`` step (its default camera and room), in this
-    run, so that the mapper's cost is read as a ratio to it; None when the env cannot be made."""
-    try:
-        import gymnasium as gym
+class RenderClock:
+    """Steps a ``VFEObjectSearch-v0`` (default camera and room) and keeps its render times, so that
+    the mapper's per-step cost is read as a ratio to the render of the same run, interleaved step
+    by step with it. Without the env (import error) it records nothing."""
 
-        import vfe_env
-    except ImportError as err:
-        print(f"  env render time skipped: {err}", file=sys.stderr)
-        return None
-    env = gym.make(vfe_env.ENV_ID, features="geometry")
-    rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
-    t = []
-    for _ in range(steps):
-        _, _, term, trunc, _ = env.step(int(rng.choice([1, 1, 1, 2, 3])))
-        t.append(env.unwrapped.timings.get("render", 0.0))
+    def __init__(self, seed: int = 0):
+        self.times: list[float] = []
+        self.env = None
+        try:
+            import gymnasium as gym
+
+            import vfe_env
+        except ImportError as err:
+            print(f"  env render time skipped: {err}", file=sys.stderr)
+            return
+        self.env = gym.make(vfe_env.ENV_ID, features="geometry")
+        self.rng = np.random.default_rng(seed)
+        self.env.reset(seed=seed)
+
+    def tick(self) -> None:
+        if self.env is None:
+            return
+        _, _, term, trunc, _ = self.env.step(int(self.rng.choice([1, 1, 1, 2, 3])))
+        self.times.append(self.env.unwrapped.timings.get("render", 0.0))
         if term or trunc:
-            env.reset(seed=int(rng.integers(1 << 30)))
-    env.close()
-    return 1e3 * float(np.mean(t))
+            self.env.reset(seed=int(self.rng.integers(1 << 30)))
+
+    def mean_ms(self, skip: int = 0) -> float:
+        return 1e3 * float(np.mean(self.times[skip:]))
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
 
 
 def flatness(steps, seed=0, window=100):

@@ -126,7 +126,7 @@ def test_train_resume_and_evaluate_cli(tiny_checkpoint, tmp_path):
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert cfg["seed"] == 3 and cfg["env"]["checkpoint"] == str(tiny_checkpoint) and cfg["env"]["max_steps"] == 20
     evals = json.loads((out / "evals.json").read_text())
-    assert {e["agent"] for e in evals} == {"random", "ppo"}
+    assert {e["agent"] for e in evals} == {"random", "heuristic", "ppo"}
     assert [e["timestep"] for e in evals if e["agent"] == "ppo"] == [0, 128]
     assert set(evals[-1]) >= {"success", "spl", "soft_spl", "distance_to_goal", "episode_length"}
     assert list(out.glob("tb/*/events.out.tfevents.*"))
@@ -160,3 +160,32 @@ def test_train_resume_and_evaluate_cli(tiny_checkpoint, tmp_path):
     assert "| heuristic |" in md and "SPL" in md and "SoftSPL" in md
     video = Path(res["meta"]["video"])
     assert video.is_file() and video.suffix in (".mp4", ".gif") and video.stat().st_size > 0
+
+
+def test_demonstrations_and_bc_pretraining(tiny_checkpoint):
+    """Teacher rollouts: discounted returns per step; BC pre-training fits the teacher's actions."""
+    from stable_baselines3 import PPO
+
+    from agents.imitation import collect_demonstrations, pretrain_policy
+
+    env = gym.make(vfe_env.ENV_ID, checkpoint=str(tiny_checkpoint), room_size=(3.0, 3.0), n_objects=2,
+                   max_steps=15, robot={"image_width": 64, "image_height": 48})
+    demos = collect_demonstrations(env, HeuristicAgent(seed=0), [0, 1, 2], gamma=0.9)
+    n = len(demos["actions"])
+    assert n == sum(e["length"] for e in demos["episodes"]) and demos["returns"].shape == (n,)
+    assert all(v.shape[0] == n for v in demos["obs"].values())
+    # G_t = r_t + γ G_{t+1} within an episode, G = r at its last step
+    first = demos["episodes"][0]["length"]
+    g = demos["returns"][:first]
+    rewards = g[:-1] - 0.9 * g[1:]
+    assert np.isclose(rewards.sum() + g[-1], demos["episodes"][0]["return"], atol=1e-3)
+    torch.manual_seed(0)
+    model = PPO("MultiInputPolicy", env, seed=0, n_steps=16, batch_size=16,
+                policy_kwargs={"features_extractor_class": LandmarkSetExtractor})
+    hist = pretrain_policy(model.policy, demos, epochs=40, batch_size=32, lr=3e-3, log=lambda *_: None)
+    majority = np.bincount(demos["actions"]).max() / n
+    assert hist[-1]["nll"] < 0.7 * hist[0]["nll"] and hist[-1]["acc"] > majority + 0.1, (hist[-1], majority)
+    assert hist[-1]["value_mse"] < hist[0]["value_mse"]
+    env.close()
+    with pytest.raises(ValueError, match="no seeds"):
+        collect_demonstrations(env, HeuristicAgent(seed=0), [], gamma=0.9)

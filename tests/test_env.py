@@ -181,3 +181,21 @@ def test_close_releases_client_and_bad_arguments(make):
     env2.reset(seed=0)
     with pytest.raises(ValueError, match="invalid action"):
         env2.unwrapped.step(7)
+
+
+def test_action_history_observation(make):
+    env = make()
+    obs, _ = env.reset(seed=3)
+    assert obs["last_action"].tolist() == [0, 0, 0, 0] and obs["collided"].tolist() == [0.0]
+    obs, *_ = env.step(TURN_LEFT)
+    assert obs["last_action"][TURN_LEFT] == 1 and obs["last_action"].sum() == 1 and obs["collided"][0] == 0
+    for _ in range(60):  # straight ahead until a wall or an object blocks the move
+        obs, _, _, _, info = env.step(MOVE_FORWARD)
+        assert obs["collided"][0] == float(info["collided"]) and obs["last_action"][MOVE_FORWARD] == 1
+        if info["collided"]:
+            break
+    assert info["collided"]
+    obs, *_ = env.step(TURN_RIGHT)
+    assert obs["collided"][0] == 0 and obs["last_action"][TURN_RIGHT] == 1
+    off = make(include_action_history=False)
+    assert "last_action" not in off.observation_space.spaces and "last_action" not in off.reset(seed=0)[0]

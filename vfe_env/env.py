@@ -55,6 +55,10 @@ class EnvConfig:
     shaping_weight: float = 1.0  # reward += w · (previous − current geodesic distance); 0 = off
     collision_penalty: float = 0.0
     include_depth: bool = False
+    # the previous action (one-hot, zeros after reset) and whether its move was blocked: the
+    # prev-action input of Habitat's ObjectNav baselines, so a memoryless policy can tell a blocked
+    # MOVE_FORWARD (which the scripted heuristic detects from its own memory) from a free one
+    include_action_history: bool = True
     depth_obs_size: tuple[int, int] = (24, 32)
     min_pixels: int = 60
     semantic_views: str = "complete"  # "complete": class evidence only from whole, unoccluded views; "all"
@@ -109,6 +113,8 @@ class VFEObjectSearchEnv(gym.Env):
     | ``landmark_confidence``| (K,)      | [0, 1]         | 1 − exp(−n_obs / 3), n_obs = summed association weights   |
     | ``landmark_mask``     | (K,)       | {0, 1}         | 1 where the slot holds a landmark                        |
     | ``pose``              | (4,)       | [-20, 20]      | estimated (x, y, cos yaw, sin yaw) in the start frame     |
+    | ``last_action``       | (4,)       | {0, 1}         | one-hot of the previous action (zeros after reset)        |
+    | ``collided``          | (1,)       | {0, 1}         | 1 if the previous MOVE_FORWARD was blocked                |
     | ``depth`` (optional)  | (1, h, w)  | [0, 1]         | depth / depth_max, downsampled (``include_depth=True``)  |
 
     By default (``semantic_views="complete"``) only views of a whole object — not cut by the image
@@ -215,11 +221,15 @@ class VFEObjectSearchEnv(gym.Env):
             "landmark_mask": box(0.0, 1.0, (k,)),
             "pose": box(-20.0, 20.0, (4,)),
         }
+        if cfg.include_action_history:
+            obs["last_action"] = box(0.0, 1.0, (4,))
+            obs["collided"] = box(0.0, 1.0, (1,))
         if cfg.include_depth:
             obs["depth"] = box(0.0, 1.0, (1, *cfg.depth_obs_size))
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Discrete(4)
         self._rgb = None
+        self._last_action, self._collided = None, False
         self.timings: dict[str, float] = {}
 
     # -- objects ---------------------------------------------------------------------------------------
@@ -264,6 +274,7 @@ class VFEObjectSearchEnv(gym.Env):
         self._d0 = self._geodesic(self._pose)
         self._d_prev = self._d0
         self._last_detections = []
+        self._last_action, self._collided = None, False
         self._perceive(np.zeros(3))
         return self._observation(), self._info(reward_terms={}, collided=False)
 
@@ -354,6 +365,7 @@ class VFEObjectSearchEnv(gym.Env):
         self.timings["rest"] = self.timings["total"] - sum(
             self.timings.get(k, 0.0) for k in ("render", "voxelize", "encode", "associate"))
         info = self._info(terms, collided, done=terminated or truncated)
+        self._last_action, self._collided = action, collided
         return self._observation(), reward, terminated, truncated, info
 
     # -- perception and mapping ------------------------------------------------------------------------
@@ -412,6 +424,11 @@ class VFEObjectSearchEnv(gym.Env):
                     obs["landmark_feature"][slot] = np.clip(lm.feature_mean, -50, 50)
                 obs["landmark_confidence"][slot] = 1.0 - math.exp(-lm.n_obs / 3.0)
                 obs["landmark_mask"][slot] = 1.0
+        if cfg.include_action_history:
+            obs["last_action"] = np.zeros(4, np.float32)
+            if self._last_action is not None:
+                obs["last_action"][self._last_action] = 1.0
+            obs["collided"] = np.array([float(self._collided)], np.float32)
         if cfg.include_depth:
             h, w = cfg.depth_obs_size
             dep = np.where(np.isfinite(self._depth), self._depth, cfg.robot.depth_max) / cfg.robot.depth_max

@@ -62,6 +62,7 @@ bc:                       # behaviour-cloning warm start (agents/imitation.py); 
   batch_size: 256
   learning_rate: 1.0e-3
   vf_coef: 0.5            # weight of the critic's regression on the teacher's discounted returns
+  critic_warmup_steps: 0  # PPO steps with the actor frozen (only the value head learns) after BC
   teacher: {}             # HeuristicAgent keyword arguments
 
 eval:                     # on split="eval" (unseen object instances), same seeded episodes each time
