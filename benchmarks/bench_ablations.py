@@ -2,7 +2,8 @@
 
     python benchmarks/bench_ablations.py [--config configs/ppo/default.yaml] [--timesteps 16000]
         [--seeds 0 1 2] [--features vfe geometry oracle] [--episodes 50] [--eval-seed 200000]
-        [--n-envs 2] [--checkpoint C] [--baselines] [--out runs/ablations] [key=value ...]
+        [--n-envs 2] [--checkpoint C] [--baselines] [--features-override F:KEY=VALUE ...]
+        [--out runs/ablations] [key=value ...]
 
 For every (features, seed) it trains ``agents/train_ppo.py``'s :func:`train` with the config plus
 ``env.features=<f> total_timesteps=<T> seed=<s>`` into ``OUT/<f>/seed<s>/``, then evaluates the final
@@ -49,16 +50,26 @@ def main(argv=None):
     ap.add_argument("--n-envs", type=int, default=None)
     ap.add_argument("--checkpoint", default=None, help="encoder checkpoint for vfe/oracle (default: bundled)")
     ap.add_argument("--baselines", action="store_true")
+    ap.add_argument("--features-override", action="append", default=[], metavar="FEATURES:KEY=VALUE",
+                    help="an override for one features mode only, e.g. geometry:bc.teacher.belief_threshold=0.05 "
+                         "(repeatable)")
     ap.add_argument("--out", default="runs/ablations")
     ap.add_argument("overrides", nargs="*", help="dotted key=value for the PPO config")
     args = ap.parse_args(argv)
+    per_feature: dict[str, list[str]] = {}
+    for item in args.features_override:
+        feat, sep, ov = item.partition(":")
+        if not sep or "=" not in ov or feat not in ("vfe", "geometry", "oracle"):
+            ap.error(f"--features-override {item!r} must look like FEATURES:KEY=VALUE with FEATURES one of "
+                     f"vfe, geometry, oracle")
+        per_feature.setdefault(feat, []).append(ov)
     out = Path(args.out)
     rows, runs = {}, {}
     t_start = time.perf_counter()
     for feat in args.features:
         pooled, per_seed = [], []
         for seed in args.seeds:
-            ov = [*args.overrides, f"env.features={feat}"]
+            ov = [*args.overrides, *per_feature.get(feat, []), f"env.features={feat}"]
             if args.timesteps is not None:
                 ov.append(f"total_timesteps={args.timesteps}")
             if args.checkpoint and feat != "geometry":
@@ -91,6 +102,7 @@ def main(argv=None):
                                                           "ci_high": hi}}
     meta = {"config": args.config, "timesteps": args.timesteps, "seeds": args.seeds, "episodes": args.episodes,
             "eval_seed": args.eval_seed, "split": "eval", "overrides": args.overrides,
+            "features_overrides": per_feature,
             "ci": "95% Student-t interval (scipy.stats.t.interval): over pooled episodes, and over seeds",
             "wall_s": round(time.perf_counter() - t_start, 1)}
     payload = {"meta": meta, "runs": runs,

@@ -32,15 +32,15 @@ env:
   include_depth: false
 
 ppo:                      # stable_baselines3.PPO keyword arguments
-  learning_rate: 3.0e-4   # fine-tuning: lower than default.yaml's 5e-4
-  target_kl: 0.05         # stop an update's epochs early if the policy moves further (guards the clone)
+  learning_rate: 1.0e-4   # fine-tuning: lower than default.yaml's 5e-4
+  target_kl: 0.03         # stop an update's epochs early if the policy moves further (guards the clone)
   n_steps: 128            # per env: 256 transitions per update with 2 envs (~200 updates in the budget)
   batch_size: 64
-  n_epochs: 10
+  n_epochs: 5
   gamma: 0.99
   gae_lambda: 0.95
-  clip_range: 0.2
-  ent_coef: 0.01
+  clip_range: 0.1
+  ent_coef: 0.005
   vf_coef: 0.5
   max_grad_norm: 0.5
 
@@ -58,13 +58,13 @@ policy:
     cnn_dim: 32
 
 bc:                       # behaviour-cloning warm start (agents/imitation.py); episodes 0 = off
-  episodes: 200           # teacher (HeuristicAgent) episodes on the training split
+  episodes: 300           # teacher (HeuristicAgent) episodes on the training split
   seed: 50000             # their seeds: seed + i (the eval episodes use eval.seed + i)
-  epochs: 20
+  epochs: 100
   batch_size: 256
   learning_rate: 1.0e-3
   vf_coef: 0.5            # weight of the critic's regression on the teacher's discounted returns
-  critic_warmup_steps: 0  # PPO steps with the actor frozen (only the value head learns) after BC
+  critic_warmup_steps: 10000  # PPO steps with the actor frozen (only the value head learns) after BC
   teacher: {}             # HeuristicAgent keyword arguments
 
 eval:                     # on split="eval" (unseen object instances), same seeded episodes each time
