@@ -773,16 +773,14 @@ class MapperBase:
     def _bookkeeping(self, frame: _Frame) -> None:
         cfg = self.config
         # observation counts over the window + marginalised
-        tids = np.array(sorted(self._tracks), dtype=np.int64)
-        win_w = np.zeros(len(tids))
+        win_w: dict[int, float] = {}
         for f in self._window:
-            if len(f.ids) == 0 or len(tids) == 0:
+            if len(f.ids) == 0:
                 continue
-            rows, ok = self._columns(tids, f)  # rows are distinct within a frame
-            win_w[rows[ok]] += f.w[:, :len(f.ids)].sum(0)[ok]
-        for tid, ww in zip(tids.tolist(), win_w.tolist()):
-            tr = self._tracks[tid]
-            tr.n_obs = tr.out_w + ww
+            for tid, ws in zip(f.ids.tolist(), f.w[:, :len(f.ids)].sum(0).tolist()):
+                win_w[tid] = win_w.get(tid, 0.0) + ws
+        for tid, tr in self._tracks.items():
+            tr.n_obs = tr.out_w + win_w.get(tid, 0.0)
         # hard assignment of the new frame
         assign = []
         for k in range(len(frame.z)):
