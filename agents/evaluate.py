@@ -113,12 +113,26 @@ def run_episode(agent, env: gym.Env, seed: int, deterministic: bool = True, on_s
         return _play(agent, env, seed, deterministic, on_step)
 
 
+def policy_obs_keys(agent) -> tuple | None:
+    """The observation keys an SB3 policy was trained on (None for the baselines): a policy saved
+    before the env gained a key (e.g. ``last_action``) gets the observation without it."""
+    space = getattr(agent, "observation_space", None)
+    if isinstance(space, gym.spaces.Dict) and hasattr(agent, "policy"):
+        return tuple(space.spaces)
+    return None
+
+
 def _play(agent, env: gym.Env, seed: int, deterministic: bool, on_step) -> dict:
     _reset_agent(agent, seed)
+    keys = policy_obs_keys(agent)
+    if keys is not None and not set(keys) <= set(env.observation_space.spaces):
+        raise ValueError(f"the policy needs observation keys {sorted(set(keys) - set(env.observation_space.spaces))} "
+                         f"that this env does not provide (check include_depth / include_action_history)")
     obs, info = env.reset(seed=seed)
     start, ret, length = True, 0.0, 0
     while True:
-        action, _ = agent.predict(obs, episode_start=np.array([start]), deterministic=deterministic)
+        o = obs if keys is None else {k: obs[k] for k in keys}
+        action, _ = agent.predict(o, episode_start=np.array([start]), deterministic=deterministic)
         obs, r, term, trunc, info = env.step(int(np.asarray(action).reshape(-1)[0]))
         ret += float(r)
         length += 1

@@ -189,3 +189,27 @@ def test_demonstrations_and_bc_pretraining(tiny_checkpoint):
     env.close()
     with pytest.raises(ValueError, match="no seeds"):
         collect_demonstrations(env, HeuristicAgent(seed=0), [], gamma=0.9)
+
+
+def test_policy_without_new_observation_keys_still_plays(tiny_checkpoint):
+    """A policy saved before the env gained ``last_action``/``collided`` gets the observation
+    without them; one that needs keys the env lacks gets a clear error."""
+    from stable_baselines3 import PPO
+
+    from agents.evaluate import policy_obs_keys, run_episode
+
+    kw = dict(checkpoint=str(tiny_checkpoint), room_size=(3.0, 3.0), n_objects=2, max_steps=5,
+              robot={"image_width": 64, "image_height": 48})
+    old_env = gym.make(vfe_env.ENV_ID, include_action_history=False, **kw)
+    new_env = gym.make(vfe_env.ENV_ID, **kw)
+    model = PPO("MultiInputPolicy", old_env, seed=0, n_steps=16, batch_size=16,
+                policy_kwargs={"features_extractor_class": LandmarkSetExtractor})
+    assert "last_action" not in policy_obs_keys(model) and policy_obs_keys(HeuristicAgent()) is None
+    ep = run_episode(model, new_env, seed=1)
+    assert ep["episode_length"] >= 1
+    newer = PPO("MultiInputPolicy", new_env, seed=0, n_steps=16, batch_size=16,
+                policy_kwargs={"features_extractor_class": LandmarkSetExtractor})
+    with pytest.raises(ValueError, match="last_action"):
+        run_episode(newer, old_env, seed=1)
+    old_env.close()
+    new_env.close()
