@@ -9,6 +9,7 @@ from a VecEnv (dict of (N, ...) arrays -> (N,) actions).
   when it exceeds ``belief_threshold``; STOP within ``stop_distance`` of it (or when a forward move
   towards it is blocked and it is near); otherwise explore: move forward, turn on collisions
   (detected from the pose estimate not moving after MOVE_FORWARD) and now and then at random.
+* ``heuristic_scan`` (:func:`ScanHeuristicAgent`): the same with a full turn on the spot first.
 """
 
 from __future__ import annotations
@@ -55,17 +56,22 @@ class HeuristicAgent:
         heading_tolerance: turn towards the goal while its bearing exceeds this (degrees).
         random_turn_prob: probability of a random turn per exploration step.
         collision_eps: a MOVE_FORWARD that moves the pose estimate less than this (m) was blocked.
+        scan_turns: at the start of an episode, turn left this many times (until a goal is seen)
+            before exploring; 0 (the default baseline) explores at once. Turning is free for SPL
+            (path length counts metres only), so 12 × 30° = a full look around the start pose.
     """
 
     def __init__(self, belief_threshold: float = 0.5, stop_distance: float = 0.8,
                  blocked_stop_distance: float = 1.4, heading_tolerance: float = 15.0,
-                 random_turn_prob: float = 0.1, collision_eps: float = 0.05, seed: int | None = 0):
+                 random_turn_prob: float = 0.1, collision_eps: float = 0.05, scan_turns: int = 0,
+                 seed: int | None = 0):
         self.belief_threshold = belief_threshold
         self.stop_distance = stop_distance
         self.blocked_stop_distance = blocked_stop_distance
         self.heading_tolerance = math.radians(heading_tolerance)
         self.random_turn_prob = random_turn_prob
         self.collision_eps = collision_eps
+        self.scan_turns = int(scan_turns)
         self.rng = np.random.default_rng(seed)
         self._memory: list[dict] = []  # per env: last action, last pose, pending turns
 
@@ -110,6 +116,10 @@ class HeuristicAgent:
                 if not blocked:
                     return MOVE_FORWARD
                 mem["turns"] = [int(self.rng.choice([TURN_LEFT, TURN_RIGHT]))] * 2  # sidestep the obstacle
+        scanned = mem.get("scanned", 0)
+        if scanned < self.scan_turns:
+            mem["scanned"] = scanned + 1
+            return TURN_LEFT
         pending = mem.get("turns", [])
         if pending:
             return pending.pop()
@@ -121,4 +131,10 @@ class HeuristicAgent:
         return MOVE_FORWARD
 
 
-BASELINES = {"random": RandomAgent, "heuristic": HeuristicAgent}
+def ScanHeuristicAgent(seed: int | None = 0, **kw) -> HeuristicAgent:
+    """The heuristic with a full look around first (``scan_turns=12``): the BC teacher of
+    configs/ppo/search.yaml, reported next to the plain heuristic."""
+    return HeuristicAgent(scan_turns=12, seed=seed, **kw)
+
+
+BASELINES = {"random": RandomAgent, "heuristic": HeuristicAgent, "heuristic_scan": ScanHeuristicAgent}

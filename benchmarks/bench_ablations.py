@@ -38,6 +38,20 @@ from agents.evaluate import (  # noqa: E402
 )
 from agents.train_ppo import DEFAULT_CONFIG, load_config, train  # noqa: E402
 
+_SAME = ("env", "ppo", "policy", "bc", "seed", "total_timesteps", "n_envs")
+
+
+def reused_run(run_dir: Path, cfg: dict) -> dict:
+    """A finished train_ppo.py run standing in for training ``cfg`` again (see ``--reuse``)."""
+    import yaml
+
+    done = yaml.safe_load((run_dir / "config.yaml").read_text())
+    diff = [k for k in _SAME if done.get(k) != cfg.get(k)]
+    if diff:
+        raise SystemExit(f"--reuse {run_dir}: its config differs from this ablation's in {diff}")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    return {"model": run_dir / "model.zip", "summary": summary}
+
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -53,6 +67,10 @@ def main(argv=None):
     ap.add_argument("--features-override", action="append", default=[], metavar="FEATURES:KEY=VALUE",
                     help="an override for one features mode only, e.g. geometry:bc.teacher.belief_threshold=0.05 "
                          "(repeatable)")
+    ap.add_argument("--reuse", action="append", default=[], metavar="FEATURES=DIR",
+                    help="evaluate the finished run in DIR (model.zip + config.yaml written by train_ppo.py) "
+                         "instead of training that features mode again; its config must match this one "
+                         "(same env, PPO, BC sections, budget and seed), else it is an error. One seed only")
     ap.add_argument("--out", default="runs/ablations")
     ap.add_argument("overrides", nargs="*", help="dotted key=value for the PPO config")
     args = ap.parse_args(argv)
@@ -63,6 +81,14 @@ def main(argv=None):
             ap.error(f"--features-override {item!r} must look like FEATURES:KEY=VALUE with FEATURES one of "
                      f"vfe, geometry, oracle")
         per_feature.setdefault(feat, []).append(ov)
+    reuse = {}
+    for item in args.reuse:
+        feat, sep, d = item.partition("=")
+        if not sep or feat not in ("vfe", "geometry", "oracle"):
+            ap.error(f"--reuse {item!r} must look like FEATURES=DIR")
+        reuse[feat] = Path(d)
+    if reuse and len(args.seeds) != 1:
+        ap.error("--reuse needs a single --seeds value")
     out = Path(args.out)
     rows, runs = {}, {}
     t_start = time.perf_counter()
@@ -80,7 +106,11 @@ def main(argv=None):
                 cfg["n_envs"] = args.n_envs
             run_dir = out / feat / f"seed{seed}"
             t0 = time.perf_counter()
-            res = train(cfg, run_dir, command=f"bench_ablations.py features={feat} seed={seed}")
+            if feat in reuse:
+                res = reused_run(reuse[feat], cfg)
+                run_dir = reuse[feat]
+            else:
+                res = train(cfg, run_dir, command=f"bench_ablations.py features={feat} seed={seed}")
             kw = env_kwargs(cfg["env"], split="eval")
             det = bool(cfg["eval"].get("deterministic", True))  # as the run's own evaluations
             ev = evaluate_agents({f"{feat}/seed{seed}": load_policy(res["model"])}, kw, args.episodes,
@@ -92,7 +122,8 @@ def main(argv=None):
             runs[f"{feat}/seed{seed}"] = {"summary": s, "train": res["summary"],
                                          "wall_s": round(time.perf_counter() - t0, 1), "dir": str(run_dir)}
             if args.baselines and seed == args.seeds[0]:
-                for name, r in evaluate_agents({b: make_agent(b, seed) for b in ("random", "heuristic")}, kw,
+                refs = {b: make_agent(b, seed) for b in ("random", "heuristic", "heuristic_scan")}
+                for name, r in evaluate_agents(refs, kw,
                                                args.episodes, args.eval_seed).items():
                     rows[f"{name} ({feat})"] = {"summary": r["summary"], "episodes": r["episodes"]}
         mean, lo, hi = confidence_interval(per_seed)

@@ -1,5 +1,6 @@
-# PPO warm-started by behaviour cloning of the scripted heuristic (agents/imitation.py), then RL
-# fine-tuning: the recipe of the shipped agent (agents/policies/search/). Same env as default.yaml.
+# PPO warm-started by behaviour cloning of the scan-first scripted heuristic (agents/imitation.py),
+# then RL fine-tuning: the recipe of the shipped agent (agents/policies/search/). Same env as
+# default.yaml.
 #   python agents/train_ppo.py --config configs/ppo/search.yaml [key=value ...]
 # Every hyper-parameter of agents/train_ppo.py is here; dotted key=value overrides any of them.
 seed: 0
@@ -65,7 +66,8 @@ bc:                       # behaviour-cloning warm start (agents/imitation.py); 
   learning_rate: 1.0e-3
   vf_coef: 0.5            # weight of the critic's regression on the teacher's discounted returns
   critic_warmup_steps: 10000  # PPO steps with the actor frozen (only the value head learns) after BC
-  teacher: {}             # HeuristicAgent keyword arguments
+  teacher:                # HeuristicAgent keyword arguments: the scan-first variant (baselines.heuristic_scan)
+    scan_turns: 12
 
 eval:                     # on split="eval" (unseen object instances), same seeded episodes each time
   freq: 10000             # env steps between evaluations (plus one at the start and one at the end)
