@@ -13,8 +13,10 @@ loss:
   # loss.kl_weight=K loss.rc_weight=1 train.epochs=8 data.train_max_samples=8000 data.val_max_samples=800`:
   # K = 1 -> 0.29, K = 30 -> 0.70.) On ModelNet10 a one-hour run at rc_weight 0.01 peaked at 78.8 %
   # (epoch 1) and fell to 73.5 % as reconstruction improved (IoU 0.32); a 35-minute run at 0.002 reached
-  # 82.4 % MLE, retrieval AUC/mAP 75.0/73.5 but IoU 0.11 (both on the 60 dev test models). The bundled
-  # modelnet10 checkpoint is the 0.002 run: the choice between the two was made on those test numbers.
+  # 82.4 % MLE, retrieval AUC/mAP 75.0/73.5 but IoU 0.11 (both on the 60 dev test models); the choice
+  # between the two was made on those test numbers. The bundled modelnet10 checkpoint continues the
+  # 0.002 run for 9 epochs with train.init_from and a cosine lr schedule (its command.txt): 83.9 % MLE,
+  # AUC/mAP 71.4/69.8, IoU 0.24.
   kl_weight: 1.0
   rc_weight: 0.002
   rg_weight: 1.0

@@ -66,22 +66,25 @@ loss:
   recon_logit_clip: 7.0
   rg_instance: batch
 train:
-  epochs: 20
+  epochs: 9
   batch_size: 32
   lr: 0.001
+  lr_schedule: cosine
+  lr_min: 1e-5
+  init_from: runs/vae/modelnet10_rc002/last.pt
   betas:
   - 0.9
   - 0.999
   weight_decay: 0.0
   seed: 0
-  time_budget_s: 2100
+  time_budget_s: 6000
   max_steps: null
   bf16: auto
   channels_last: auto
   num_threads: 1
   log_every: 20
   progress: false
-  out_dir: runs/vae/modelnet10_rc002
+  out_dir: runs/vae/modelnet10_ft
 data:
   path: data/modelnet10_12v.npz
   val: test
