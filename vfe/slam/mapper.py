@@ -832,7 +832,11 @@ class MapperBase:
         iu, ju = np.nonzero(np.triu(d2 < self.config.merge_chi2, 1))
         if len(iu) == 0:
             return
-        class_ev = self._class_evidence()
+        # class evidence of the tracks in candidate pairs only (most steps have a pair that stays)
+        involved = np.unique(np.concatenate([iu, ju]))
+        sub = np.asarray(ids, dtype=np.int64)[involved]
+        ev = self._class_evidence_array(sub)
+        class_ev = {} if ev is None else {tid: ev[r] for r, tid in enumerate(sub.tolist())}
         gone: set = set()
         for i, j in sorted(zip(iu, ju), key=lambda p: d2[p[0], p[1]]):
             a, b = ids[i], ids[j]  # a is older (smaller id)
