@@ -197,6 +197,53 @@ def evaluate_agents(agents: dict, kwargs: dict, episodes: int, seed: int, determ
     return results
 
 
+PAIRED_METRICS = ("success", "spl", "soft_spl")
+
+
+def paired_differences(results: dict, reference: str | None = None, level: float = 0.95) -> dict:
+    """``reference`` (default: the first agent) minus every other agent, episode by episode.
+
+    Every agent plays the same seeded episodes (same rooms, objects, targets and starts), so the
+    per-episode differences are paired: their t-interval is much tighter than comparing two
+    independent intervals. For each metric: mean difference, its interval and the two-sided
+    p-value of the paired t-test (``scipy.stats.ttest_rel``); {} with fewer than two agents."""
+    from scipy import stats
+
+    names = list(results)
+    if len(names) < 2:
+        return {}
+    ref = reference or names[0]
+    a_eps = results[ref]["episodes"]
+    out = {}
+    for name in names:
+        if name == ref:
+            continue
+        b_eps = results[name]["episodes"]
+        if [e.get("seed") for e in a_eps] != [e.get("seed") for e in b_eps]:
+            raise ValueError(f"paired_differences: {ref!r} and {name!r} did not play the same episodes")
+        row = {}
+        for m in PAIRED_METRICS:
+            a = np.array([e[m] for e in a_eps], dtype=np.float64)
+            b = np.array([e[m] for e in b_eps], dtype=np.float64)
+            mean, lo, hi = confidence_interval(a - b, level)
+            p = float(stats.ttest_rel(a, b).pvalue) if len(a) > 1 and np.any(a != b) else 1.0
+            row[m] = {"mean": mean, "ci_low": lo, "ci_high": hi, "p_value": p}
+        out[f"{ref} - {name}"] = row
+    return out
+
+
+def paired_table(paired: dict) -> str:
+    if not paired:
+        return ""
+    head = "| difference | " + " | ".join(METRIC_TITLES[m] for m in PAIRED_METRICS) + " |"
+    rows = [head, "|" + "---|" * (len(PAIRED_METRICS) + 1)]
+    for name, r in paired.items():
+        cells = [f"{r[m]['mean']:+.3f} [{r[m]['ci_low']:+.3f}, {r[m]['ci_high']:+.3f}] p={r[m]['p_value']:.3f}"
+                 for m in PAIRED_METRICS]
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
 # -- reports -----------------------------------------------------------------------------------------
 def _atomic_write(path: Path, text: str):
     atomic_write_text(path, text)
@@ -215,11 +262,15 @@ def markdown_table(results: dict) -> str:
 def write_report(results: dict, out: str | os.PathLike, meta: dict) -> tuple[Path, Path]:
     out = Path(out)
     n = next(iter(results.values()))["summary"]["n_episodes"] if results else 0
+    paired = paired_differences(results)
     payload = {"meta": {**meta, "ci": "95% Student-t interval over episodes (scipy.stats.t.interval)"},
-               "results": results}
+               "results": results, "paired": paired}
     _atomic_write(out / "results.json", json.dumps(payload, indent=2))
     md = (f"# Evaluation on split={meta.get('split', 'eval')} ({n} episodes, seeds {meta.get('seed')}…, "
           f"features={meta.get('features')})\n\nmean [95% t-interval]\n\n" + markdown_table(results))
+    if paired:
+        md += ("\nPaired differences on the same episodes (mean [95% t-interval], paired t-test p):\n\n"
+               + paired_table(paired))
     _atomic_write(out / "results.md", md)
     return out / "results.json", out / "results.md"
 
@@ -325,6 +376,7 @@ def main(argv=None):
         meta["video"] = str(record_video(first, kwargs, args.seed, args.video, deterministic))
     jpath, mpath = write_report(results, args.out, meta)
     print(markdown_table(results))
+    print(paired_table(paired_differences(results)))
     print(f"wrote {jpath} and {mpath}" + (f" and {meta['video']}" if args.video else ""))
 
 

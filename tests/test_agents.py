@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from scipy import stats
 
 import vfe_env
 from agents.baselines import HeuristicAgent, RandomAgent
@@ -156,10 +157,32 @@ def test_train_resume_and_evaluate_cli(tiny_checkpoint, tmp_path):
         assert s["n_episodes"] == 2
         for key in ("success", "spl", "soft_spl", "distance_to_goal", "episode_length"):
             assert s[key]["ci_low"] <= s[key]["mean"] <= s[key]["ci_high"]
+    assert set(res["paired"]) == {"ppo - random", "ppo - heuristic"}
     md = (ev / "results.md").read_text()
+    assert "| ppo - heuristic |" in md
     assert "| heuristic |" in md and "SPL" in md and "SoftSPL" in md
     video = Path(res["meta"]["video"])
     assert video.is_file() and video.suffix in (".mp4", ".gif") and video.stat().st_size > 0
+
+
+def test_paired_differences_by_hand():
+    from agents.evaluate import paired_differences, paired_table
+
+    def eps(spl):
+        return [{"seed": i, "success": float(v > 0), "spl": v, "soft_spl": v} for i, v in enumerate(spl)]
+
+    res = {"a": {"episodes": eps([0.5, 0.6, 0.0, 0.9])}, "b": {"episodes": eps([0.4, 0.4, 0.0, 0.5])}}
+    d = paired_differences(res)["a - b"]["spl"]
+    diff = np.array([0.1, 0.2, 0.0, 0.4])
+    half = stats.t.ppf(0.975, 3) * diff.std(ddof=1) / 2.0
+    assert d["mean"] == pytest.approx(0.175) and d["ci_high"] - d["mean"] == pytest.approx(half)
+    assert d["p_value"] == pytest.approx(stats.ttest_rel([0.5, 0.6, 0.0, 0.9], [0.4, 0.4, 0.0, 0.5]).pvalue)
+    assert paired_differences(res)["a - b"]["success"]["p_value"] == 1.0  # identical successes
+    assert "| a - b |" in paired_table(paired_differences(res))
+    assert paired_differences({"a": res["a"]}) == {}
+    res["b"]["episodes"][0]["seed"] = 99
+    with pytest.raises(ValueError, match="same episodes"):
+        paired_differences(res)
 
 
 def test_demonstrations_and_bc_pretraining(tiny_checkpoint):
