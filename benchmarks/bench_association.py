@@ -56,6 +56,7 @@ import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 from scipy.optimize import linear_sum_assignment  # noqa: E402
 
+from vfe.fileio import atomic_write_text  # noqa: E402
 from vfe.slam import (  # noqa: E402
     Detection,
     EMConfig,
@@ -476,7 +477,22 @@ def main(argv=None):
     ap.add_argument("--features", choices=["synthetic", "encoder"], default="synthetic")
     ap.add_argument("--data", default=None, help="VoxelDataset file for --features encoder")
     ap.add_argument("--out", default=None, help="folder for results.json, results.md, plot PNG")
+    ap.add_argument("--cost-only", action="store_true",
+                    help="only the cost measurements (E-step, 10x5 step vs env render, long episode): "
+                         "a minute, to run on an otherwise idle machine; writes cost.json in --out")
     args = ap.parse_args(argv)
+    if args.cost_only:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(123)
+        report = {"estep_cost_10lm_5det": estep_cost(rng, reps=20),
+                  "step_cost_10lm_5det": step_cost_10x5(steps=60),
+                  "per_step_cost_long_episode": flatness(500),
+                  "load_average_1min": os.getloadavg()[0], "cpu_count": os.cpu_count()}
+        report["wall_s"] = time.perf_counter() - t0
+        print(json.dumps(report, indent=1))
+        if args.out:
+            atomic_write_text(Path(args.out) / "cost.json", json.dumps(report, indent=1))
+        return report
 
     n_seeds = args.seeds or (2 if args.quick else 5)
     steps = args.steps or (60 if args.quick else 120)
@@ -511,9 +527,8 @@ def main(argv=None):
     print(json.dumps(report, indent=1))
     if args.out:
         out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "results.json").write_text(json.dumps(report, indent=1))
-        (out / "results.md").write_text(markdown(results) + "\n")
+        atomic_write_text(out / "results.json", json.dumps(report, indent=1))
+        atomic_write_text(out / "results.md", markdown(results) + "\n")
         plot(results, out / "association_accuracy.png")
     return report
 
