@@ -12,7 +12,10 @@ episodes for every run (sampled or argmax actions as the config's ``eval.determi
 features mode it reports the pooled episodes (mean and 95 % Student-t interval, as evaluate.py)
 and the per-seed success rates with their across-seed t-interval. ``--baselines`` adds the random
 and heuristic agents under each features mode (the heuristic reads ``landmark_target``, so it can
-only explore with ``geometry``). Writes ``OUT/ablations.json`` and ``OUT/ablations.md``. Slow
+only explore with ``geometry``). Because every run plays the same episodes, it also reports the paired
+differences ``ppo (vfe)`` − every other row (``agents.evaluate.paired_differences``) and the fraction
+of the oracle − geometry gap in success and SPL that vfe closes. Writes ``OUT/ablations.json`` and
+``OUT/ablations.md``. Slow
 (minutes per run): not run in CI.
 """
 
@@ -34,6 +37,8 @@ from agents.evaluate import (  # noqa: E402
     load_policy,
     make_agent,
     markdown_table,
+    paired_differences,
+    paired_table,
     summarise,
 )
 from agents.train_ppo import DEFAULT_CONFIG, load_config, train  # noqa: E402
@@ -136,7 +141,17 @@ def main(argv=None):
             "features_overrides": per_feature,
             "ci": "95% Student-t interval (scipy.stats.t.interval): over pooled episodes, and over seeds",
             "wall_s": round(time.perf_counter() - t_start, 1)}
-    payload = {"meta": meta, "runs": runs,
+    paired, gap = {}, {}
+    if "ppo (vfe)" in rows and len(rows) > 1:
+        # every run and baseline played the same seeded episodes (pooled in the same seed order)
+        paired = paired_differences(rows, reference="ppo (vfe)")
+        geo, orc = "ppo (vfe) - ppo (geometry)", "ppo (vfe) - ppo (oracle)"
+        if geo in paired and orc in paired:
+            for m in ("success", "spl"):
+                span = paired[geo][m]["mean"] - paired[orc][m]["mean"]  # oracle − geometry
+                gap[m] = {"oracle_minus_geometry": span,
+                          "fraction_closed_by_vfe": paired[geo][m]["mean"] / span if span > 0 else None}
+    payload = {"meta": meta, "runs": runs, "paired": paired, "gap_closed": gap,
                "results": {k: {kk: vv for kk, vv in v.items() if kk != "episodes"} for k, v in rows.items()}}
     _atomic_write(out / "ablations.json", json.dumps(payload, indent=2))
     seeds_md = "\n".join(f"- {k}: success per seed {v['success_across_seeds']['per_seed']} -> "
@@ -146,6 +161,13 @@ def main(argv=None):
     md = (f"# Feature ablation (eval split, {args.episodes} episodes x {len(args.seeds)} seeds, "
           f"budget {args.timesteps or 'config'} steps)\n\nmean [95% t-interval over pooled episodes]\n\n"
           + markdown_table(rows) + "\nAcross seeds (95% t-interval):\n\n" + seeds_md + "\n")
+    if paired:
+        md += ("\nPaired differences on the same episodes (mean [95% t-interval], paired t-test p):\n\n"
+               + paired_table(paired))
+    for m, g in gap.items():
+        frac = g["fraction_closed_by_vfe"]
+        md += (f"\n{m}: oracle − geometry = {g['oracle_minus_geometry']:+.3f}; fraction of it closed by vfe: "
+               + ("n/a (oracle not above geometry)" if frac is None else f"{frac:.2f}") + "\n")
     _atomic_write(out / "ablations.md", md)
     print(json.dumps(payload["results"], indent=2))
 
