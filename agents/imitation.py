@@ -4,8 +4,10 @@ pre-training of the SB3 policy (actor and critic) before ``PPO.learn``.
 Why: on this 2-core machine PPO gets ~10⁵ env steps an hour, and from a random initialisation it
 spends most of them learning to approach landmarks and to STOP near one. Starting from a clone of
 the scripted heuristic and fine-tuning with RL is the recipe of PIRLNav (Ramrakhya et al., CVPR
-2023, "Pretraining with Imitation and RL Finetuning for ObjectNav"): the RL phase then improves on
-the teacher (shorter paths, fewer wrong stops) instead of rediscovering it. As there, the critic is
+2023, "Pretraining with Imitation and RL Finetuning for ObjectNav"): the RL phase starts from the
+teacher's behaviour instead of rediscovering it (measured here, configs/ppo/search.yaml: 90k RL steps
+after the clone raised eval success by 4.5 points, not significant, and left SPL level; README
+"Agents"). As there, the critic is
 pre-trained too (regression on the demonstrations' discounted returns), so the first PPO updates
 do not follow the advantages of an untrained value function and wreck the cloned actor.
 
