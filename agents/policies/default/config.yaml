@@ -3,7 +3,7 @@ n_envs: 2
 total_timesteps: 50000
 torch_threads: 1
 device: cpu
-progress_bar: true
+progress_bar: false
 verbose: 0
 out: runs/ppo/default
 env:
@@ -53,6 +53,15 @@ policy:
     - 8
     - 16
     cnn_dim: 32
+bc:
+  episodes: 0
+  seed: 50000
+  epochs: 10
+  batch_size: 256
+  learning_rate: 0.001
+  vf_coef: 0.5
+  critic_warmup_steps: 0
+  teacher: {}
 eval:
   freq: 10000
   episodes: 20
@@ -60,4 +69,4 @@ eval:
   deterministic: false
 checkpoint:
   freq: 10000
-command: train_ppo.py
+command: train_ppo.py progress_bar=false
