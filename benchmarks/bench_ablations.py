@@ -55,6 +55,9 @@ def reused_run(run_dir: Path, cfg: dict) -> dict:
     if diff:
         raise SystemExit(f"--reuse {run_dir}: its config differs from this ablation's in {diff}")
     summary = json.loads((run_dir / "summary.json").read_text())
+    if summary.get("interrupted"):
+        raise SystemExit(f"{run_dir}: that run was interrupted before its budget (resume it with "
+                         f"agents/train_ppo.py --resume first)")
     return {"model": run_dir / "model.zip", "summary": summary}
 
 
@@ -76,6 +79,9 @@ def main(argv=None):
                     help="evaluate the finished run in DIR (model.zip + config.yaml written by train_ppo.py) "
                          "instead of training that features mode again; its config must match this one "
                          "(same env, PPO, BC sections, budget and seed), else it is an error. One seed only")
+    ap.add_argument("--skip-done", action="store_true",
+                    help="reuse OUT/<features>/seed<s>/ where a finished run with this config is already "
+                         "there (model.zip + summary.json), e.g. to add seeds to an ablation")
     ap.add_argument("--out", default="runs/ablations")
     ap.add_argument("overrides", nargs="*", help="dotted key=value for the PPO config")
     args = ap.parse_args(argv)
@@ -114,6 +120,9 @@ def main(argv=None):
             if feat in reuse:
                 res = reused_run(reuse[feat], cfg)
                 run_dir = reuse[feat]
+            elif args.skip_done and (run_dir / "model.zip").is_file() and (run_dir / "summary.json").is_file():
+                res = reused_run(run_dir, cfg)
+                print(f"{feat}/seed{seed}: reusing the finished run in {run_dir}", file=sys.stderr)
             else:
                 res = train(cfg, run_dir, command=f"bench_ablations.py features={feat} seed={seed}")
             kw = env_kwargs(cfg["env"], split="eval")
