@@ -53,7 +53,7 @@ def reused_run(run_dir: Path, cfg: dict) -> dict:
     done = yaml.safe_load((run_dir / "config.yaml").read_text())
     diff = [k for k in _SAME if done.get(k) != cfg.get(k)]
     if diff:
-        raise SystemExit(f"--reuse {run_dir}: its config differs from this ablation's in {diff}")
+        raise SystemExit(f"reusing {run_dir}: its config differs from this ablation's in {diff}")
     summary = json.loads((run_dir / "summary.json").read_text())
     if summary.get("interrupted"):
         raise SystemExit(f"{run_dir}: that run was interrupted before its budget (resume it with "
