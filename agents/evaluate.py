@@ -181,19 +181,47 @@ def summarise(episodes: list[dict], level: float = 0.95) -> dict:
     return out
 
 
-def evaluate_agents(agents: dict, kwargs: dict, episodes: int, seed: int, deterministic: bool = True) -> dict:
-    """{name: agent} -> {name: {"summary": ..., "episodes": [...]}} on the same seeded episodes."""
+def check_observation_space(name: str, agent, env: gym.Env) -> None:
+    """A clear error when a policy was trained on observations of other shapes than ``env`` gives
+    (other features, slots or camera), instead of SB3's shape error deep inside ``predict``."""
+    space = getattr(agent, "observation_space", None)
+    if space is None or not hasattr(space, "spaces"):
+        return
+    env_space = env.observation_space
+    for k, sub in space.spaces.items():
+        if k not in env_space.spaces:
+            raise ValueError(f"policy {name!r}: its observation {k!r} is not in this env's observations "
+                             f"{sorted(env_space.spaces)}")
+        if tuple(env_space[k].shape) != tuple(sub.shape):
+            raise ValueError(f"policy {name!r}: observation {k!r} has shape {tuple(env_space[k].shape)} in this "
+                             f"env but {tuple(sub.shape)} in training: was it trained with other env settings "
+                             f"(features, n_slots, camera)? Give it its run's config.yaml beside model.zip")
+
+
+def evaluate_agents(agents: dict, kwargs: dict, episodes: int, seed: int, deterministic: bool = True,
+                    agent_kwargs: dict | None = None) -> dict:
+    """{name: agent} -> {name: {"summary": ..., "episodes": [...]}} on the same seeded episodes.
+
+    ``agent_kwargs`` ({name: env kwargs}) gives an agent an env of its own, e.g. a policy trained
+    with ``features="geometry"`` next to ``"vfe"`` ones: the seeds fix rooms, objects, targets and
+    starts whatever the features, so the episodes are still the same; the others use ``kwargs``."""
     seeds = episode_seeds(episodes, seed)
-    env = make_env(kwargs)
+    envs: dict[str, gym.Env] = {}
     results = {}
     try:
         for name, agent in agents.items():
+            kw = (agent_kwargs or {}).get(name, kwargs)
+            key = json.dumps(kw, sort_keys=True, default=str)
+            if key not in envs:
+                envs[key] = make_env(kw)
+            check_observation_space(name, agent, envs[key])
             t0 = time.perf_counter()
-            eps = evaluate_agent(agent, env, seeds, deterministic)
+            eps = evaluate_agent(agent, envs[key], seeds, deterministic)
             results[name] = {"summary": summarise(eps), "episodes": eps,
                              "wall_s": round(time.perf_counter() - t0, 2)}
     finally:
-        env.close()
+        for env in envs.values():
+            env.close()
     return results
 
 
@@ -359,18 +387,28 @@ def main(argv=None):
     deterministic = args.deterministic
     if deterministic is None:  # as the run was evaluated during training (default: deterministic)
         deterministic = bool(run_cfg.get("eval", {}).get("deterministic", True))
-    kwargs = env_kwargs(run_cfg.get("env"), features=args.features, checkpoint=args.checkpoint,
-                        **parse_env_overrides(args.env))
-    agents = {}
+    overrides = parse_env_overrides(args.env)
+    kwargs = env_kwargs(run_cfg.get("env"), features=args.features, checkpoint=args.checkpoint, **overrides)
+    agents, agent_kwargs = {}, {}
     for p in args.policy:
         name = Path(p).parent.name if Path(p).name == "model.zip" else Path(p).stem
-        agents[name if name not in agents else p] = make_agent(p, args.seed)
+        name = name if name not in agents else p
+        agents[name] = make_agent(p, args.seed)
+        # every policy plays in the env of its own run (its features, room, camera), on the same seeds
+        kw = env_kwargs(run_config_of(p).get("env"), features=args.features, checkpoint=args.checkpoint,
+                        **overrides)
+        if kw != kwargs:
+            agent_kwargs[name] = kw
+            diff = sorted(k for k in set(kw) | set(kwargs) if kw.get(k) != kwargs.get(k))
+            print(f"{name}: evaluated in its own run's env (differs from the first policy's in {diff})",
+                  file=sys.stderr)
     for b in args.baseline:
         agents[b] = make_agent(b, args.seed)
-    results = evaluate_agents(agents, kwargs, args.episodes, args.seed, deterministic=deterministic)
+    results = evaluate_agents(agents, kwargs, args.episodes, args.seed, deterministic=deterministic,
+                              agent_kwargs=agent_kwargs)
     meta = {"split": kwargs["split"], "seed": args.seed, "episodes": args.episodes,
             "features": kwargs.get("features", "vfe"), "env": kwargs, "policies": args.policy,
-            "baselines": args.baseline, "deterministic": deterministic}
+            "baselines": args.baseline, "deterministic": deterministic, "agent_env": agent_kwargs}
     if args.video:
         first = next(iter(agents.values()))
         meta["video"] = str(record_video(first, kwargs, args.seed, args.video, deterministic))

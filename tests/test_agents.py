@@ -110,7 +110,7 @@ def test_baselines_predict_shapes_and_heuristic_rules():
 def _run(args, timeout=120):
     proc = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, f"{args[0]} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    return proc.stdout
+    return proc.stdout + proc.stderr
 
 
 @pytest.mark.slow
@@ -163,6 +163,26 @@ def test_train_resume_and_evaluate_cli(tiny_checkpoint, tmp_path):
     assert "| heuristic |" in md and "SPL" in md and "SoftSPL" in md
     video = Path(res["meta"]["video"])
     assert video.is_file() and video.suffix in (".mp4", ".gif") and video.stat().st_size > 0
+
+    # a policy whose run used other env settings plays in its own env, on the same episodes
+    short = tmp_path / "ppo_short"
+    short.mkdir()
+    (short / "model.zip").write_bytes((out / "model.zip").read_bytes())
+    (short / "config.yaml").write_text(yaml.safe_dump({**cfg, "env": {**cfg["env"], "max_steps": 6}}))
+    ev2 = tmp_path / "eval2"
+    log = _run(["agents/evaluate.py", "--policy", str(out / "model.zip"), "--policy", str(short / "model.zip"),
+                "--episodes", "2", "--seed", "5", "--out", str(ev2)])
+    assert "ppo_short: evaluated in its own run's env (differs from the first policy's in ['max_steps'])" in log
+    res2 = json.loads((ev2 / "results.json").read_text())
+    assert res2["meta"]["env"]["max_steps"] == 20 and res2["meta"]["agent_env"]["ppo_short"]["max_steps"] == 6
+    assert all(e["episode_length"] <= 6 for e in res2["results"]["ppo_short"]["episodes"])
+    assert [e["target_class"] for e in res2["results"]["ppo_short"]["episodes"]] == targets["ppo"]
+    # a policy trained on other features (another observation shape) in this env: a clear error
+    (short / "config.yaml").write_text(yaml.safe_dump({**cfg, "env": {**cfg["env"], "features": "geometry"}}))
+    proc = subprocess.run([sys.executable, "agents/evaluate.py", "--policy", str(short / "model.zip"), "--episodes",
+                           "1", "--out", str(tmp_path / "eval3")],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "policy 'ppo_short': observation 'landmark_" in proc.stderr, proc.stderr[-2000:]
 
 
 def test_paired_differences_by_hand():
