@@ -287,10 +287,12 @@ def markdown_table(results: dict) -> str:
     return "\n".join(rows) + "\n"
 
 
-def write_report(results: dict, out: str | os.PathLike, meta: dict) -> tuple[Path, Path]:
+def write_report(results: dict, out: str | os.PathLike, meta: dict, paired: dict | None = None) -> tuple[Path, Path]:
+    """results.json and results.md in ``out``; ``paired`` defaults to :func:`paired_differences`."""
     out = Path(out)
     n = next(iter(results.values()))["summary"]["n_episodes"] if results else 0
-    paired = paired_differences(results)
+    if paired is None:
+        paired = paired_differences(results)
     payload = {"meta": {**meta, "ci": "95% Student-t interval over episodes (scipy.stats.t.interval)"},
                "results": results, "paired": paired}
     _atomic_write(out / "results.json", json.dumps(payload, indent=2))
@@ -412,9 +414,10 @@ def main(argv=None):
     if args.video:
         first = next(iter(agents.values()))
         meta["video"] = str(record_video(first, kwargs, args.seed, args.video, deterministic))
-    jpath, mpath = write_report(results, args.out, meta)
+    paired = paired_differences(results)
+    jpath, mpath = write_report(results, args.out, meta, paired)
     print(markdown_table(results))
-    print(paired_table(paired_differences(results)))
+    print(paired_table(paired))
     print(f"wrote {jpath} and {mpath}" + (f" and {meta['video']}" if args.video else ""))
 
 
