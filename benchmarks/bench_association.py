@@ -469,6 +469,14 @@ def plot(results, path):
     plt.close(fig)
 
 
+def cost_report(rng, quick: bool = False) -> dict:
+    """The timing part of the benchmark: E-step cost, the 10 × 5 step against the env render,
+    and the per-step cost over a long episode."""
+    return {"estep_cost_10lm_5det": estep_cost(rng, reps=5 if quick else 20),
+            "step_cost_10lm_5det": step_cost_10x5(steps=30 if quick else 60),
+            "per_step_cost_long_episode": flatness(250 if quick else 500)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small run (< 30 s)")
@@ -483,11 +491,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.cost_only:
         t0 = time.perf_counter()
-        rng = np.random.default_rng(123)
-        report = {"estep_cost_10lm_5det": estep_cost(rng, reps=20),
-                  "step_cost_10lm_5det": step_cost_10x5(steps=60),
-                  "per_step_cost_long_episode": flatness(500),
-                  "load_average_1min": os.getloadavg()[0], "cpu_count": os.cpu_count()}
+        report = cost_report(np.random.default_rng(123), args.quick)
+        report.update(load_average_1min=os.getloadavg()[0], cpu_count=os.cpu_count())
         report["wall_s"] = time.perf_counter() - t0
         print(json.dumps(report, indent=1))
         if args.out:
@@ -519,10 +524,8 @@ def main(argv=None):
         "steps": steps,
         "results": results,
         "kbest_vs_exact": kbest_error(10 if args.quick else 40, rng),
-        "estep_cost_10lm_5det": estep_cost(rng, reps=5 if args.quick else 20),
-        "step_cost_10lm_5det": step_cost_10x5(steps=30 if args.quick else 60),
+        **cost_report(rng, args.quick),
     }
-    report["per_step_cost_long_episode"] = flatness(250 if args.quick else 500)
     report["wall_s"] = time.perf_counter() - t0
     print(json.dumps(report, indent=1))
     if args.out:
