@@ -221,3 +221,43 @@ def test_bf16_falls_back_when_unsupported(data_path, tmp_path, monkeypatch):
     monkeypatch.setattr(vt, "bf16_supported", lambda: False)
     s = train(_cfg(data_path, tmp_path / "fp32", "train.bf16=true", "train.max_steps=1"))
     assert s["bf16"] is False and s["step"] == 1
+
+
+def test_mirror_samples_labels_and_involution():
+    import numpy as np
+
+    from vfe.train import mirror_samples
+
+    rng = np.random.default_rng(0)
+    views = rng.random((4, 6, 6, 6)) < 0.3
+    shapes = rng.random((4, 6, 6, 6)) < 0.5
+    k, n_views = 2, 12
+    labels = {"class": np.array([0, 1, 2, 3]), "instance": np.array([5, 6, 7, 8]),
+              "viewpoint": np.array([0, 1, 6, 11]), "translation": np.array([0, 3, 12, 24])}
+    flip = np.array([True, True, False, True])
+    v2, s2, l2 = mirror_samples(views.copy(), shapes.copy(), labels, flip, n_views, k)
+    np.testing.assert_array_equal(v2[0], views[0][:, ::-1, :])  # y (axis 1 of a grid) reversed
+    np.testing.assert_array_equal(s2[3], shapes[3][:, ::-1, :])
+    np.testing.assert_array_equal(v2[2], views[2])  # not flipped
+    assert l2["viewpoint"].tolist() == [0, 11, 6, 1]  # v -> (V - v) mod V
+    # t = (dx + k)(2k + 1) + (dy + k): dy -> -dy; 0 = (-2, -2) -> (-2, 2) = 4; 3 = (-2, 1) -> (-2, -1) = 1
+    assert l2["translation"].tolist() == [4, 1, 12, 20]
+    assert l2["class"].tolist() == labels["class"].tolist()
+    assert l2["instance"].tolist() == labels["instance"].tolist()
+    v3, s3, l3 = mirror_samples(v2, s2, l2, flip, n_views, k)  # an involution
+    np.testing.assert_array_equal(v3, views)
+    np.testing.assert_array_equal(s3, shapes)
+    assert all(l3[f].tolist() == labels[f].tolist() for f in labels)
+
+
+def test_resume_with_mirror_augmentation_and_weight_decay(data_path, tmp_path):
+    extra = ("train.epochs=2", "train.augment_mirror=0.5", "train.weight_decay=0.01")
+    full, part = tmp_path / "full", tmp_path / "part"
+    train(_cfg(data_path, full, *extra))
+    train(_cfg(data_path, part, *extra, "train.max_steps=4"))
+    train(_cfg(data_path, part, *extra), resume=True)
+    _assert_same_run(full, part)
+    plain = tmp_path / "plain"
+    train(_cfg(data_path, plain, "train.epochs=2"))
+    a, b = _train_rows(full), _train_rows(plain)
+    assert any(float(x["loss"]) != float(y["loss"]) for x, y in zip(a, b))  # the option does something

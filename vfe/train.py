@@ -63,7 +63,9 @@ DEFAULTS: dict = {
         "init_from": None,          # checkpoint whose model weights start a fresh run (not a resume:
                                     # optimizer, step and epoch start anew); ignored with --resume
         "betas": [0.9, 0.999],
-        "weight_decay": 0.0,
+        "weight_decay": 0.0,        # decoupled (AdamW) when > 0
+        "augment_mirror": 0.0,      # probability of mirroring a training sample left-right
+                                    # (mirror_samples); 0 = off, as the paper
         "seed": 0,
         "time_budget_s": None,      # wall clock of this process; stop after the step that exceeds
                                     # it, saving a checkpoint (resume with --resume)
@@ -265,13 +267,47 @@ class _TrainModule(nn.Module):
         return terms
 
 
-def _to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool):
+def mirror_samples(views: np.ndarray, shapes: np.ndarray, labels: dict, flip: np.ndarray,
+                   n_views: int, translation_max: int):
+    """Mirror the samples ``flip`` (bool (n,)) left–right, in place: the grid's y axis reversed
+    (:mod:`vfe.voxel`: y is horizontal, across the viewing direction) in s° and s^f together, the
+    viewpoint label v → (V − v) mod V and the translation's dy → −dy. The result is the view of
+    the object's mirror image from the mirrored azimuth (camera at −2πv/V), a sample of the same
+    class. The instance label is kept: the mirror image of a ModelNet instance is, for the
+    (mostly left–right symmetric) furniture classes, close to the instance itself."""
+    if not flip.any():
+        return views, shapes, labels
+    views[flip] = views[flip][:, :, ::-1, :]
+    shapes[flip] = shapes[flip][:, :, ::-1, :]
+    labels = dict(labels)
+    v = labels["viewpoint"].copy()
+    v[flip] = (n_views - v[flip]) % n_views
+    labels["viewpoint"] = v
+    if translation_max > 0:
+        k = translation_max
+        t = labels["translation"].copy()
+        dx, dy = t[flip] // (2 * k + 1) - k, t[flip] % (2 * k + 1) - k
+        t[flip] = (dx + k) * (2 * k + 1) + (-dy + k)
+        labels["translation"] = t
+    return views, shapes, labels
+
+
+def _to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: float = 0.0,
+              rng_key=None):
+    """Tensors of samples ``idx``; with ``mirror`` > 0 each is mirrored (:func:`mirror_samples`)
+    with that probability, drawn from ``default_rng(rng_key)`` (seed, epoch, batch, rank: the same
+    on --resume)."""
     idx = np.sort(idx)  # contiguous reads; the set, not the order, matters within a batch
-    x = torch.from_numpy(ds.single_views(idx)).unsqueeze(1).float()       # (n, 1, G, G, G)
-    target = torch.from_numpy(ds.full_shapes(idx)).unsqueeze(1)            # (n, 1, G, G, G) bool
+    views, shapes, labels = ds.single_views(idx), ds.full_shapes(idx), ds.labels(idx)
+    if mirror > 0:
+        flip = np.random.default_rng(rng_key).random(len(idx)) < mirror
+        views, shapes, labels = mirror_samples(views, shapes, labels, flip, ds.views,
+                                               ds.translation_max)
+    x = torch.from_numpy(np.ascontiguousarray(views)).unsqueeze(1).float()  # (n, 1, G, G, G)
+    target = torch.from_numpy(np.ascontiguousarray(shapes)).unsqueeze(1)    # (n, 1, G, G, G) bool
     if channels_last:
         x = x.contiguous(memory_format=torch.channels_last_3d)
-    labels = {k: torch.from_numpy(v) for k, v in ds.labels(idx).items()}
+    labels = {k: torch.from_numpy(v) for k, v in labels.items()}
     return x, target, labels
 
 
@@ -395,8 +431,9 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
     model = VFE(mcfg)
     if cl:
         model = model.to(memory_format=torch.channels_last_3d)
-    opt = torch.optim.Adam(model.parameters(), lr=float(tc["lr"]), betas=tuple(tc["betas"]),
-                           weight_decay=float(tc["weight_decay"]))
+    wd = float(tc["weight_decay"])
+    opt_cls = torch.optim.AdamW if wd > 0 else torch.optim.Adam  # equal at wd = 0
+    opt = opt_cls(model.parameters(), lr=float(tc["lr"]), betas=tuple(tc["betas"]), weight_decay=wd)
     out_dir = Path(tc["out_dir"])
     epoch, batch_done, step, best_acc = 0, 0, 0, -1.0
     resume_path = None
@@ -502,7 +539,9 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
                        leave=False, dynamic_ncols=True, file=sys.stderr)
         for b in range(batch_done, steps_per_epoch):
             lo = b * total_batch + dd.rank * per_rank
-            x, target, labels = _to_batch(ds, perm[lo:lo + per_rank], cl)
+            x, target, labels = _to_batch(ds, perm[lo:lo + per_rank], cl,
+                                          float(tc.get("augment_mirror") or 0.0),
+                                          [seed, epoch, b, dd.rank, 17])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 terms = net(x, target, labels)
             opt.zero_grad(set_to_none=True)

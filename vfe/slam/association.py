@@ -70,6 +70,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from . import _kernels
+
 BIRTH = -2  # column index (from the end) of the birth hypothesis
 CLUTTER = -1  # column index (from the end) of the clutter hypothesis
 
@@ -440,7 +442,7 @@ def _closed_form_ok(n_lms: int, method: str, exact_max_size: int, k_best: int) -
 
 def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method: str = "auto",
                                 exact_max_size: int = 12, k_best: int = 50,
-                                dp_max_detections: int = 6) -> np.ndarray:
+                                dp_max_detections: int = 6, kernels: str = "numpy") -> np.ndarray:
     """Weights (N, M+2) of the detections of several frames at once: ``group[n]`` is the frame of
     row n, and the one-detection-per-landmark constraint holds within a frame only. Identical to
     calling :func:`association_weights` per frame. Rows that share none of their gated landmarks
@@ -448,7 +450,11 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
     closed form for all frames in one vectorised pass. The other components that the per-frame
     call would solve exactly (and have at most ``dp_max_detections`` detections) are batched by
     their number of detections through the exact subset DP :func:`_dp_marginals`; the rest
-    (k-best, larger components) go to :func:`association_weights` one component at a time."""
+    (k-best, larger components) go to :func:`association_weights` one component at a time.
+
+    ``kernels``: "numpy" (the code below, the reference), "numba" / "auto": the closed forms and
+    the subset DP of every component compiled (:func:`._kernels.grouped_weights`; rows of one
+    frame must then be contiguous, as the mapper stacks them), the rest back here."""
     loglik = np.asarray(loglik, dtype=float)
     n, m = loglik.shape
     group = np.asarray(group, dtype=np.int64)
@@ -456,6 +462,18 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
     log_clutter = np.asarray(log_clutter, dtype=float)
     w = np.zeros((n, m + 2))
     if n == 0:
+        return w
+    if method != "brute" and _kernels.resolve(kernels) and (n < 2 or np.all(np.diff(group) >= 0)):
+        w, todo = _kernels.grouped_weights(
+            np.ascontiguousarray(loglik), log_birth, log_clutter, group,
+            {"auto": 0, "exact": 1, "kbest": 2}[method], int(exact_max_size), int(k_best),
+            int(dp_max_detections))
+        if todo.any():  # k-best / large components: whole components, so the subset is closed
+            rows = np.flatnonzero(todo)
+            w[rows] = association_weights_grouped(
+                loglik[rows], log_birth[rows], log_clutter[rows], group[rows], method=method,
+                exact_max_size=exact_max_size, k_best=k_best,
+                dp_max_detections=dp_max_detections)
         return w
     if method == "brute":
         single = np.zeros(n, dtype=bool)
@@ -636,7 +654,7 @@ def window_log_likelihoods(poses, det_pos, det_cov, lm_pos, lm_cov, *, lm_var=No
                            birth_density: float, clutter_density: float,
                            gate_chi2: float = 13.82, use_semantics: bool = True,
                            semantic_mode: str = "belief", semantic_temperature: float = 1.0,
-                           class_log_prior=None):
+                           class_log_prior=None, kernels: str = "numpy"):
     """:func:`frame_log_likelihoods` of the detections of several frames in one pass.
 
     poses (N, 3): the pose of each detection's frame; det_pos (N, 2); det_cov (N, 2, 2); lm_pos
@@ -644,13 +662,21 @@ def window_log_likelihoods(poses, det_pos, det_cov, lm_pos, lm_cov, *, lm_var=No
     (drift inflation, per frame); det_class_loglik (N, C) with NaN rows; lm_class_logbelief
     (N, M, C) (the belief each row sees: per-frame cavity beliefs) or None (class prior).
     Row n equals ``frame_log_likelihoods`` of its frame with covariances ``P_j + lm_var[n, j] I``
-    (2×2 algebra in closed form, no per-frame loop)."""
+    (2×2 algebra in closed form, no per-frame loop). ``kernels`` "numba" / "auto": the geometric
+    term and the "belief" semantic term compiled (:mod:`._kernels`), the same values."""
     poses = np.asarray(poses, float).reshape(-1, 3)
     det_pos = np.asarray(det_pos, float).reshape(-1, 2)
     det_cov = np.asarray(det_cov, float).reshape(-1, 2, 2)
     lm_pos = np.asarray(lm_pos, float).reshape(-1, 2)
     lm_cov = np.asarray(lm_cov, float).reshape(-1, 2, 2)
     k, m = len(det_pos), len(lm_pos)
+    if _kernels.resolve(kernels):
+        lv = np.zeros((k, m)) if lm_var is None else np.ascontiguousarray(lm_var, dtype=float)
+        loglik = _kernels.window_geometry(poses, det_pos, det_cov, lm_pos, lm_cov, lv,
+                                          float(gate_chi2))
+        return _window_semantics(loglik, k, m, det_class_loglik, lm_class_logbelief,
+                                 birth_density, clutter_density, use_semantics, semantic_mode,
+                                 semantic_temperature, class_log_prior, compiled=True)
     c = np.cos(poses[:, 2])[:, None]
     s = np.sin(poses[:, 2])[:, None]
     dx = lm_pos[None, :, 0] - poses[:, 0:1]
@@ -669,6 +695,15 @@ def window_log_likelihoods(poses, det_pos, det_cov, lm_pos, lm_cov, *, lm_var=No
     d2 = (s11 * r0 * r0 - 2 * s01 * r0 * r1 + s00 * r1 * r1) / det
     loglik = -0.5 * d2 - 0.5 * np.log(det) - np.log(2 * np.pi)
     loglik = np.where(d2 <= gate_chi2, loglik, -np.inf)
+    return _window_semantics(loglik, k, m, det_class_loglik, lm_class_logbelief, birth_density,
+                             clutter_density, use_semantics, semantic_mode, semantic_temperature,
+                             class_log_prior, compiled=False)
+
+
+def _window_semantics(loglik, k, m, det_class_loglik, lm_class_logbelief, birth_density,
+                      clutter_density, use_semantics, semantic_mode, semantic_temperature,
+                      class_log_prior, compiled):
+    """The semantic terms of :func:`window_log_likelihoods` added to the geometric ``loglik``."""
     log_b = np.full(k, np.log(birth_density))
     log_c = np.full(k, np.log(clutter_density))
     if use_semantics and det_class_loglik is not None and k > 0:
@@ -678,6 +713,12 @@ def window_log_likelihoods(poses, det_pos, det_cov, lm_pos, lm_cov, *, lm_var=No
         log_b = log_b + sem_new
         log_c = log_c + sem_new
         if m > 0:
+            if compiled and semantic_mode == "belief":
+                lb = (np.broadcast_to(prior, (k, m, ncls)) if lm_class_logbelief is None
+                      else np.asarray(lm_class_logbelief, float).reshape(k, m, ncls))
+                _kernels.add_belief_semantics(loglik, np.ascontiguousarray(ll0), has,
+                                              np.ascontiguousarray(lb))
+                return loglik, log_b, log_c
             if lm_class_logbelief is None:
                 lb = np.broadcast_to(prior, (k, m, ncls))
             else:

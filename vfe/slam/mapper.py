@@ -68,6 +68,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import _kernels
 from .association import (
     association_weights,
     association_weights_grouped,
@@ -126,6 +127,10 @@ class EMConfig:
     # (optimise.solve_window_gn, same optimum as "scipy" to ~1e-7, ~10-50× cheaper per call);
     # "scipy" = scipy.optimize.least_squares TRF (optimise.solve_window), the reference
     solver: str = "gn"
+    # kernels: "auto" = the compiled (Numba) E-step weights and "gn" solve when numba imports,
+    # else NumPy; "numba" = require them; "numpy" = the NumPy reference code (same results to
+    # ~1e-12, see vfe/slam/_kernels.py)
+    kernels: str = "auto"
     solver_tol: float = 1e-8  # relative step / cost-decrease tolerance of either solver
     # skip_empty_frames: a frame without detections only predicts the pose (x_t = x_{t-1} ⊕ u_t)
     # and slides the window; no E-step and no M-step (which would only re-fit the window after
@@ -179,6 +184,8 @@ class EMConfig:
                              f"got {self.semantic_mode!r}")
         if self.association_method not in ("auto", "exact", "kbest", "brute"):
             raise ValueError(f"EMConfig.association_method invalid: {self.association_method!r}")
+        if self.kernels not in ("auto", "numba", "numpy"):
+            raise ValueError(f"EMConfig.kernels must be 'auto', 'numba' or 'numpy', got {self.kernels!r}")
         if self.solver not in ("gn", "scipy"):
             raise ValueError(f"EMConfig.solver must be 'gn' or 'scipy', got {self.solver!r}")
         if self.reassociate_tol is not None and not self.reassociate_tol >= 0:
@@ -233,6 +240,7 @@ class _Frame:
     feat0: np.ndarray | None = None  # (K, D) features with NaN rows -> 0
     feat_ok: np.ndarray | None = None  # (K,) bool, the detection has a feature
     factor_cache: tuple | None = None  # (w, ids, factors) of MapperBase._frame_factors
+    votes_cache: tuple | None = None  # (w, ids, votes) of MapperBase._frame_votes
     # state at the last E-step (EMConfig.reassociate_tol): (ids object, all track ids (sorted),
     # detections in the world (K, 2), weighted track ids, their positions)
     assoc_state: tuple | None = None
@@ -251,6 +259,9 @@ def _inv2(a: np.ndarray) -> np.ndarray:
 
 def _rotate_cov(theta, a: np.ndarray) -> np.ndarray:
     """R(θ) a R(θ)ᵀ for a stack (n, 2, 2) and angles θ (n,) or a scalar."""
+    if _kernels.HAVE_NUMBA:
+        a = np.ascontiguousarray(a, dtype=float)
+        return _kernels.rotate_cov(np.broadcast_to(np.asarray(theta, float), (len(a),)).copy(), a)
     c, s = np.cos(theta), np.sin(theta)
     r = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
     return r @ a @ np.swapaxes(r, -1, -2)
@@ -456,22 +467,34 @@ class MapperBase:
     @staticmethod
     def _to_robot(poses, pts):
         """h(x_n, l_n) for rows of poses (n, 3) and points (n, 2)."""
+        if _kernels.HAVE_NUMBA:
+            return _kernels.to_robot(np.ascontiguousarray(poses, dtype=float),
+                                     np.ascontiguousarray(pts, dtype=float))
         c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
         dx, dy = pts[:, 0] - poses[:, 0], pts[:, 1] - poses[:, 1]
         return np.stack([c * dx + s * dy, c * dy - s * dx], axis=1)
 
     def _snapshot(self, frames: list) -> None:
         """Remember what the E-step of ``frames`` saw (for :meth:`_stale_frames`)."""
-        ids, _, pos = self._track_state()
+        ids, trs, pos = self._track_state()
         mfw = self.config.min_factor_weight
-        for f in frames:
-            nid = len(f.ids)
-            wid = f.ids[(f.w[:, :nid] >= mfw).any(axis=0)]
-            rows = np.searchsorted(ids, wid)
-            h = self._to_robot(np.broadcast_to(self._poses[f.t], (len(wid), 3)), pos[rows])
+        ptr_all = np.array([t.cov[0, 0] + t.cov[1, 1] for t in trs])
+        wids = [f.ids[(f.w[:, :len(f.ids)] >= mfw).any(axis=0)] for f in frames]
+        nw = [len(w) for w in wids]
+        if sum(nw) == 0:
+            for f, wid in zip(frames, wids):
+                f.assoc_state = (f.ids, self._t, wid, np.zeros((0, 2)),
+                                 0.5 * float(np.min(f.cov[:, 0, 0] + f.cov[:, 1, 1])), np.zeros(0))
+            return
+        rows = np.searchsorted(ids, np.concatenate(wids))
+        poses = np.repeat(np.array([self._poses[f.t] for f in frames]), nw, axis=0)
+        h = self._to_robot(poses, pos[rows])
+        ptr = ptr_all[rows]
+        start = 0
+        for f, wid, k in zip(frames, wids, nw):
             sig2 = 0.5 * float(np.min(f.cov[:, 0, 0] + f.cov[:, 1, 1]))
-            ptr = np.array([c[0, 0] + c[1, 1] for c in (self._tracks[int(i)].cov for i in wid.tolist())])
-            f.assoc_state = (f.ids, self._t, wid, h, sig2, ptr)
+            f.assoc_state = (f.ids, self._t, wid, h[start:start + k], sig2, ptr[start:start + k])
+            start += k
 
     def _stale_frames(self, frames: list, tol: float) -> np.ndarray:
         """Which of ``frames`` may have stale cached weights (``EMConfig.reassociate_tol``)."""
@@ -639,7 +662,8 @@ class MapperBase:
             factor_sqrt_info=np.concatenate(fs).reshape(-1, 2, 2))
         if cfg.solver == "gn":
             poses, lms, res = solve_window_gn(pr, max_iterations=cfg.max_nfev, tol=cfg.solver_tol,
-                                              step_tol_abs=cfg.solver_step_tol_abs)
+                                              step_tol_abs=cfg.solver_step_tol_abs,
+                                              kernels=cfg.kernels)
             iters = res.iterations
         else:
             poses, lms, res = solve_window(pr, max_nfev=cfg.max_nfev, tol=cfg.solver_tol)
@@ -685,22 +709,35 @@ class MapperBase:
         rows = np.minimum(np.searchsorted(ids, f.ids), len(ids) - 1)
         return rows, ids[rows] == f.ids
 
+    @staticmethod
+    def _frame_votes(f: _Frame) -> np.ndarray:
+        """(len(f.ids), C) Σ_k w_kj log p_ψ(μ_k | c) of a frame's columns (f.ll0 must be set),
+        cached until its weights change (every change of f.w / f.ids makes new arrays)."""
+        c = f.votes_cache
+        if c is not None and c[0] is f.w and c[1] is f.ids:
+            return c[2]
+        e = f.w[:, :len(f.ids)].T @ f.ll0
+        f.votes_cache = (f.w, f.ids, e)
+        return e
+
     def _class_evidence_array(self, ids: np.ndarray, skip: _Frame | None = None):
         """(M, C) Σ_{t,k} w_kj log p_ψ(μ_k | c) of the tracks ``ids`` (sorted), marginalised + window
         frames (without ``skip``), or None before any class log-likelihood was seen."""
         if self._n_classes is None:
             return None
         ev = np.zeros((len(ids), self._n_classes))
-        for r, tid in enumerate(ids.tolist()):
-            oc = self._tracks[tid].out_class
-            if oc is not None:
-                ev[r] = oc
-        for f in self._window:
-            if f is skip or f.ll0 is None or len(f.ids) == 0:
-                continue
-            rows, ok = self._columns(ids, f)
-            e = f.w[:, :len(f.ids)].T @ f.ll0
-            ev[rows[ok]] += e[ok]
+        out = [(r, oc) for r, oc in enumerate(self._tracks[tid].out_class for tid in ids.tolist())
+               if oc is not None]
+        if out:
+            ev[[r for r, _ in out]] = [oc for _, oc in out]
+        fids = [f.ids for f in self._window if f is not skip and f.ll0 is not None and len(f.ids)]
+        if fids and len(ids):
+            votes = [self._frame_votes(f) for f in self._window
+                     if f is not skip and f.ll0 is not None and len(f.ids)]
+            fids = np.concatenate(fids)
+            rows = np.minimum(np.searchsorted(ids, fids), len(ids) - 1)
+            ok = ids[rows] == fids
+            np.add.at(ev, rows[ok], np.concatenate(votes)[ok])
         return ev
 
     def _class_evidence(self) -> dict:
@@ -773,14 +810,17 @@ class MapperBase:
     def _bookkeeping(self, frame: _Frame) -> None:
         cfg = self.config
         # observation counts over the window + marginalised
-        win_w: dict[int, float] = {}
-        for f in self._window:
-            if len(f.ids) == 0:
-                continue
-            for tid, ws in zip(f.ids.tolist(), f.w[:, :len(f.ids)].sum(0).tolist()):
-                win_w[tid] = win_w.get(tid, 0.0) + ws
-        for tid, tr in self._tracks.items():
-            tr.n_obs = tr.out_w + win_w.get(tid, 0.0)
+        tids = np.array(sorted(self._tracks), dtype=np.int64)
+        cnt = np.zeros(len(tids))
+        fr = [f for f in self._window if len(f.ids)]
+        if fr and len(tids):
+            fids = np.concatenate([f.ids for f in fr])
+            rows = np.minimum(np.searchsorted(tids, fids), len(tids) - 1)
+            ok = tids[rows] == fids
+            np.add.at(cnt, rows[ok], np.concatenate([f.w[:, :len(f.ids)].sum(0) for f in fr])[ok])
+        for tid, c in zip(tids.tolist(), cnt.tolist()):
+            tr = self._tracks[tid]
+            tr.n_obs = tr.out_w + c
         # hard assignment of the new frame
         assign = []
         for k in range(len(frame.z)):
@@ -829,7 +869,9 @@ class MapperBase:
         det = sc[..., 0, 0] * sc[..., 1, 1] - sc[..., 0, 1] ** 2
         d2 = (sc[..., 1, 1] * d[..., 0] ** 2 - 2 * sc[..., 0, 1] * d[..., 0] * d[..., 1]
               + sc[..., 0, 0] * d[..., 1] ** 2) / det
-        iu, ju = np.nonzero(np.triu(d2 < self.config.merge_chi2, 1))
+        iu, ju = np.nonzero(d2 < self.config.merge_chi2)
+        upper = iu < ju
+        iu, ju = iu[upper], ju[upper]
         if len(iu) == 0:
             return
         # class evidence of the tracks in candidate pairs only (most steps have a pair that stays)
@@ -946,7 +988,7 @@ class SemanticEMMapper(MapperBase):
                 for i, f in enumerate(frames):  # cavity: remove this frame's own votes
                     if f.ll0 is not None and len(f.ids):
                         rows, ok = self._columns(ids, f)
-                        cav[i, rows[ok]] -= (f.w[:, :len(f.ids)].T @ f.ll0)[ok]
+                        cav[i, rows[ok]] -= self._frame_votes(f)[ok]
                 cav += prior
                 cav -= np.logaddexp.reduce(cav, axis=2, keepdims=True)
                 belief = cav[group]
@@ -956,9 +998,10 @@ class SemanticEMMapper(MapperBase):
             clutter_density=cfg.clutter_density, gate_chi2=cfg.gate_chi2,
             use_semantics=cfg.use_semantics, semantic_mode=cfg.semantic_mode,
             semantic_temperature=cfg.semantic_temperature,
-            class_log_prior=None if cfg.class_log_prior is None else prior)
+            class_log_prior=None if cfg.class_log_prior is None else prior, kernels=cfg.kernels)
         w = association_weights_grouped(loglik, lb, lc, group, method=cfg.association_method,
-                                        exact_max_size=cfg.exact_max_size, k_best=cfg.k_best)
+                                        exact_max_size=cfg.exact_max_size, k_best=cfg.k_best,
+                                        kernels=cfg.kernels)
         start = 0
         for f, k in zip(frames, nk):
             f.w = w[start:start + k]

@@ -49,6 +49,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, lil_matrix
 
+from . import _kernels
 from .geometry import wrap_angle
 
 
@@ -228,6 +229,36 @@ def _odometry_gather(p: int) -> np.ndarray:
     return out
 
 
+def _factor_arrays(pr: WindowProblem):
+    """The window's factors in the layout of :class:`_GNStructure` (shared with the compiled
+    solver :func:`._kernels.lm_solve`): (P, L, gather indices (6, n), errors' offsets z (n, 3),
+    square-root informations (n, 3, 3), landmarks with a prior (Lp,), their Lᵀ (Lp, 2, 2) and
+    means (Lp, 2), pose prior mean (3,) and square-root information (3, 3))."""
+    p, nl = len(pr.poses), len(pr.landmarks)
+    lp_sqrt = np.asarray(pr.landmark_prior_sqrt_info, float).reshape(nl, 2, 2)
+    lp = np.flatnonzero(np.abs(lp_sqrt).reshape(nl, 4).sum(1) > 0)
+    fp = np.asarray(pr.factor_pose, dtype=np.int64).reshape(-1)
+    fl = np.asarray(pr.factor_landmark, dtype=np.int64).reshape(-1)
+    no, nf = p - 1, len(fp)
+    n = no + nf
+    # gather indices into x, rows (p_ax, p_ay, θ_a, q_x, q_y, θ_b); detections: θ_b = θ_a
+    idx = np.empty((6, n), dtype=np.int64)
+    idx[:, :no] = _odometry_gather(p)
+    if nf:
+        idx[0:3, no:] = 3 * fp + _COL3
+        idx[3:5, no:] = 3 * p + 2 * fl + _COL2
+        idx[5, no:] = idx[2, no:]
+    z = np.zeros((n, 3))
+    z[:no] = np.asarray(pr.odometry, float).reshape(no, 3)
+    z[no:, :2] = np.asarray(pr.factor_z, float).reshape(nf, 2)
+    sq = np.zeros((n, 3, 3))
+    sq[:no] = np.asarray(pr.odometry_sqrt_info, float)
+    sq[no:, :2, :2] = np.asarray(pr.factor_sqrt_info, float).reshape(nf, 2, 2)
+    lp_mean = np.asarray(pr.landmark_prior_mean, float).reshape(nl, 2)[lp]
+    return (p, nl, idx, z, sq, lp, lp_sqrt[lp], lp_mean,
+            np.asarray(pr.pose_prior_mean, float), np.asarray(pr.pose_prior_sqrt_info, float))
+
+
 class _GNStructure:
     """Index arrays of the dense Jacobian of one window (they depend on the graph, not on x).
 
@@ -239,38 +270,19 @@ class _GNStructure:
     one ``stack`` and one batched matmul give all residuals and Jacobian blocks."""
 
     def __init__(self, pr: WindowProblem):
-        p, nl = len(pr.poses), len(pr.landmarks)
+        (p, nl, self.idx, self.z, self.sq, self.lp, self.lp_sqrt, self.lp_mean,
+         self.prior_mean, self.prior_si) = _factor_arrays(pr)
         self.p, self.nl = p, nl
         self.nv = nv = 3 * p + 2 * nl
         nc = nv + 1  # + scratch column
-        lp_sqrt = np.asarray(pr.landmark_prior_sqrt_info, float).reshape(nl, 2, 2)
-        self.lp = np.flatnonzero(np.abs(lp_sqrt).reshape(nl, 4).sum(1) > 0)
-        fp = np.asarray(pr.factor_pose, dtype=np.int64).reshape(-1)
-        fl = np.asarray(pr.factor_landmark, dtype=np.int64).reshape(-1)
-        no, nlp, nf = p - 1, len(self.lp), len(fp)
-        self.n = n = no + nf
-        # gather indices into x, rows (p_ax, p_ay, θ_a, q_x, q_y, θ_b); detections: θ_b = θ_a
-        idx = np.empty((6, n), dtype=np.int64)
-        idx[:, :no] = _odometry_gather(p)
-        if nf:
-            idx[0:3, no:] = 3 * fp + _COL3
-            idx[3:5, no:] = 3 * p + 2 * fl + _COL2
-            idx[5, no:] = idx[2, no:]
-        self.idx = idx
-        z = np.zeros((n, 3))
-        z[:no] = np.asarray(pr.odometry, float).reshape(no, 3)
-        z[no:, :2] = np.asarray(pr.factor_z, float).reshape(nf, 2)
-        self.z = z
-        sq = np.zeros((n, 3, 3))
-        sq[:no] = np.asarray(pr.odometry_sqrt_info, float)
-        sq[no:, :2, :2] = np.asarray(pr.factor_sqrt_info, float).reshape(nf, 2, 2)
-        self.sq = sq
+        no, nlp = p - 1, len(self.lp)
+        self.n = n = self.idx.shape[1]
+        idx = self.idx
         self.r_lp = 3
         self.r_f = 3 + 2 * nlp
         self.nr = self.r_f + 3 * n
         j0 = np.zeros((self.nr, nc))
         j0[0:3, 0:3] = pr.pose_prior_sqrt_info
-        self.lp_sqrt = lp_sqrt[self.lp]
         if nlp:
             rr = 3 + 2 * np.arange(nlp)[:, None, None] + _COL2[None]
             j0[rr, 3 * p + 2 * self.lp[:, None, None] + _ROW2[None]] = self.lp_sqrt
@@ -281,9 +293,6 @@ class _GNStructure:
         self.flat = (rows[:, :, None] * nc + cols[:, None, :]).ravel()
         self.zeros = np.zeros(n)
         self.ones = np.ones(n)
-        self.lp_mean = np.asarray(pr.landmark_prior_mean, float).reshape(nl, 2)[self.lp]
-        self.prior_mean = np.asarray(pr.pose_prior_mean, float)
-        self.prior_si = np.asarray(pr.pose_prior_sqrt_info, float)
 
     def residuals(self, x, jacobian: bool = True):
         """r (nr,) and, with ``jacobian``, the dense J (nr, nv + 1) (last column: scratch, not a
@@ -331,7 +340,7 @@ class GNResult:
 
 
 def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e-8,
-                    damping: float = 1e-6, step_tol_abs: float = 0.0):
+                    damping: float = 1e-6, step_tol_abs: float = 0.0, kernels: str = "numpy"):
     """Solve the window problem by Levenberg–Marquardt on the dense normal equations.
 
     Each iteration linearises at x (residual and analytic Jacobian in one pass), solves
@@ -346,7 +355,12 @@ def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e
     linearisation (Gauss–Newton converges quadratically near the optimum, so what is left after
     such a step is far below it), and a computed step ≤ it is taken without a cost check.
     The Jacobian at a trial point is only formed once the step is accepted.
+    ``kernels``: "numpy" (this function's dense-Jacobian code, the reference), "numba" or "auto"
+    (the same loop compiled, :func:`._kernels.lm_solve`: the normal equations are accumulated
+    factor by factor, no dense J; "auto" falls back to NumPy without numba).
     Returns (poses (P, 3), landmarks (L, 2), :class:`GNResult`)."""
+    if _kernels.resolve(kernels):
+        return _solve_window_gn_compiled(pr, max_iterations, tol, damping, step_tol_abs)
     st = _GNStructure(pr)
     p = st.p
     nv = st.nv
@@ -406,6 +420,21 @@ def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e
     poses = x[:3 * p].reshape(p, 3).copy()
     poses[:, 2] = wrap_angle(poses[:, 2])
     res = GNResult(x, cost, it, st.nv, st.nr, converged)
+    return poses, x[3 * p:].reshape(-1, 2).copy(), res
+
+
+def _solve_window_gn_compiled(pr, max_iterations, tol, damping, step_tol_abs):
+    p, nl, idx, z, sq, lp, lp_sqrt, lp_mean, prior_mean, prior_si = _factor_arrays(pr)
+    x = np.concatenate([np.asarray(pr.poses, float).ravel(),
+                        np.asarray(pr.landmarks, float).ravel()])
+    x, cost, it, converged = _kernels.lm_solve(
+        x, p, idx, z, sq, prior_mean, np.ascontiguousarray(prior_si, dtype=float), lp,
+        np.ascontiguousarray(lp_sqrt), np.ascontiguousarray(lp_mean), int(max_iterations),
+        float(tol), float(damping), float(step_tol_abs))
+    poses = x[:3 * p].reshape(p, 3).copy()
+    poses[:, 2] = wrap_angle(poses[:, 2])
+    res = GNResult(x, float(cost), int(it), len(x), 3 + 2 * len(lp) + 3 * idx.shape[1],
+                   bool(converged))
     return poses, x[3 * p:].reshape(-1, 2).copy(), res
 
 
