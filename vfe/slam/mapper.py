@@ -75,14 +75,13 @@ from .association import (
     frame_log_likelihoods,
     window_log_likelihoods,
 )
-from .geometry import in_field_of_view, robot_to_world, se2_compose
+from .geometry import robot_to_world, se2_compose
 from .landmarks import Detection, Landmark, stack_detections
 from .optimise import (
     WindowProblem,
     accumulate_class_evidence,
     solve_window,
     solve_window_gn,
-    sqrt_information,
 )
 
 
@@ -257,6 +256,19 @@ def _inv2(a: np.ndarray) -> np.ndarray:
     return out / det[..., None, None]
 
 
+def _sqrt_info2(cov: np.ndarray) -> np.ndarray:
+    """W = L⁻¹ (cov = L Lᵀ, L lower triangular) of a stack (n, 2, 2) of SPD matrices in closed
+    form: optimise.sqrt_information for 2×2 (Cholesky + inverse), without LAPACK calls."""
+    l00 = np.sqrt(cov[:, 0, 0])
+    l10 = cov[:, 1, 0] / l00
+    l11 = np.sqrt(cov[:, 1, 1] - l10 * l10)
+    out = np.zeros_like(cov)
+    out[:, 0, 0] = 1.0 / l00
+    out[:, 1, 0] = -l10 / (l00 * l11)
+    out[:, 1, 1] = 1.0 / l11
+    return out
+
+
 def _rotate_cov(theta, a: np.ndarray) -> np.ndarray:
     """R(θ) a R(θ)ᵀ for a stack (n, 2, 2) and angles θ (n,) or a scalar."""
     if _kernels.HAVE_NUMBA:
@@ -334,7 +346,7 @@ class MapperBase:
         self._t += 1
         self._poses.append(se2_compose(self._poses[-1], odometry))
         k = len(z)
-        frame = _Frame(self._t, odometry, z, cov, sqrt_information(cov) if k else cov.copy(), ll,
+        frame = _Frame(self._t, odometry, z, cov, _sqrt_info2(cov) if k else cov.copy(), ll,
                        feat, np.zeros(0, dtype=np.int64), np.tile([[0.0, 1.0]], (k, 1)))
         if k:
             frame.rinv = _inv2(cov)
@@ -502,6 +514,7 @@ class MapperBase:
         need = np.zeros(n, dtype=bool)
         ids, trs, pos = self._track_state()
         fi, tids, hs, ptrs = [], [], [], []
+        ptr_all = np.array([t.cov[0, 0] + t.cov[1, 1] for t in trs])
         thr, snap_t, rtr = np.zeros(n), np.zeros(n), np.zeros(n)
         for i, f in enumerate(frames):
             st = f.assoc_state
@@ -525,7 +538,7 @@ class MapperBase:
             d2 = np.sum((self._to_robot(poses[fi], pos[rows]) - hs) ** 2, axis=1)
             need[fi[d2 > thr[fi]]] = True
             # the innovation covariance S = R + P_j changed (a young landmark's P shrinks fast)
-            ptr_now = np.array([c[0, 0] + c[1, 1] for c in (trs[r].cov for r in rows.tolist())])
+            ptr_now = ptr_all[rows]
             need[fi[np.abs(ptr_now - ptrs) > tol * (rtr[fi] + ptrs)]] = True
         if len(ids):
             created = np.array([t.created for t in trs], dtype=float)
@@ -538,7 +551,7 @@ class MapperBase:
                 g = np.repeat(np.arange(len(sub)), nk)
                 z = np.concatenate([f.z for f in sub])
                 dtr = np.concatenate([f.cov[:, 0, 0] + f.cov[:, 1, 1] for f in sub])
-                ntr = np.array([t.cov[0, 0] + t.cov[1, 1] for t in trs])
+                ntr = ptr_all
                 poses = np.array([self._poses[f.t] for f in sub])[g]
                 m = len(ids)
                 h = self._to_robot(np.repeat(poses, m, axis=0), np.tile(pos, (len(z), 1)))
@@ -839,7 +852,10 @@ class MapperBase:
         ids = list(self._tracks)
         if cfg.sensor_range is not None and cfg.sensor_fov is not None and ids:
             pos = np.array([self._tracks[i].pos for i in ids])
-            vis = in_field_of_view(self._poses[-1], pos, cfg.sensor_range, cfg.sensor_fov)
+            rel = self._to_robot(np.broadcast_to(self._poses[-1], (len(ids), 3)), pos)
+            # geometry.in_field_of_view on the robot-frame points (one transform for all)
+            vis = ((rel[:, 0] ** 2 + rel[:, 1] ** 2 <= cfg.sensor_range ** 2)
+                   & (np.abs(np.arctan2(rel[:, 1], rel[:, 0])) <= 0.5 * cfg.sensor_fov))
             for i, v in zip(ids, vis):
                 self._tracks[i].n_expected += int(v)
         dead = []
