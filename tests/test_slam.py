@@ -433,6 +433,25 @@ def test_grouped_association_equals_per_frame_association(method):
                                            atol=1e-9)
 
 
+def test_exact_max_detections_solves_wide_components_exactly():
+    """A few detections gated to many landmarks (K_c + M_c > exact_max_size) are exact with
+    exact_max_detections (subset DP), k-best without; per frame and batched agree."""
+    rng = np.random.default_rng(31)
+    for _ in range(10):
+        k, m = int(rng.integers(2, 4)), int(rng.integers(11, 15))
+        ll, lb, lc = _random_frame(rng, k, m, p_gate=0.0)
+        exact = association_weights(ll, lb, lc, method="exact", exact_max_size=99).weights
+        kw = dict(method="auto", exact_max_size=12, k_best=3)
+        res = association_weights(ll, lb, lc, **kw, exact_max_detections=3)
+        assert res.methods["kbest"] == 0
+        np.testing.assert_allclose(res.weights, exact, atol=1e-9)
+        assert association_weights(ll, lb, lc, **kw).methods["kbest"] == 1  # off: the size rule
+        group = np.zeros(k, dtype=np.int64)
+        np.testing.assert_allclose(association_weights_grouped(ll, lb, lc, group, **kw,
+                                                               exact_max_detections=3),
+                                   exact, atol=1e-9)
+
+
 def test_window_log_likelihoods_equal_per_frame_likelihoods():
     rng = np.random.default_rng(13)
     m, c = 6, 4

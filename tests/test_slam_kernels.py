@@ -27,12 +27,14 @@ def test_compiled_grouped_weights_equal_numpy(method):
         ll[rng.random((n, m)) < rng.uniform(0.1, 0.8)] = -np.inf
         lb, lc = rng.normal(-1, 1, n), rng.normal(-1.5, 1, n)
         group = np.repeat(np.arange(n_frames), ks)
-        kw = dict(method=method, k_best=5, exact_max_size=8, dp_max_detections=4)
+        emd = int(rng.choice([0, 3]))
+        kw = dict(method=method, k_best=5, exact_max_size=8, dp_max_detections=4,
+                  exact_max_detections=emd)
         ref = association_weights_grouped(ll, lb, lc, group, **kw, kernels="numpy")
         got = association_weights_grouped(ll, lb, lc, group, **kw, kernels="numba")
         np.testing.assert_allclose(got, ref, atol=1e-10)
         _, todo = _kernels.grouped_weights(ll, lb, lc, group, {"auto": 0, "exact": 1, "kbest": 2}[method],
-                                           8, 5, 4)
+                                           8, 5, 4, emd)
         fallbacks += int(todo.any())
     assert fallbacks > 0  # the NumPy fallback of k-best / large components was exercised
 

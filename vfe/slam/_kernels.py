@@ -106,7 +106,7 @@ def _dp_component(a, b, w_out, d_out):
 
 @_njit
 def grouped_weights(loglik, log_birth, log_clutter, group, method_code, exact_max_size, k_best,
-                    dp_max_detections):
+                    dp_max_detections, exact_max_detections):
     """Weights (N, M+2) and a per-row flag (N,) bool: True where the row's component needs the
     NumPy path (k-best, components above ``dp_max_detections``, numerical trouble). Rows of one
     frame are contiguous in ``group``. method_code: 0 auto, 1 exact, 2 kbest."""
@@ -150,8 +150,9 @@ def grouped_weights(loglik, log_birth, log_clutter, group, method_code, exact_ma
                         mc += 1
                         break
             if kc == 1:
-                ok1 = (method_code == 1 or (method_code == 0 and mc + 1 <= exact_max_size)
-                       or k_best >= mc + 1)
+                ok1 = (method_code == 1 or k_best >= mc + 1
+                       or (method_code == 0 and (mc + 1 <= exact_max_size
+                                                 or exact_max_detections >= 1)))
                 if not ok1:
                     todo[rows[0]] = True
                     continue
@@ -171,7 +172,8 @@ def grouped_weights(loglik, log_birth, log_clutter, group, method_code, exact_ma
                 w[r, m] = dummy * share
                 w[r, m + 1] = dummy * (1.0 - share)
                 continue
-            exact = method_code == 1 or (method_code == 0 and kc + mc <= exact_max_size)
+            exact = method_code == 1 or (method_code == 0 and (kc + mc <= exact_max_size
+                                                               or kc <= exact_max_detections))
             if not exact or kc > dp_max_detections:
                 for q in range(kc):
                     todo[rows[q]] = True

@@ -42,9 +42,11 @@ factors cancel in w), so entries lie in [0, 1] and nothing overflows.
 Before any of this, pairs outside the χ² gate are removed (L = 0), landmarks far from every
 detection drop out, and the bipartite gate graph is split into connected components, each solved
 on its own (the joint sum factorises over components). A component with ``M_c + K_c >
-exact_max_size`` is approximated by its k best joint assignments (Murty's algorithm over
-``scipy.optimize.linear_sum_assignment``), the weights being the normalised likelihoods of those
-assignments. :func:`brute_force_weights` enumerates 𝔻_t directly (tests only).
+exact_max_size`` is solved exactly by the subset DP below when it has at most
+``exact_max_detections`` detections (its cost grows with 2^K_c, not 2^(K_c+M_c): a few detections
+gated to many landmarks, as in clutter, stay exact), else approximated by its k best joint
+assignments (Murty's algorithm over ``scipy.optimize.linear_sum_assignment``), the weights being
+the normalised likelihoods of those assignments. :func:`brute_force_weights` enumerates 𝔻_t directly (tests only).
 
 Fast paths (exact): a one-detection component is a softmax over its options; several frames are
 associated in one call by :func:`association_weights_grouped` (exclusivity within a frame only),
@@ -267,14 +269,17 @@ class AssociationResult:
 
 
 def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
-                        exact_max_size: int = 12, k_best: int = 50) -> AssociationResult:
+                        exact_max_size: int = 12, k_best: int = 50,
+                        exact_max_detections: int = 0) -> AssociationResult:
     """Marginal association weights of one frame.
 
     loglik:      (K, M) log L_{kj}; ``-inf`` for gated-out pairs.
     log_birth:   (K,) log of the birth hypothesis likelihood (finite).
     log_clutter: (K,) log of the clutter hypothesis likelihood (finite).
-    method:      "auto" (exact when M_c + K_c ≤ exact_max_size else k-best, per component),
-                 "exact", "kbest" or "brute".
+    method:      "auto" (exact when M_c + K_c ≤ exact_max_size or K_c ≤ exact_max_detections,
+                 else k-best, per component), "exact", "kbest" or "brute".
+    exact_max_detections: "auto" solves components of up to this many detections exactly by the
+                 subset DP whatever their number of landmarks (0: off, the size rule alone).
     """
     loglik = np.asarray(loglik, dtype=float)
     if loglik.ndim != 2:
@@ -311,7 +316,8 @@ def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
             methods["trivial"] += 1
             continue
         sizes.append((len(det), len(lms)))
-        if len(det) == 1 and _closed_form_ok(len(lms), method, exact_max_size, k_best):
+        if len(det) == 1 and _closed_form_ok(len(lms), method, exact_max_size, k_best,
+                                             exact_max_detections):
             # one detection: the permanent reduces to a softmax over its options
             row = loglik[det[0], lms]
             lse = np.logaddexp(_logsumexp(row, 0), log_dummy[det[0]])
@@ -323,8 +329,10 @@ def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
         res = None
         if method == "exact" or (method == "auto" and len(det) + len(lms) <= exact_max_size):
             res = _exact_component(sub, log_dummy[det])
-            if res is not None:
-                methods["exact"] += 1
+        elif method == "auto" and len(det) <= exact_max_detections:
+            res = _dp_component(sub, log_dummy[det])
+        if res is not None:
+            methods["exact"] += 1
         if res is None:
             res = _kbest_component(sub, log_dummy[det], k_best)
             methods["kbest"] += 1
@@ -421,6 +429,17 @@ def _dp_marginals(a: np.ndarray, b: np.ndarray):
     return w, dummy, z
 
 
+def _dp_component(loglik: np.ndarray, log_dummy: np.ndarray):
+    """Exact marginals (K, M+1) [landmarks…, dummy] of one component by the subset DP (the same
+    result as :func:`_exact_component`, cost O(M K 2^K)); None if the sanity checks fail."""
+    sc = np.maximum(np.max(loglik, axis=1, initial=-np.inf), log_dummy)
+    w, d, z = _dp_marginals(np.exp(loglik - sc[:, None])[None], np.exp(log_dummy - sc)[None])
+    if not (z[0] > 0 and np.isfinite(z[0])) or w.min() < -1e-7 or d.min() < -1e-7:
+        return None
+    out = np.clip(np.concatenate([w[0], d[0][:, None]], axis=1), 0.0, None)
+    return out / out.sum(1, keepdims=True)
+
+
 @functools.lru_cache(maxsize=8)
 def _gather_back(k: int) -> np.ndarray:
     """(pairs, 2^k) map of pair (S, d) to the subset S ∖ d (the backward DP's target)."""
@@ -430,19 +449,21 @@ def _gather_back(k: int) -> np.ndarray:
     return out
 
 
-def _closed_form_ok(n_lms: int, method: str, exact_max_size: int, k_best: int) -> bool:
+def _closed_form_ok(n_lms: int, method: str, exact_max_size: int, k_best: int,
+                    exact_max_detections: int = 0) -> bool:
     """Whether a one-detection component may use the closed form (it is exact; ``"kbest"`` and
     ``"auto"`` above the exact size keep their k-best semantics when k is too small to be exact)."""
     if method == "exact":
         return True
     if method == "auto":
-        return n_lms + 1 <= exact_max_size or k_best >= n_lms + 1
+        return n_lms + 1 <= exact_max_size or k_best >= n_lms + 1 or exact_max_detections >= 1
     return k_best >= n_lms + 1  # kbest: the k best of n_lms + 1 options are all of them
 
 
 def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method: str = "auto",
                                 exact_max_size: int = 12, k_best: int = 50,
-                                dp_max_detections: int = 6, kernels: str = "numpy") -> np.ndarray:
+                                dp_max_detections: int = 6, kernels: str = "numpy",
+                                exact_max_detections: int = 0) -> np.ndarray:
     """Weights (N, M+2) of the detections of several frames at once: ``group[n]`` is the frame of
     row n, and the one-detection-per-landmark constraint holds within a frame only. Identical to
     calling :func:`association_weights` per frame. Rows that share none of their gated landmarks
@@ -467,13 +488,13 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
         w, todo = _kernels.grouped_weights(
             np.ascontiguousarray(loglik), log_birth, log_clutter, group,
             {"auto": 0, "exact": 1, "kbest": 2}[method], int(exact_max_size), int(k_best),
-            int(dp_max_detections))
+            int(dp_max_detections), int(exact_max_detections))
         if todo.any():  # k-best / large components: whole components, so the subset is closed
             rows = np.flatnonzero(todo)
             w[rows] = association_weights_grouped(
                 loglik[rows], log_birth[rows], log_clutter[rows], group[rows], method=method,
                 exact_max_size=exact_max_size, k_best=k_best,
-                dp_max_detections=dp_max_detections)
+                dp_max_detections=dp_max_detections, exact_max_detections=exact_max_detections)
         return w
     if method == "brute":
         single = np.zeros(n, dtype=bool)
@@ -486,7 +507,7 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
         single = ~np.any(adj & (count > 1.5), axis=1)
         n_lms = adj.sum(1)
         if method == "auto":
-            single &= (n_lms + 1 <= exact_max_size) | (k_best >= n_lms + 1)
+            single &= (n_lms + 1 <= exact_max_size) | (k_best >= n_lms + 1) | (exact_max_detections >= 1)
         elif method == "kbest":  # the k best of n_lms + 1 options are all of them: exact
             single &= k_best >= n_lms + 1
     if single.any():
@@ -531,13 +552,14 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
         det = rest[label == c]
         lms = np.flatnonzero(adj[det].any(axis=0))
         kc, mc = len(det), len(lms)
-        exact = method == "exact" or (method == "auto" and kc + mc <= exact_max_size)
+        exact = method == "exact" or (method == "auto" and (kc + mc <= exact_max_size
+                                                            or kc <= exact_max_detections))
         if exact and kc <= dp_max_detections:
             batches.setdefault(kc, []).append((det, lms))
             continue
         w[det] = association_weights(loglik[det], log_birth[det], log_clutter[det],
                                      method=method, exact_max_size=exact_max_size,
-                                     k_best=k_best).weights
+                                     k_best=k_best, exact_max_detections=exact_max_detections).weights
     dummy = np.zeros(n)
     done = np.zeros(n, dtype=bool)
     for kc, comps in batches.items():
@@ -554,7 +576,8 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
             if not ok[i]:  # numerical trouble: the per-component path (Ryser, k-best fallback)
                 w[det] = association_weights(loglik[det], log_birth[det], log_clutter[det],
                                              method=method, exact_max_size=exact_max_size,
-                                             k_best=k_best).weights
+                                             k_best=k_best,
+                                             exact_max_detections=exact_max_detections).weights
                 continue
             w[np.ix_(det, lms)] = np.clip(wc[i, :, :len(lms)], 0.0, None)
             dummy[det] = np.clip(dc[i], 0.0, None)

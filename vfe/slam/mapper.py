@@ -103,6 +103,9 @@ class EMConfig:
     class_log_prior: tuple | None = None  # log π(c); None = uniform
     association_method: str = "auto"  # "auto" | "exact" | "kbest" | "brute"
     exact_max_size: int = 12  # exact permanent when M_c + K_c ≤ this, else k-best
+    # ... or exact (subset DP, O(M_c K_c 2^K_c)) when K_c ≤ this, whatever M_c: in clutter a few
+    # detections gated to many tentative landmarks stay exact, and cheaper than k-best (0: off)
+    exact_max_detections: int = 6
     k_best: int = 50
     # EM / window
     em_iterations: int = 1
@@ -195,6 +198,8 @@ class EMConfig:
                              f"got {self.solver_step_tol_abs}")
         if not self.solver_tol > 0:
             raise ValueError(f"EMConfig.solver_tol must be > 0, got {self.solver_tol}")
+        if int(self.exact_max_detections) < 0:
+            raise ValueError(f"EMConfig.exact_max_detections must be >= 0, got {self.exact_max_detections}")
         for name in ("em_iterations", "window", "exact_max_size", "k_best", "max_nfev"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"EMConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -1017,7 +1022,8 @@ class SemanticEMMapper(MapperBase):
             class_log_prior=None if cfg.class_log_prior is None else prior, kernels=cfg.kernels)
         w = association_weights_grouped(loglik, lb, lc, group, method=cfg.association_method,
                                         exact_max_size=cfg.exact_max_size, k_best=cfg.k_best,
-                                        kernels=cfg.kernels)
+                                        kernels=cfg.kernels,
+                                        exact_max_detections=cfg.exact_max_detections)
         start = 0
         for f, k in zip(frames, nk):
             f.w = w[start:start + k]
@@ -1044,5 +1050,6 @@ class SemanticEMMapper(MapperBase):
             semantic_temperature=cfg.semantic_temperature,
             class_log_prior=None if cfg.class_log_prior is None else self._class_log_prior())
         res = association_weights(loglik, lb, lc, method=cfg.association_method,
-                                  exact_max_size=cfg.exact_max_size, k_best=cfg.k_best)
+                                  exact_max_size=cfg.exact_max_size, k_best=cfg.k_best,
+                                  exact_max_detections=cfg.exact_max_detections)
         return res.weights
