@@ -321,9 +321,11 @@ REFERENCE_PATH = {"solver": "scipy", "skip_empty_frames": False, "batch_estep": 
                   "reassociate_tol": None}
 
 
-def step_cost_10x5(steps=60, seed=0):
+def step_cost_10x5(steps=60, seed=0, repeats=5):
     """Per-step cost of every mapper with 10 landmarks in view and 5 detections a frame (+ the
-    semantic EM on its reference path, same frames: the ratio is the speed-up)."""
+    semantic EM on its reference path, same frames: the ratio is the speed-up). The semantic-EM
+    pass interleaved with env renders is then repeated ``repeats`` more times (fresh mapper, same
+    frames): the ratio of each repeat and their median, so one burst of load does not decide it."""
     rng = np.random.default_rng(seed)
     objs = np.stack([rng.uniform(1.0, 3.5, 10), rng.uniform(-1.5, 1.5, 10)], 1)
     means = rng.standard_normal((5, 8))
@@ -360,6 +362,17 @@ def step_cost_10x5(steps=60, seed=0):
     if render.times:
         out["env_render_ms"] = render.mean_ms(skip=10)
         out["semantic_em_over_env_render"] = out["semantic_em"]["ms_step"] / out["env_render_ms"]
+        ratios = []
+        for _ in range(repeats):
+            m, rc = METHODS["semantic_em"](cfg), RenderClock()  # the same rooms as the first pass
+            m.reset()
+            for f in frames:
+                m.step(np.zeros(3), f)
+                rc.tick()
+            ratios.append(_timing_summary(m, 10)["ms_step"] / rc.mean_ms(skip=10))
+            rc.close()
+        out["semantic_em_over_env_render_repeats"] = ratios
+        out["semantic_em_over_env_render_median"] = float(np.median(ratios + [out["semantic_em_over_env_render"]]))
     render.close()
     return out
 
@@ -473,7 +486,7 @@ def cost_report(rng, quick: bool = False) -> dict:
     """The timing part of the benchmark: E-step cost, the 10 × 5 step against the env render,
     and the per-step cost over a long episode."""
     return {"estep_cost_10lm_5det": estep_cost(rng, reps=5 if quick else 20),
-            "step_cost_10lm_5det": step_cost_10x5(steps=30 if quick else 60),
+            "step_cost_10lm_5det": step_cost_10x5(steps=30 if quick else 60, repeats=2 if quick else 5),
             "per_step_cost_long_episode": flatness(250 if quick else 500)}
 
 
