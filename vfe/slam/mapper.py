@@ -53,9 +53,16 @@ an :class:`EMConfig` flag whose default the benchmark shows is as good:
   Synthetic sweep of `benchmarks/bench_association.py` (5 seeds), association accuracy vs the
   two-iteration schedule: σ 0.1: 0.971 vs 0.970, σ 0.2: 0.947 vs 0.942, σ 0.3: 0.902 vs 0.880,
   no clutter: 0.979 vs 0.971, clutter 2.5: 0.919 vs 0.937; per-step time 1.6–2.2× lower;
-* always on (exact): cached per-frame factor blocks and R⁻¹, closed-form 2×2 inverses /
-  Cholesky factors, vectorised marginalisation / class evidence / feature means, and
-  :attr:`MapperBase.landmarks` built once per step.
+* always on (exact): cached per-frame factor blocks, class votes and R⁻¹, closed-form 2×2
+  inverses / Cholesky factors, vectorised marginalisation / class evidence / feature means /
+  staleness snapshots, and :attr:`MapperBase.landmarks` built once per step;
+* ``kernels="auto"`` (exact): with all of the above the step was still ~2,000 NumPy calls on
+  arrays of 5–500 elements, their overhead the cost; the E-step weights, the window likelihoods
+  and the LM solve run as Numba kernels (:mod:`vfe.slam._kernels`, same results to ~1e-12 as the
+  NumPy code, which stays as the reference). 10×5 benchmark: 2.1–2.8 → 1.06 ms a step;
+* ``exact_max_detections=6`` (exact, replaces an approximation): a component of ≤ 6 detections
+  is solved exactly by the subset DP whatever its number of landmarks, instead of by k-best
+  above ``exact_max_size``; at clutter 2.5 / frame this was a third of the step.
 
 The per-step cost is bounded by the window (W poses, the landmarks seen in it), not by the
 episode: ``timings`` reports ``solve_variables`` per step (the benchmark's long-episode check).
@@ -129,9 +136,9 @@ class EMConfig:
     # (optimise.solve_window_gn, same optimum as "scipy" to ~1e-7, ~10-50× cheaper per call);
     # "scipy" = scipy.optimize.least_squares TRF (optimise.solve_window), the reference
     solver: str = "gn"
-    # kernels: "auto" = the compiled (Numba) E-step weights and "gn" solve when numba imports,
-    # else NumPy; "numba" = require them; "numpy" = the NumPy reference code (same results to
-    # ~1e-12, see vfe/slam/_kernels.py)
+    # kernels: "auto" = the compiled (Numba) E-step weights, window likelihoods and "gn" solve
+    # when numba imports (and $VFE_DISABLE_NUMBA is not set), else NumPy; "numba" = require them;
+    # "numpy" = the NumPy reference code (same results to ~1e-12, see vfe/slam/_kernels.py)
     kernels: str = "auto"
     solver_tol: float = 1e-8  # relative step / cost-decrease tolerance of either solver
     # skip_empty_frames: a frame without detections only predicts the pose (x_t = x_{t-1} ⊕ u_t)
