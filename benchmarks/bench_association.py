@@ -248,6 +248,14 @@ def sweep(settings, seeds, steps, provider_factory, n_classes):
                 mean, half = ci95([r[k] for r in per[name]])
                 row[k] = mean
                 row[k + "_ci95"] = half
+            if name != "semantic_em":
+                # paired over the shared seeds: semantic EM − this method (t-interval, t-test)
+                d = [a["assoc_acc"] - b["assoc_acc"] for a, b in zip(per["semantic_em"], per[name])]
+                mean, half = ci95(d)
+                row["semantic_minus_assoc_acc"] = mean
+                row["semantic_minus_assoc_acc_ci95"] = half
+                row["semantic_minus_assoc_acc_p"] = (
+                    float(stats.ttest_1samp(d, 0.0).pvalue) if len(d) > 1 and np.std(d) > 0 else float("nan"))
             results.append(row)
         print(f"  done σ={sigma} clutter={clutter}", file=sys.stderr)
     return results
@@ -450,6 +458,14 @@ def markdown(results) -> str:
                 cells.append(f"{r[c]:.3f} ± {r[c + '_ci95']:.3f}")
         lines.append(f"| {r['position_sigma']} | {r['clutter_rate']} | {r['method']} | "
                      + " | ".join(cells) + " |")
+    lines += ["", "Paired over the same seeds, semantic EM − method, association accuracy "
+              "(mean ± 95 % t-interval, two-sided p of a one-sample t-test on the differences):", "",
+              "| σ (m) | clutter/frame | method | Δ assoc_acc | p |", "|---|---|---|---|---|"]
+    for r in results:
+        if "semantic_minus_assoc_acc" in r:
+            lines.append(f"| {r['position_sigma']} | {r['clutter_rate']} | {r['method']} | "
+                         f"{r['semantic_minus_assoc_acc']:+.3f} ± {r['semantic_minus_assoc_acc_ci95']:.3f} | "
+                         f"{r['semantic_minus_assoc_acc_p']:.3g} |")
     return "\n".join(lines)
 
 
