@@ -130,3 +130,34 @@ def test_kernels_option_errors(monkeypatch):
     with pytest.raises(RuntimeError, match="numba is not importable"):
         _kernels.resolve("numba")
     assert _kernels.resolve("auto") is False and _kernels.resolve("numpy") is False
+
+
+def test_disable_numba_env_runs_the_numpy_code(tmp_path):
+    """VFE_DISABLE_NUMBA=1: no compiled code at all (helpers included); same map as with it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import json, numpy as np\n"
+        "from vfe.slam import EMConfig, SemanticEMMapper, SimConfig, simulate_sequence, _kernels\n"
+        "sim = SimConfig(steps=25, clutter_rate=1.0)\n"
+        "seq = simulate_sequence(2, sim)\n"
+        "m = SemanticEMMapper(EMConfig(sensor_range=sim.sensor_range, sensor_fov=sim.sensor_fov))\n"
+        "m.reset(seq.poses[0])\n"
+        "for u, d in zip(seq.odometry, seq.detections):\n"
+        "    m.step(u, d)\n"
+        "print(json.dumps({'numba': _kernels.HAVE_NUMBA, 'poses': m.poses.tolist()}))\n")
+    env = dict(os.environ, VFE_DISABLE_NUMBA="1")
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
+                         check=True, timeout=120)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["numba"] is False
+    sim = SimConfig(steps=25, clutter_rate=1.0)
+    seq = simulate_sequence(2, sim)
+    m = SemanticEMMapper(EMConfig(sensor_range=sim.sensor_range, sensor_fov=sim.sensor_fov))
+    m.reset(seq.poses[0])
+    for u, d in zip(seq.odometry, seq.detections):
+        m.step(u, d)
+    np.testing.assert_allclose(np.array(got["poses"]), m.poses, atol=1e-9)
