@@ -478,3 +478,4 @@ def rotate_cov(theta, a):
         out[i, 1, 0] = b10 * c - b11 * s
         out[i, 1, 1] = b10 * s + b11 * c
     return out
+

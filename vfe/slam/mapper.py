@@ -668,9 +668,15 @@ class MapperBase:
         fp = np.repeat(np.arange(p), nfac)
         cf = np.repeat(np.arange(p), ncol)
         ft = np.concatenate(ft)
-        lm_ids, fl = np.unique(ft, return_inverse=True)
+        # the landmarks with a factor, sorted, and each factor's row among them (np.unique with
+        # return_inverse, by a lookup table over the track ids: ids are < self._next_id)
+        present = np.zeros(self._next_id, dtype=bool)
+        present[ft] = True
+        lm_ids = np.flatnonzero(present)
+        remap = np.cumsum(present) - 1
+        fl = remap[ft]
         nl = len(lm_ids)
-        trs = [self._tracks[int(i)] for i in lm_ids]
+        trs = [self._tracks[i] for i in lm_ids.tolist()]
         lm0 = np.array([t.pos for t in trs]).reshape(nl, 2)
         prior_mean = np.array([t.prior_mean for t in trs]).reshape(nl, 2)
         pinfo = np.array([t.prior_info for t in trs]).reshape(nl, 2, 2)
@@ -683,7 +689,7 @@ class MapperBase:
             odometry_sqrt_info=self._odo_sqrt_info,
             landmarks=lm0, landmark_prior_mean=prior_mean,
             landmark_prior_sqrt_info=psqrt, factor_pose=fp,
-            factor_landmark=fl.astype(np.int64), factor_z=np.concatenate(fz).reshape(-1, 2),
+            factor_landmark=fl, factor_z=np.concatenate(fz).reshape(-1, 2),
             factor_sqrt_info=np.concatenate(fs).reshape(-1, 2, 2))
         if cfg.solver == "gn":
             poses, lms, res = solve_window_gn(pr, max_iterations=cfg.max_nfev, tol=cfg.solver_tol,
@@ -701,7 +707,7 @@ class MapperBase:
         # landmark positions and covariances P_j = (Λ_prior + Σ w H_tᵀ R⁻¹ H_t)⁻¹
         rot = _rotate_cov(poses[cf, 2], np.concatenate(ca))
         info = pinfo.copy()
-        np.add.at(info, np.searchsorted(lm_ids, np.concatenate(ct)), rot)
+        np.add.at(info, remap[np.concatenate(ct)], rot)
         det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] * info[:, 1, 0]
         cov = _inv2(info)
         cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
