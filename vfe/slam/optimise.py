@@ -37,7 +37,10 @@ Jacobian, written into a dense matrix whose sparsity pattern (index arrays) is c
 solve. A window has at most ``3W + 2L`` ≈ 50 variables, so the dense solve costs microseconds and
 the whole call is a few dozen NumPy operations per iteration instead of ``least_squares``'
 ~1 ms fixed overhead; warm-started from the previous estimates it converges in 1–3 iterations.
-It reaches the same optimum as :func:`solve_window` (tests: random windows, 1e-7).
+It reaches the same optimum as :func:`solve_window` (tests: random windows, 1e-7). With
+``kernels="auto"`` (the mapper's default) the same loop runs compiled (:func:`._kernels.lm_solve`:
+JᵀJ and Jᵀr accumulated factor by factor, no dense Jacobian), identical iterations and results
+to ~1e-12; ``least_squares`` stays the reference (``EMConfig.solver="scipy"``).
 """
 
 from __future__ import annotations
