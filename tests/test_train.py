@@ -171,6 +171,8 @@ def test_bad_inputs(data_path, tmp_path):
         load_config(tmp_path / "nope.yaml")
     with pytest.raises(ValueError, match="disagrees with the dataset"):
         train(_cfg(data_path, tmp_path / "x", "model.n_classes=5"))
+    with pytest.raises(ValueError, match="augment_mirror must be a probability"):
+        train(_cfg(data_path, tmp_path / "x", "train.augment_mirror=1.5"))
     # missing / corrupt checkpoint
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt")

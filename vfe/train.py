@@ -432,6 +432,10 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
     if cl:
         model = model.to(memory_format=torch.channels_last_3d)
     wd = float(tc["weight_decay"])
+    if not 0.0 <= float(tc.get("augment_mirror") or 0.0) <= 1.0:
+        raise ValueError(f"train.augment_mirror must be a probability in [0, 1], got {tc['augment_mirror']}")
+    if not wd >= 0.0:
+        raise ValueError(f"train.weight_decay must be >= 0, got {wd}")
     opt_cls = torch.optim.AdamW if wd > 0 else torch.optim.Adam  # equal at wd = 0
     opt = opt_cls(model.parameters(), lr=float(tc["lr"]), betas=tuple(tc["betas"]), weight_decay=wd)
     out_dir = Path(tc["out_dir"])
