@@ -40,6 +40,17 @@ def test_accuracy_and_prior_distances():
     rep = accuracy_report(np.array([0, 0, 1, 1]), np.array([0, 1, 1, 1]), ["a", "b"])
     assert rep["accuracy"] == 0.75 and rep["per_class"] == {"a": 0.5, "b": 1.0}
     assert rep["confusion"] == [[1, 1], [0, 2]]
+    # object-level bootstrap: objects all right or all wrong -> the interval spans object rates
+    true = np.zeros(40, dtype=np.int64)
+    pred = np.repeat([0, 0, 0, 1], 10)  # 4 objects of 10 views, one wrong
+    rep = accuracy_report(true, pred, ["a", "b"], groups=np.repeat(np.arange(4), 10))
+    lo, hi = rep["ci95_objects"]
+    assert rep["accuracy"] == 0.75 and lo <= 0.75 <= hi and lo >= 0.0 and hi == 1.0
+    # more objects, same accuracy: a narrower interval
+    rep2 = accuracy_report(np.zeros(400, dtype=np.int64), np.tile(pred, 10), ["a", "b"],
+                           groups=np.repeat(np.arange(40), 10))
+    assert rep2["ci95_objects"][1] - rep2["ci95_objects"][0] < hi - lo
+    assert accuracy_report(true, pred, ["a", "b"], groups=np.zeros(40))["ci95_objects"] is None
     d = prior_distances(np.array([[0.0, 0.0], [3.0, 4.0], [0.0, 2.0]]))
     assert d["euclidean"][0][1] == pytest.approx(5.0)
     assert d["cosine"][1][2] == pytest.approx(0.8)

@@ -52,12 +52,35 @@ def confusion_matrix(true: np.ndarray, pred: np.ndarray, n: int) -> np.ndarray:
     return cm
 
 
-def accuracy_report(true: np.ndarray, pred: np.ndarray, classes: list[str]) -> dict:
+def model_bootstrap_ci(correct: np.ndarray, groups: np.ndarray, n_resamples: int = 2000,
+                       seed: int = 0) -> list[float] | None:
+    """95 % percentile interval of an accuracy, resampling whole objects (``groups``: the model of
+    each sample), because the views of one object are not independent draws. None below 2 objects."""
+    from scipy import stats
+
+    _, inv = np.unique(groups, return_inverse=True)
+    hits = np.bincount(inv, weights=np.asarray(correct, float))
+    count = np.bincount(inv).astype(float)
+    if len(count) < 2:
+        return None
+    res = stats.bootstrap((hits, count), lambda h, n, axis=-1: h.sum(axis) / n.sum(axis), paired=True,
+                          vectorized=True, n_resamples=n_resamples, confidence_level=0.95,
+                          method="percentile", random_state=seed)
+    return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+
+
+def accuracy_report(true: np.ndarray, pred: np.ndarray, classes: list[str],
+                    groups: np.ndarray | None = None) -> dict:
+    """Accuracy, mean class accuracy, per class, confusion; with ``groups`` (the object of each
+    sample) also ``ci95_objects``, the object-level bootstrap interval (:func:`model_bootstrap_ci`)."""
     cm = confusion_matrix(true, pred, len(classes))
     per = {c: (float(cm[i, i] / cm[i].sum()) if cm[i].sum() else None) for i, c in enumerate(classes)}
     present = [v for v in per.values() if v is not None]
-    return {"accuracy": float((true == pred).mean()), "mean_class_accuracy": float(np.mean(present)),
-            "per_class": per, "confusion": cm.tolist(), "n": int(len(true))}
+    out = {"accuracy": float((true == pred).mean()), "mean_class_accuracy": float(np.mean(present)),
+           "per_class": per, "confusion": cm.tolist(), "n": int(len(true))}
+    if groups is not None:
+        out["ci95_objects"] = model_bootstrap_ci(true == pred, groups)
+    return out
 
 
 def prior_distances(prior_means: np.ndarray) -> dict:
@@ -200,7 +223,9 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         "checkpoint": str(enc.source), "data": str(data), "split": split, "samples": int(len(idx)),
         "models": int(len(np.unique(ds.model_index[idx]))), "views": ds.views, "classes": ds.classes,
         "protocol": "clean single views of the split, untranslated; MLE = argmax_c log N(mu_sc; mu_c, I)",
-        "mle": accuracy_report(labels, pred, ds.classes),
+        "mle": accuracy_report(labels, pred, ds.classes, ds.model_index[idx]),
+        # per sample (row of the dataset file, MLE label): for paired comparisons of checkpoints
+        "predictions": {"sample": idx.tolist(), "mle": pred.tolist()},
     }
     vp = enc.viewpoint(code)
     result["viewpoint_accuracy"] = float((vp == ds.label_viewpoint[idx]).mean())
@@ -221,7 +246,8 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         clf = load_classifier(path, device=device)
         inputs = full if clf.input == "full" else views
         bpred = clf.predict(inputs)
-        result["baselines"][name] = dict(accuracy_report(labels, bpred, ds.classes), input=clf.input,
+        result["baselines"][name] = dict(accuracy_report(labels, bpred, ds.classes, ds.model_index[idx]),
+                                         input=clf.input,
                                          checkpoint=str(path))
     result["seconds"] = round(time.perf_counter() - t0, 1)
 
@@ -246,7 +272,8 @@ def write_json(path: Path, obj) -> None:
 
 
 def summary_line(r: dict) -> dict:
-    out = {"mle_accuracy": r["mle"]["accuracy"], "mle_mean_class_accuracy": r["mle"]["mean_class_accuracy"],
+    out = {"mle_accuracy": r["mle"]["accuracy"], "mle_ci95_objects": r["mle"].get("ci95_objects"),
+           "mle_mean_class_accuracy": r["mle"]["mean_class_accuracy"],
            "retrieval_mAP": r["retrieval"]["mAP"], "retrieval_AUC": r["retrieval"]["AUC"],
            "reconstruction_iou": r["reconstruction_iou"]["mean"], "viewpoint_accuracy": r["viewpoint_accuracy"],
            "samples": r["samples"], "models": r["models"]}
