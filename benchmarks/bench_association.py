@@ -333,7 +333,8 @@ def step_cost_10x5(steps=60, seed=0, repeats=5):
     """Per-step cost of every mapper with 10 landmarks in view and 5 detections a frame (+ the
     semantic EM on its reference path, same frames: the ratio is the speed-up). The semantic-EM
     pass interleaved with env renders is then repeated ``repeats`` more times (fresh mapper, same
-    frames): the ratio of each repeat and their median, so one burst of load does not decide it."""
+    frames and rooms): the ratio of each repeat, and the median over the first pass and the
+    repeats, so one burst of load does not decide it."""
     rng = np.random.default_rng(seed)
     objs = np.stack([rng.uniform(1.0, 3.5, 10), rng.uniform(-1.5, 1.5, 10)], 1)
     means = rng.standard_normal((5, 8))

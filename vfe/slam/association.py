@@ -327,10 +327,10 @@ def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
             continue
         sub = loglik[np.ix_(det, lms)]
         res = None
-        if method == "exact" or (method == "auto" and len(det) + len(lms) <= exact_max_size):
-            res = _exact_component(sub, log_dummy[det])
-        elif method == "auto" and len(det) <= exact_max_detections:
-            res = _dp_component(sub, log_dummy[det])
+        if _solved_exactly(len(det), len(lms), method, exact_max_size, exact_max_detections):
+            # Ryser within the size rule (and always for "exact"), else the subset DP
+            small = method == "exact" or len(det) + len(lms) <= exact_max_size
+            res = (_exact_component if small else _dp_component)(sub, log_dummy[det])
         if res is not None:
             methods["exact"] += 1
         if res is None:
@@ -449,6 +449,14 @@ def _gather_back(k: int) -> np.ndarray:
     return out
 
 
+def _solved_exactly(kc: int, mc: int, method: str, exact_max_size: int,
+                    exact_max_detections: int) -> bool:
+    """Whether a component of kc detections and mc landmarks is solved exactly (the rule of
+    ``method``; ``_kernels.grouped_weights`` applies the same rule in compiled code)."""
+    return method == "exact" or (method == "auto" and (kc + mc <= exact_max_size
+                                                       or kc <= exact_max_detections))
+
+
 def _closed_form_ok(n_lms: int, method: str, exact_max_size: int, k_best: int,
                     exact_max_detections: int = 0) -> bool:
     """Whether a one-detection component may use the closed form (it is exact; ``"kbest"`` and
@@ -552,9 +560,8 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
         det = rest[label == c]
         lms = np.flatnonzero(adj[det].any(axis=0))
         kc, mc = len(det), len(lms)
-        exact = method == "exact" or (method == "auto" and (kc + mc <= exact_max_size
-                                                            or kc <= exact_max_detections))
-        if exact and kc <= dp_max_detections:
+        if kc <= dp_max_detections and _solved_exactly(kc, mc, method, exact_max_size,
+                                                       exact_max_detections):
             batches.setdefault(kc, []).append((det, lms))
             continue
         w[det] = association_weights(loglik[det], log_birth[det], log_clutter[det],
@@ -736,16 +743,14 @@ def _window_semantics(loglik, k, m, det_class_loglik, lm_class_logbelief, birth_
         log_b = log_b + sem_new
         log_c = log_c + sem_new
         if m > 0:
-            if compiled and semantic_mode == "belief":
-                lb = (np.broadcast_to(prior, (k, m, ncls)) if lm_class_logbelief is None
-                      else np.asarray(lm_class_logbelief, float).reshape(k, m, ncls))
-                _kernels.add_belief_semantics(loglik, np.ascontiguousarray(ll0), has,
-                                              np.ascontiguousarray(lb))
-                return loglik, log_b, log_c
             if lm_class_logbelief is None:
                 lb = np.broadcast_to(prior, (k, m, ncls))
             else:
                 lb = np.asarray(lm_class_logbelief, float).reshape(k, m, ncls)
+            if compiled and semantic_mode == "belief":
+                _kernels.add_belief_semantics(loglik, np.ascontiguousarray(ll0), has,
+                                              np.ascontiguousarray(lb))
+                return loglik, log_b, log_c
             if semantic_mode == "belief":
                 sem = _logsumexp(ll0[:, None, :] + lb, axis=2)  # (N, M)
             elif semantic_mode == "label":

@@ -420,10 +420,14 @@ def solve_window_gn(pr: WindowProblem, max_iterations: int = 20, tol: float = 1e
             break
         it += 1
         _, jac = st.residuals(x)
+    return _split_solution(x, p) + (GNResult(x, cost, it, st.nv, st.nr, converged),)
+
+
+def _split_solution(x: np.ndarray, p: int):
+    """(poses (P, 3) with wrapped headings, landmarks (L, 2)) of the window's variable vector."""
     poses = x[:3 * p].reshape(p, 3).copy()
     poses[:, 2] = wrap_angle(poses[:, 2])
-    res = GNResult(x, cost, it, st.nv, st.nr, converged)
-    return poses, x[3 * p:].reshape(-1, 2).copy(), res
+    return poses, x[3 * p:].reshape(-1, 2).copy()
 
 
 def _solve_window_gn_compiled(pr, max_iterations, tol, damping, step_tol_abs):
@@ -434,11 +438,9 @@ def _solve_window_gn_compiled(pr, max_iterations, tol, damping, step_tol_abs):
         x, p, idx, z, sq, prior_mean, np.ascontiguousarray(prior_si, dtype=float), lp,
         np.ascontiguousarray(lp_sqrt), np.ascontiguousarray(lp_mean), int(max_iterations),
         float(tol), float(damping), float(step_tol_abs))
-    poses = x[:3 * p].reshape(p, 3).copy()
-    poses[:, 2] = wrap_angle(poses[:, 2])
     res = GNResult(x, float(cost), int(it), len(x), 3 + 2 * len(lp) + 3 * idx.shape[1],
                    bool(converged))
-    return poses, x[3 * p:].reshape(-1, 2).copy(), res
+    return _split_solution(x, p) + (res,)
 
 
 def accumulate_class_evidence(weights, class_loglik) -> np.ndarray:
