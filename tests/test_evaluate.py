@@ -81,3 +81,30 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
         assert (tmp_path / "eval" / png).stat().st_size > 1000
     with pytest.raises(FileNotFoundError, match="does not exist"):
         evaluate(tmp_path / "nope.pt", data)
+    # --compare-to: the same checkpoint against its own metrics.json is a zero paired difference
+    from vfe.evaluate import main
+
+    assert main(["--checkpoint", str(out / "last.pt"), "--data", str(data), "--out", str(tmp_path / "eval2"),
+                 "--compare-to", str(tmp_path / "eval" / "metrics.json")]) == 0
+    paired = json.loads((tmp_path / "eval2" / "metrics.json").read_text())["paired"]
+    assert paired["mle_accuracy_difference"] == 0.0 and paired["samples_that_differ"] == 0
+
+
+def test_paired_difference_over_objects():
+    from types import SimpleNamespace
+
+    from vfe.evaluate import paired_difference
+
+    ds = SimpleNamespace(label_class=np.zeros(40, dtype=np.int64), model_index=np.repeat(np.arange(8), 5))
+    sample = list(range(40))
+    ref = {"checkpoint": "a", "predictions": {"sample": sample, "mle": [0] * 40}}
+    new = {"predictions": {"sample": sample, "mle": [1] * 5 + [0] * 35}}  # object 0 now wrong
+    d = paired_difference(new, ref, ds)
+    assert d["mle_accuracy_difference"] == pytest.approx(-5 / 40) and d["samples_that_differ"] == 5
+    lo, hi = d["ci95_objects"]
+    assert lo < -5 / 40 < hi <= 0.0
+    assert paired_difference(ref, ref, ds)["ci95_objects"] == [0.0, 0.0]
+    with pytest.raises(ValueError, match="same samples"):
+        paired_difference({"predictions": {"sample": sample[:-1], "mle": [0] * 39}}, ref, ds)
+    with pytest.raises(ValueError, match="no per-sample predictions"):
+        paired_difference({"mle": {}}, ref, ds)

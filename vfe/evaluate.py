@@ -54,8 +54,10 @@ def confusion_matrix(true: np.ndarray, pred: np.ndarray, n: int) -> np.ndarray:
 
 def model_bootstrap_ci(correct: np.ndarray, groups: np.ndarray, n_resamples: int = 2000,
                        seed: int = 0) -> list[float] | None:
-    """95 % percentile interval of an accuracy, resampling whole objects (``groups``: the model of
-    each sample), because the views of one object are not independent draws. None below 2 objects."""
+    """95 % percentile interval of the mean of per-sample values (``correct``: 0/1 hits for an
+    accuracy, −1/0/1 for a paired difference of two), resampling whole objects (``groups``: the
+    model of each sample), because the views of one object are not independent draws. None below
+    2 objects."""
     from scipy import stats
 
     _, inv = np.unique(groups, return_inverse=True)
@@ -282,6 +284,26 @@ def summary_line(r: dict) -> dict:
     return out
 
 
+def paired_difference(result: dict, reference: dict, ds: VoxelDataset) -> dict:
+    """MLE accuracy of ``result`` minus that of ``reference`` (two :func:`evaluate` results, or
+    their metrics.json / eval.json, on the same samples of ``ds``), with the object-level bootstrap
+    interval of the difference (:func:`model_bootstrap_ci` on hit differences)."""
+    for name, r in (("result", result), ("reference", reference)):
+        if "predictions" not in r:
+            raise ValueError(f"the {name} has no per-sample predictions (re-run python -m vfe.evaluate)")
+    a = np.asarray(result["predictions"]["sample"])
+    b = np.asarray(reference["predictions"]["sample"])
+    if a.shape != b.shape or not np.array_equal(a, b):
+        raise ValueError("the two evaluations are not on the same samples (same --data, --split, "
+                         "--max-samples needed)")
+    truth = ds.label_class[a]
+    hit_a = np.asarray(result["predictions"]["mle"]) == truth
+    hit_b = np.asarray(reference["predictions"]["mle"]) == truth
+    return {"reference": reference.get("checkpoint"), "mle_accuracy_difference": float(hit_a.mean() - hit_b.mean()),
+            "ci95_objects": model_bootstrap_ci(hit_a.astype(float) - hit_b, ds.model_index[a]),
+            "samples_that_differ": int((hit_a != hit_b).sum())}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m vfe.evaluate", description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", default=None, help="checkpoint file or bundled name (default: bundled default)")
@@ -292,7 +314,16 @@ def main(argv=None) -> int:
                     help="a softmax classifier checkpoint (python -m vfe.classifier) to evaluate alongside")
     ap.add_argument("--max-samples", type=int, default=None)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--compare-to", default=None, metavar="METRICS_JSON",
+                    help="an earlier metrics.json / eval.json on the same samples: report the paired MLE "
+                         "accuracy difference (this − that) with its object-level bootstrap interval")
     args = ap.parse_args(argv)
+    reference = None
+    if args.compare_to is not None:
+        try:
+            reference = json.loads(Path(args.compare_to).read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            ap.error(f"--compare-to {args.compare_to}: not a readable JSON file ({err})")
     baselines = {}
     for b in args.baseline:
         if "=" not in b:
@@ -300,7 +331,12 @@ def main(argv=None) -> int:
         k, v = b.split("=", 1)
         baselines[k] = v
     r = evaluate(args.checkpoint, args.data, args.out, baselines, args.split, args.device, args.max_samples)
-    json.dump(summary_line(r), sys.stdout, indent=2)
+    line = summary_line(r)
+    if reference is not None:
+        r["paired"] = line["paired"] = paired_difference(r, reference, VoxelDataset.load(args.data))
+        if args.out:
+            write_json(Path(args.out) / "metrics.json", r)
+    json.dump(line, sys.stdout, indent=2)
     print()
     return 0
 
