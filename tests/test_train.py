@@ -263,3 +263,36 @@ def test_resume_with_mirror_augmentation_and_weight_decay(data_path, tmp_path):
     train(_cfg(data_path, plain, "train.epochs=2"))
     a, b = _train_rows(full), _train_rows(plain)
     assert any(float(x["loss"]) != float(y["loss"]) for x, y in zip(a, b))  # the option does something
+
+
+def test_mirror_labels_match_the_renderer():
+    """The mirrored view of viewpoint v looks like the stored view of (V − v) mod V of the same
+    object (and its full shape like that view's), far more than the unmirrored one: the label
+    mapping of mirror_samples follows the data builder's camera convention."""
+    import numpy as np
+
+    from vfe.data import BuildConfig, build_dataset
+    from vfe.meshes import procedural
+    from vfe.train import mirror_samples
+
+    items = procedural.items(n_per_class=1, test_per_class=0, seed=0)[:4]
+    ds = build_dataset(items, BuildConfig(views=12, surface_samples=10_000), workers=0, progress=False)
+    idx = np.flatnonzero(~ds.noisy)
+    centre = np.full(len(idx), ds.n_translations // 2)
+    views, shapes = ds.single_views(idx, translation=centre), ds.full_shapes(idx, translation=centre)
+    labels = ds.labels(idx)
+    mv, ms, ml = mirror_samples(views.copy(), shapes.copy(), labels, np.ones(len(idx), bool), ds.views,
+                                ds.translation_max)
+
+    def iou(a, b):
+        return (a & b).sum() / max((a | b).sum(), 1)
+
+    model, vp = ds.model_index[idx], labels["viewpoint"]
+    scores = []
+    for n in range(len(idx)):
+        j = np.flatnonzero((model == model[n]) & (vp == ml["viewpoint"][n]))[0]
+        if j != n:  # v = 0 and V/2 map to themselves
+            scores.append((iou(mv[n], views[j]), iou(views[n], views[j]), iou(ms[n], shapes[j]),
+                           iou(shapes[n], shapes[j])))
+    mirrored_view, plain_view, mirrored_shape, plain_shape = np.mean(scores, axis=0)
+    assert mirrored_view > 2 * plain_view and mirrored_shape > 1.5 * plain_shape
