@@ -59,7 +59,7 @@ an :class:`EMConfig` flag whose default the benchmark shows is as good:
 * ``kernels="auto"`` (exact): with all of the above the step was still ~2,000 NumPy calls on
   arrays of 5–500 elements, their overhead the cost; the E-step weights, the window likelihoods
   and the LM solve run as Numba kernels (:mod:`vfe.slam._kernels`, same results to ~1e-12 as the
-  NumPy code, which stays as the reference). 10×5 benchmark: 2.1–2.8 → 1.06 ms a step;
+  NumPy code, which stays as the reference). 10×5 benchmark: 2.1–2.8 → 1.1–1.2 ms a step;
 * ``exact_max_detections=6`` (exact, replaces an approximation): a component of ≤ 6 detections
   is solved exactly by the subset DP whatever its number of landmarks, instead of by k-best
   above ``exact_max_size``; at clutter 2.5 / frame this was a third of the step.
