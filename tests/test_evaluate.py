@@ -77,6 +77,12 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     for key in ("mle", "retrieval", "prior_distances", "reconstruction_iou", "baselines", "viewpoint_accuracy"):
         assert key in saved
     assert saved["baselines"]["full"]["input"] == "full"
+    # per test object: every method's accuracy over the object's views, consistent with the totals
+    objs = saved["objects"]
+    assert len(objs) == 6 and all(o["views"] == 4 for o in objs)
+    assert np.isclose(np.mean([o["mle_accuracy"] for o in objs]), saved["mle"]["accuracy"])
+    assert np.isclose(np.mean([o["baseline_full_accuracy"] for o in objs]), saved["baselines"]["full"]["accuracy"])
+    assert len(saved["predictions"]["baseline_full"]) == 24
     for png in ("confusion.png", "confusion_full.png", "prior_distances.png", "pr_curve.png"):
         assert (tmp_path / "eval" / png).stat().st_size > 1000
     with pytest.raises(FileNotFoundError, match="does not exist"):
@@ -108,3 +114,18 @@ def test_paired_difference_over_objects():
         paired_difference({"predictions": {"sample": sample[:-1], "mle": [0] * 39}}, ref, ds)
     with pytest.raises(ValueError, match="no per-sample predictions"):
         paired_difference({"mle": {}}, ref, ds)
+
+
+def test_per_object_table_by_hand():
+    from vfe.evaluate import per_object
+
+    ds = make_synthetic_dataset(n_classes=2, models_per_class=1, test_per_class=1, views=2)
+    labels = np.array([0, 0, 1, 1, 1])
+    objects = np.array([1, 1, 3, 3, 3])
+    preds = {"sample": [0, 1, 2, 3, 4], "mle": [0, 1, 0, 0, 1], "baseline_b": [0, 0, 1, 0, 1]}
+    rows = per_object(preds, labels, objects, ds)
+    assert [r["class"] for r in rows] == [ds.classes[0], ds.classes[1]]
+    assert rows[0]["object"] == ds.meta["models"][1] and rows[0]["views"] == 2
+    assert rows[0]["mle_accuracy"] == 0.5 and rows[0]["baseline_b_accuracy"] == 1.0
+    assert np.isclose(rows[1]["mle_accuracy"], 1 / 3) and np.isclose(rows[1]["baseline_b_accuracy"], 2 / 3)
+    assert rows[0]["mle_confused_with"] == ds.classes[1] and rows[1]["mle_confused_with"] == ds.classes[0]

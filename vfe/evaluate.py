@@ -85,6 +85,27 @@ def accuracy_report(true: np.ndarray, pred: np.ndarray, classes: list[str],
     return out
 
 
+def per_object(predictions: dict, labels: np.ndarray, objects: np.ndarray, ds: VoxelDataset) -> list[dict]:
+    """Per test object: its model name, class, number of views, and the accuracy over its views of
+    every method in ``predictions`` (MLE and the baselines), with the MLE's most frequent wrong class.
+    Lists which objects fail and whether a softmax baseline (e.g. on full shapes) fails them too."""
+    names = ds.meta.get("models") or []
+    methods = [k for k in predictions if k != "sample"]
+    rows = []
+    for o in np.unique(objects):
+        m = objects == o
+        row = {"object": names[o] if o < len(names) else int(o), "class": ds.classes[int(labels[m][0])],
+               "views": int(m.sum())}
+        for k in methods:
+            hit = np.asarray(predictions[k])[m] == labels[m]
+            row[f"{k}_accuracy"] = float(hit.mean())
+        wrong = np.asarray(predictions["mle"])[m]
+        wrong = wrong[wrong != labels[m]]
+        row["mle_confused_with"] = ds.classes[int(np.bincount(wrong).argmax())] if len(wrong) else None
+        rows.append(row)
+    return rows
+
+
 def prior_distances(prior_means: np.ndarray) -> dict:
     """Euclidean distances and cosine similarities between class prior means (C, Z)."""
     d = np.linalg.norm(prior_means[:, None] - prior_means[None], axis=-1)
@@ -251,6 +272,8 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         result["baselines"][name] = dict(accuracy_report(labels, bpred, ds.classes, ds.model_index[idx]),
                                          input=clf.input,
                                          checkpoint=str(path))
+        result["predictions"][f"baseline_{name}"] = bpred.tolist()
+    result["objects"] = per_object(result["predictions"], labels, objects, ds)
     result["seconds"] = round(time.perf_counter() - t0, 1)
 
     if out is not None:
@@ -281,6 +304,12 @@ def summary_line(r: dict) -> dict:
            "samples": r["samples"], "models": r["models"]}
     for name, b in r["baselines"].items():
         out[f"baseline_{name}_accuracy"] = b["accuracy"]
+    if r.get("objects"):
+        out["objects_mle_below_half"] = sum(o["mle_accuracy"] < 0.5 for o in r["objects"])
+        for name in r["baselines"]:
+            key = f"baseline_{name}_accuracy"
+            out[f"objects_mle_below_half_also_{name}"] = sum(
+                o["mle_accuracy"] < 0.5 and o[key] < 0.5 for o in r["objects"])
     return out
 
 
