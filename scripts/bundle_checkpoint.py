@@ -6,7 +6,7 @@
 Writes, atomically each: ``model.pt`` (weights, model config, dataset meta and last metrics; no
 optimizer state, so it stays a few MB), ``config.yaml`` (the resolved training config),
 ``command.txt`` (the commands that made it) and ``eval.json`` (``python -m vfe.evaluate`` on the
-dataset's test split, with its PNGs beside it).
+dataset's test split, with its PNGs beside it; ``--baseline NAME=CKPT`` adds softmax baselines).
 """
 
 from __future__ import annotations
@@ -26,7 +26,15 @@ def main():
     ap.add_argument("--name", required=True)
     ap.add_argument("--data", required=True)
     ap.add_argument("--command", action="append", default=[], help="command that made it (repeatable)")
+    ap.add_argument("--baseline", action="append", default=[], metavar="NAME=CKPT",
+                    help="softmax baseline (python -m vfe.classifier) evaluated into eval.json (repeatable)")
     args = ap.parse_args()
+    baselines = {}
+    for b in args.baseline:
+        if "=" not in b:
+            ap.error(f"--baseline expects NAME=CKPT, got {b!r}")
+        name, path = b.split("=", 1)
+        baselines[name] = path
     run = Path(args.run)
     state = load_checkpoint(run / args.which)
     dest = Path(__file__).resolve().parents[1] / "vfe" / "checkpoints" / args.name
@@ -35,7 +43,7 @@ def main():
     save_checkpoint(dest / "model.pt", keep)
     shutil.copyfile(run / "config.yaml", dest / "config.yaml")
     (dest / "command.txt").write_text("\n".join(args.command) + "\n")
-    result = evaluate(dest / "model.pt", args.data, out=dest / "eval")
+    result = evaluate(dest / "model.pt", args.data, out=dest / "eval", baselines=baselines)
     write_json(dest / "eval.json", {"summary": summary_line(result), **result})
     print(summary_line(result))
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vfe.data import BuildConfig, build_dataset, cache_key, main
-from vfe.dataset import VoxelDataset
+from vfe.dataset import VoxelDataset, unpack_grids
 from vfe.meshes.modelnet import modelnet_items
 from vfe.voxel import translate
 
@@ -23,7 +23,16 @@ def test_build_save_load_and_cache(mini_items, tmp_path):
     cache = tmp_path / "cache"
     ds = build_dataset(mini_items, cfg, workers=0, cache_dir=cache, progress=False, source="modelnet")
     assert len(ds) == 6 * 12 * 2
-    assert ds.summary()["train_models"] == 4 and ds.summary()["test_models"] == 2
+    summary = ds.summary()
+    assert summary["train_models"] == 4 and summary["test_models"] == 2 and summary["image_size"] == 64
+    # occupancy statistics: the packed popcount equals the unpacked count (clean views only)
+    test_clean = ds.indices("test")[~ds.noisy[ds.indices("test")]]
+    views = unpack_grids(ds.single_view[test_clean], ds.grid)
+    assert np.isclose(summary["test_mean_occupied_voxels_single_view"],
+                      views.reshape(len(views), -1).sum(1).mean(), atol=0.05)
+    full = unpack_grids(ds.full_shape, ds.grid)
+    assert np.isclose(summary["mean_occupied_voxels_full_shape"], full.reshape(len(full), -1).sum(1).mean(), atol=0.05)
+    assert summary["mean_occupied_voxels_full_shape"] > summary["test_mean_occupied_voxels_single_view"] > 0
     assert ds.classes == ["chair", "monitor"]
     assert ds.n_instances == 4 and set(ds.label_instance[ds.indices("test")]) == {-1}
     assert ds.noisy.sum() == len(ds) // 2

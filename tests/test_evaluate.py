@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from _synthetic import make_synthetic_dataset
 
-from vfe.evaluate import accuracy_report, evaluate, prior_distances, retrieval
+from vfe.evaluate import accuracy_report, evaluate, prior_distances, retrieval, summary_line
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -83,6 +83,9 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     assert np.isclose(np.mean([o["mle_accuracy"] for o in objs]), saved["mle"]["accuracy"])
     assert np.isclose(np.mean([o["baseline_full_accuracy"] for o in objs]), saved["baselines"]["full"]["accuracy"])
     assert len(saved["predictions"]["baseline_full"]) == 24
+    line = summary_line(saved)
+    assert 0 <= line["objects_mle_below_half_also_full"] <= line["objects_mle_below_half"] <= 6
+    assert 0.0 <= line["wrong_views_share_in_those_objects"] <= 1.0
     for png in ("confusion.png", "confusion_full.png", "prior_distances.png", "pr_curve.png"):
         assert (tmp_path / "eval" / png).stat().st_size > 1000
     with pytest.raises(FileNotFoundError, match="does not exist"):

@@ -66,6 +66,17 @@ def unpack_grids(packed: np.ndarray, grid: int) -> np.ndarray:
     return np.unpackbits(packed, axis=1, count=grid**3).reshape(n, grid, grid, grid).view(bool)
 
 
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.int64)  # np.bitwise_count needs numpy 2
+
+
+def _mean_occupied(packed: np.ndarray, rows: np.ndarray, chunk: int = 4096) -> float:
+    """Mean number of occupied voxels of the packed grids ``packed[rows]`` (in chunks: bounded memory)."""
+    total = 0
+    for i in range(0, len(rows), chunk):
+        total += int(_POPCOUNT[packed[rows[i:i + chunk]]].sum())
+    return round(total / max(1, len(rows)), 1)
+
+
 def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
     """Write ``arrays`` to ``path`` atomically (:func:`vfe.fileio.atomic_path`)."""
     with atomic_path(path, suffix=".tmp.npz") as tmp:
@@ -161,10 +172,18 @@ class VoxelDataset:
             "models": len(self.meta["models"]),
             "samples": len(self),
         }
+        image = (self.meta.get("build_config") or {}).get("image_size")
+        if image is not None:
+            out["image_size"] = image
         for s in SPLITS:
             idx = self.indices(s)
             out[f"{s}_samples"] = int(len(idx))
             out[f"{s}_models"] = int(len(np.unique(self.model_index[idx])))
+            clean = idx[~self.noisy[idx]]
+            if len(clean):  # how dense the single views are (e.g. the depth image size's effect)
+                out[f"{s}_mean_occupied_voxels_single_view"] = _mean_occupied(self.single_view, clean)
+        if len(self.full_shape):
+            out["mean_occupied_voxels_full_shape"] = _mean_occupied(self.full_shape, np.arange(len(self.full_shape)))
         return out
 
     # -- I/O --------------------------------------------------------------------------------------
