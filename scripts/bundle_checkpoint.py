@@ -6,7 +6,8 @@
 Writes, atomically each: ``model.pt`` (weights, model config, dataset meta and last metrics; no
 optimizer state, so it stays a few MB), ``config.yaml`` (the resolved training config),
 ``command.txt`` (the commands that made it) and ``eval.json`` (``python -m vfe.evaluate`` on the
-dataset's test split, with its PNGs beside it; ``--baseline NAME=CKPT`` adds softmax baselines).
+dataset's test split, with its PNGs beside it; ``--baseline NAME=CKPT`` adds softmax baselines;
+``--eval-only`` re-evaluates an already bundled checkpoint).
 """
 
 from __future__ import annotations
@@ -21,28 +22,38 @@ from vfe.evaluate import evaluate, summary_line, write_json
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--run", required=True, help="training out_dir (holds last.pt / best.pt / config.yaml)")
+    ap.add_argument("--run", help="training out_dir (holds last.pt / best.pt / config.yaml)")
     ap.add_argument("--which", default="last.pt", help="checkpoint file in the run folder")
     ap.add_argument("--name", required=True)
     ap.add_argument("--data", required=True)
     ap.add_argument("--command", action="append", default=[], help="command that made it (repeatable)")
     ap.add_argument("--baseline", action="append", default=[], metavar="NAME=CKPT",
                     help="softmax baseline (python -m vfe.classifier) evaluated into eval.json (repeatable)")
+    ap.add_argument("--eval-only", action="store_true",
+                    help="re-evaluate the bundled vfe/checkpoints/NAME/model.pt into its eval.json (weights, "
+                         "config and command.txt untouched)")
     args = ap.parse_args()
+    if not args.eval_only and not args.run:
+        ap.error("--run is required (or --eval-only to re-evaluate a bundled checkpoint)")
     baselines = {}
     for b in args.baseline:
         if "=" not in b:
             ap.error(f"--baseline expects NAME=CKPT, got {b!r}")
         name, path = b.split("=", 1)
         baselines[name] = path
-    run = Path(args.run)
-    state = load_checkpoint(run / args.which)
     dest = Path(__file__).resolve().parents[1] / "vfe" / "checkpoints" / args.name
-    dest.mkdir(parents=True, exist_ok=True)
-    keep = {k: state[k] for k in ("model", "model_config", "config", "epoch", "step", "meta", "metrics") if k in state}
-    save_checkpoint(dest / "model.pt", keep)
-    shutil.copyfile(run / "config.yaml", dest / "config.yaml")
-    (dest / "command.txt").write_text("\n".join(args.command) + "\n")
+    if args.eval_only:
+        if not (dest / "model.pt").is_file():
+            ap.error(f"--eval-only: {dest / 'model.pt'} does not exist")
+    else:
+        run = Path(args.run)
+        state = load_checkpoint(run / args.which)
+        dest.mkdir(parents=True, exist_ok=True)
+        keep = {k: state[k] for k in ("model", "model_config", "config", "epoch", "step", "meta", "metrics")
+                if k in state}
+        save_checkpoint(dest / "model.pt", keep)
+        shutil.copyfile(run / "config.yaml", dest / "config.yaml")
+        (dest / "command.txt").write_text("\n".join(args.command) + "\n")
     result = evaluate(dest / "model.pt", args.data, out=dest / "eval", baselines=baselines)
     write_json(dest / "eval.json", {"summary": summary_line(result), **result})
     print(summary_line(result))
