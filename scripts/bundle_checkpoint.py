@@ -17,7 +17,7 @@ import shutil
 from pathlib import Path
 
 from vfe.checkpoint import load_checkpoint, save_checkpoint
-from vfe.evaluate import evaluate, summary_line, write_json
+from vfe.evaluate import evaluate, parse_baselines, summary_line, write_json
 
 
 def main():
@@ -35,12 +35,7 @@ def main():
     args = ap.parse_args()
     if not args.eval_only and not args.run:
         ap.error("--run is required (or --eval-only to re-evaluate a bundled checkpoint)")
-    baselines = {}
-    for b in args.baseline:
-        if "=" not in b:
-            ap.error(f"--baseline expects NAME=CKPT, got {b!r}")
-        name, path = b.split("=", 1)
-        baselines[name] = path
+    baselines = parse_baselines(ap, args.baseline)
     dest = Path(__file__).resolve().parents[1] / "vfe" / "checkpoints" / args.name
     if args.eval_only:
         if not (dest / "model.pt").is_file():

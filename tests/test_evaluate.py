@@ -132,3 +132,15 @@ def test_per_object_table_by_hand():
     assert rows[0]["mle_accuracy"] == 0.5 and rows[0]["baseline_b_accuracy"] == 1.0
     assert np.isclose(rows[1]["mle_accuracy"], 1 / 3) and np.isclose(rows[1]["baseline_b_accuracy"], 2 / 3)
     assert rows[0]["mle_confused_with"] == ds.classes[1] and rows[1]["mle_confused_with"] == ds.classes[0]
+
+
+def test_baseline_arguments():
+    import argparse
+
+    from vfe.evaluate import parse_baselines
+
+    ap = argparse.ArgumentParser()
+    assert parse_baselines(ap, ["full=a/model.pt", "s=b=c.pt"]) == {"full": "a/model.pt", "s": "b=c.pt"}
+    for bad in ("nodelimiter", "=x.pt", "name="):
+        with pytest.raises(SystemExit):
+            parse_baselines(ap, [bad])

@@ -337,6 +337,17 @@ def paired_difference(result: dict, reference: dict, ds: VoxelDataset) -> dict:
             "samples_that_differ": int((hit_a != hit_b).sum())}
 
 
+def parse_baselines(ap: argparse.ArgumentParser, values: list[str]) -> dict[str, str]:
+    """``--baseline NAME=CKPT`` values (repeatable) -> {name: checkpoint}; a malformed one is a usage error."""
+    baselines = {}
+    for b in values:
+        name, sep, path = b.partition("=")
+        if not sep or not name or not path:
+            ap.error(f"--baseline expects NAME=CKPT, got {b!r}")
+        baselines[name] = path
+    return baselines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m vfe.evaluate", description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", default=None, help="checkpoint file or bundled name (default: bundled default)")
@@ -357,12 +368,7 @@ def main(argv=None) -> int:
             reference = json.loads(Path(args.compare_to).read_text())
         except (OSError, json.JSONDecodeError) as err:
             ap.error(f"--compare-to {args.compare_to}: not a readable JSON file ({err})")
-    baselines = {}
-    for b in args.baseline:
-        if "=" not in b:
-            ap.error(f"--baseline expects NAME=CKPT, got {b!r}")
-        k, v = b.split("=", 1)
-        baselines[k] = v
+    baselines = parse_baselines(ap, args.baseline)
     r = evaluate(args.checkpoint, args.data, args.out, baselines, args.split, args.device, args.max_samples)
     line = summary_line(r)
     if reference is not None:
