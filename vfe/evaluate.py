@@ -15,7 +15,10 @@ Writes ``--out DIR/metrics.json`` (and prints it) with PNGs beside it:
   from the neighbouring viewpoints, which says nothing about class retrieval). mAP = mean over
   queries of average precision; AUC = area under the mean precision–recall curve (precision
   interpolated on 101 recall levels, as in TREC); ``pr_curve.png``;
-* **reconstruction IoU** of the decoded full shape (p ≥ 0.5) against the true s^f.
+* **reconstruction IoU** of the decoded full shape (p ≥ 0.5) against the true s^f;
+* **per object** (``objects``): every method's accuracy over each test object's views and the MLE's
+  main confusion, to see which objects fail and whether a baseline on full shapes fails them too;
+  per-sample predictions (``predictions``) for paired comparisons (``--compare-to``).
 
 Test samples are the clean (non-noisy) single views of the test split, untranslated (l^t = no shift):
 one per model and viewpoint (60 models × 12 views = 720 for the ModelNet10 dev test set here).
