@@ -308,15 +308,14 @@ def summary_line(r: dict) -> dict:
     for name, b in r["baselines"].items():
         out[f"baseline_{name}_accuracy"] = b["accuracy"]
     if r.get("objects"):
-        out["objects_mle_below_half"] = sum(o["mle_accuracy"] < 0.5 for o in r["objects"])
+        hard = [o for o in r["objects"] if o["mle_accuracy"] < 0.5]
+        out["objects_mle_below_half"] = len(hard)
         # how concentrated the errors are: the share of all wrong MLE views inside those objects
-        wrong = [(1.0 - o["mle_accuracy"]) * o["views"] for o in r["objects"]]
+        wrong_views = sum((1.0 - o["mle_accuracy"]) * o["views"] for o in r["objects"])
         out["wrong_views_share_in_those_objects"] = (
-            sum(w for w, o in zip(wrong, r["objects"]) if o["mle_accuracy"] < 0.5) / sum(wrong) if sum(wrong) else 0.0)
+            sum((1.0 - o["mle_accuracy"]) * o["views"] for o in hard) / wrong_views if wrong_views else 0.0)
         for name in r["baselines"]:
-            key = f"baseline_{name}_accuracy"
-            out[f"objects_mle_below_half_also_{name}"] = sum(
-                o["mle_accuracy"] < 0.5 and o[key] < 0.5 for o in r["objects"])
+            out[f"objects_mle_below_half_also_{name}"] = sum(o[f"baseline_{name}_accuracy"] < 0.5 for o in hard)
     return out
 
 
