@@ -1,13 +1,16 @@
 """Speed of the VFE encoder and of a training step on this machine; prints one JSON object.
 
     python benchmarks/bench_encoder.py [--checkpoint runs/vae/procedural/last.pt] [--threads 2]
+    python benchmarks/bench_encoder.py --model "{enc_channels: [16, 32, 64, 64, 64, 128, 128, 128, 256]}"
 
 Reports encodings/s of single views at batch 1, 8 and 64 (eval mode, ``torch.no_grad``, fp32 and
 bf16 autocast, channels_last_3d), training samples/s (bf16 and fp32, batch ``--train-batch``, the full
 loss of :func:`vfe.losses.vfe_loss`), parameter counts and the checkpoint size. Without a checkpoint
 the model is the default :class:`vfe.model.VFEConfig` at random init (10 classes, 1000 instances, 12
-views, 5 translations) and the checkpoint size is that of a saved training checkpoint (weights + Adam
-state; ``weights_only_bytes`` is the same without the optimizer, what a bundled checkpoint needs).
+views, 5 translations), with ``--model`` (a YAML/JSON dict of :class:`VFEConfig` fields, as
+``python -m vfe.classifier --model``) applied on top, and the checkpoint size is that of a saved
+training checkpoint (weights + Adam state; ``weights_only_bytes`` is the same without the optimizer,
+what a bundled checkpoint needs).
 Each number is the best of ``--repeats`` timed runs: on a shared machine the best is the
 least disturbed one. Compare variants within one run.
 
@@ -94,7 +97,18 @@ def main(argv=None) -> int:
     ap.add_argument("--train-batch", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--model", default=None,
+                    help="YAML/JSON dict of VFEConfig overrides for the random-init model (not with --checkpoint)")
     args = ap.parse_args(argv)
+    overrides = {}
+    if args.model:
+        import yaml
+
+        overrides = yaml.safe_load(args.model)
+        if not isinstance(overrides, dict):
+            ap.error(f"--model must be a YAML/JSON dict of VFEConfig fields, got {args.model!r}")
+        if args.checkpoint:
+            ap.error("--model applies to the random-init model; it cannot be combined with --checkpoint")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -104,7 +118,11 @@ def main(argv=None) -> int:
         source = str(args.checkpoint)
         cfg = model.cfg
     else:
-        cfg = VFEConfig(n_classes=10, n_instances=1000, n_viewpoints=12, n_translations=5)
+        base = {"n_classes": 10, "n_instances": 1000, "n_viewpoints": 12, "n_translations": 5}
+        try:
+            cfg = VFEConfig.from_dict({**base, **overrides})
+        except (TypeError, ValueError) as exc:
+            ap.error(f"--model: {exc}")
         model = VFE(cfg).eval()
         opt = torch.optim.Adam(model.parameters())
         for p in model.parameters():  # materialise Adam state as a real training checkpoint has it
@@ -115,7 +133,7 @@ def main(argv=None) -> int:
             save_checkpoint(path, {"model": model.state_dict(), "model_config": cfg.to_dict(),
                                    "optimizer": opt.state_dict()})
             ckpt_bytes = path.stat().st_size
-        source = "random init, default VFEConfig"
+        source = "random init, default VFEConfig" + (f" + {overrides}" if overrides else "")
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "w.pt"
         save_checkpoint(path, {"model": model.state_dict(), "model_config": cfg.to_dict()})

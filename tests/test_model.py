@@ -126,3 +126,37 @@ def test_overfits_a_handful_of_samples():
     assert iou > 0.8, iou
     acc = (model.class_log_likelihood(out["mu"]["class"]).argmax(1) == labels["class"]).float().mean()
     assert acc.item() == 1.0
+
+
+def _bench_encoder_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_encoder.py"
+    spec = importlib.util.spec_from_file_location("bench_encoder", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench
+
+
+def test_bench_encoder_model_override(capsys):
+    import json
+
+    bench = _bench_encoder_module()
+    small = "{enc_channels: [4, 8, 8, 8, 8, 16, 16, 16, 32], enc_hidden: 32}"
+    assert bench.main(["--model", small, "--skip-train", "--repeats", "1"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    cfg = VFEConfig(n_classes=10, n_instances=1000, n_viewpoints=12, n_translations=5,
+                    enc_channels=(4, 8, 8, 8, 8, 16, 16, 16, 32), enc_hidden=32)
+    assert out["params"]["encoder"] == count_parameters(VFE(cfg).encoder)
+    assert "enc_channels" in out["source"]
+    assert set(out["encodings_per_s"]) >= {"fp32_b1", "fp32_b8", "fp32_b64"}
+
+
+@pytest.mark.parametrize("bad, match", [("[1, 2]", "dict"), ("{enc_width: 3}", "unknown VFEConfig keys"),
+                                        ("{enc_channels: [8, 16]}", "9 entries")])
+def test_bench_encoder_model_override_errors(bad, match, capsys):
+    bench = _bench_encoder_module()
+    with pytest.raises(SystemExit):
+        bench.main(["--model", bad, "--skip-train"])
+    assert match in capsys.readouterr().err
