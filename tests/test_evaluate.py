@@ -70,8 +70,9 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
                            model_overrides=cfg["model"])
     assert 0.0 <= clf["test_accuracy"] <= 1.0 and (tmp_path / "clf" / "model.pt").is_file()
     assert load_classifier(tmp_path / "clf" / "model.pt").input == "full"
-    res = evaluate(out / "last.pt", data, out=tmp_path / "eval", baselines={"full": tmp_path / "clf" / "model.pt"})
-    assert res["samples"] == 3 * 2 * 4 and res["models"] == 6
+    res = evaluate(out / "last.pt", data, out=tmp_path / "eval", baselines={"full": tmp_path / "clf" / "model.pt"},
+                   precision="fp32")
+    assert res["samples"] == 3 * 2 * 4 and res["models"] == 6 and res["precision"] == "fp32"
     assert res["retrieval"]["queries"] == 24 and 0 < res["retrieval"]["mAP"] <= 1
     saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     for key in ("mle", "retrieval", "prior_distances", "reconstruction_iou", "baselines", "viewpoint_accuracy"):
@@ -94,8 +95,10 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     from vfe.evaluate import main
 
     assert main(["--checkpoint", str(out / "last.pt"), "--data", str(data), "--out", str(tmp_path / "eval2"),
-                 "--compare-to", str(tmp_path / "eval" / "metrics.json")]) == 0
-    paired = json.loads((tmp_path / "eval2" / "metrics.json").read_text())["paired"]
+                 "--compare-to", str(tmp_path / "eval" / "metrics.json"), "--precision", "fp32"]) == 0
+    again = json.loads((tmp_path / "eval2" / "metrics.json").read_text())
+    assert again["precision"] == "fp32"
+    paired = again["paired"]
     assert paired["mle_accuracy_difference"] == 0.0 and paired["samples_that_differ"] == 0
 
 

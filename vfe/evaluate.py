@@ -226,11 +226,11 @@ def plot_pr(curves: dict[str, dict], path: Path) -> None:
 # -- the evaluation ----------------------------------------------------------------------------------
 def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None = None,
              baselines: dict[str, str] | None = None, split: str = "test", device: str = "cpu",
-             max_samples: int | None = None) -> dict:
+             max_samples: int | None = None, precision: str = "auto") -> dict:
     from vfe.api import load_encoder
 
     t0 = time.perf_counter()
-    enc = load_encoder(checkpoint, device=device)
+    enc = load_encoder(checkpoint, device=device, precision=precision)
     ds = VoxelDataset.load(data)
     if ds.classes != enc.classes:
         raise ValueError(f"checkpoint classes {enc.classes} differ from the dataset's {ds.classes} ({data})")
@@ -249,6 +249,8 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         "checkpoint": str(enc.source), "data": str(data), "split": split, "samples": int(len(idx)),
         "models": int(len(np.unique(ds.model_index[idx]))), "views": ds.views, "classes": ds.classes,
         "protocol": "clean single views of the split, untranslated; MLE = argmax_c log N(mu_sc; mu_c, I)",
+        # the encoder's arithmetic: bf16 autocast and fp32 can differ in a view or two near a class border
+        "precision": enc.precision,
         "mle": accuracy_report(labels, pred, ds.classes, ds.model_index[idx]),
         # per sample (row of the dataset file, MLE label): for paired comparisons of checkpoints
         "predictions": {"sample": idx.tolist(), "mle": pred.tolist()},
@@ -304,7 +306,7 @@ def summary_line(r: dict) -> dict:
            "mle_mean_class_accuracy": r["mle"]["mean_class_accuracy"],
            "retrieval_mAP": r["retrieval"]["mAP"], "retrieval_AUC": r["retrieval"]["AUC"],
            "reconstruction_iou": r["reconstruction_iou"]["mean"], "viewpoint_accuracy": r["viewpoint_accuracy"],
-           "samples": r["samples"], "models": r["models"]}
+           "samples": r["samples"], "models": r["models"], "precision": r.get("precision")}
     for name, b in r["baselines"].items():
         out[f"baseline_{name}_accuracy"] = b["accuracy"]
     if r.get("objects"):
@@ -360,6 +362,9 @@ def main(argv=None) -> int:
                     help="a softmax classifier checkpoint (python -m vfe.classifier) to evaluate alongside")
     ap.add_argument("--max-samples", type=int, default=None)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+                    help="encoder arithmetic (auto: bf16 autocast where the CPU supports it, else fp32); "
+                         "recorded in metrics.json")
     ap.add_argument("--compare-to", default=None, metavar="METRICS_JSON",
                     help="an earlier metrics.json / eval.json on the same samples: report the paired MLE "
                          "accuracy difference (this − that) with its object-level bootstrap interval")
@@ -371,7 +376,8 @@ def main(argv=None) -> int:
         except (OSError, json.JSONDecodeError) as err:
             ap.error(f"--compare-to {args.compare_to}: not a readable JSON file ({err})")
     baselines = parse_baselines(ap, args.baseline)
-    r = evaluate(args.checkpoint, args.data, args.out, baselines, args.split, args.device, args.max_samples)
+    r = evaluate(args.checkpoint, args.data, args.out, baselines, args.split, args.device, args.max_samples,
+                 args.precision)
     line = summary_line(r)
     if reference is not None:
         r["paired"] = line["paired"] = paired_difference(r, reference, VoxelDataset.load(args.data))
