@@ -78,6 +78,11 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     for key in ("mle", "retrieval", "prior_distances", "reconstruction_iou", "baselines", "viewpoint_accuracy"):
         assert key in saved
     assert saved["baselines"]["full"]["input"] == "full"
+    # the μ^{sC} form: same samples, its own predictions and per-object column, a paired difference to the MLE
+    sc = saved["mle_sC"]
+    assert 0.0 <= sc["accuracy"] <= 1.0 and len(saved["predictions"]["mle_sC"]) == 24
+    assert np.isclose(sc["minus_mle"]["accuracy_difference"], sc["accuracy"] - saved["mle"]["accuracy"])
+    assert "mle_sC_accuracy" in saved["objects"][0]
     # per test object: every method's accuracy over the object's views, consistent with the totals
     objs = saved["objects"]
     assert len(objs) == 6 and all(o["views"] == 4 for o in objs)
@@ -147,3 +152,22 @@ def test_baseline_arguments():
     for bad in ("nodelimiter", "=x.pt", "name="):
         with pytest.raises(SystemExit):
             parse_baselines(ap, [bad])
+
+
+def test_instance_classes_by_name_and_skip():
+    from vfe.evaluate import instance_classes
+
+    ds = make_synthetic_dataset(n_classes=3, models_per_class=2, test_per_class=1, views=2)
+    names = list(ds.meta["instances"])
+    cls, why = instance_classes(names, ds)
+    assert why == "" and len(cls) == len(names)
+    tr = ds.indices("train")
+    for k, c in zip(ds.label_instance[tr], ds.label_class[tr]):
+        assert cls[k] == c
+    # another order maps by name
+    rev, _ = instance_classes(names[::-1], ds)
+    np.testing.assert_array_equal(rev, cls[::-1])
+    none, why = instance_classes(names + ["not_a_model"], ds)
+    assert none is None and "not_a_model" in why
+    none, why = instance_classes(None, ds)
+    assert none is None and "no instance names" in why

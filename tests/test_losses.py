@@ -12,6 +12,7 @@ from scipy.stats import multivariate_normal
 from vfe.losses import (
     LossConfig,
     gaussian_class_loglik,
+    instance_mixture_loglik,
     kl_diag_gauss,
     prior_separation_loss,
     reconstruction_loss,
@@ -91,6 +92,25 @@ def test_gaussian_class_loglik_matches_scipy():
     np.testing.assert_allclose(got, ref, rtol=1e-5)
     with pytest.raises(ValueError, match="agree in D"):
         gaussian_class_loglik(torch.zeros(2, 4), torch.zeros(3, 5))
+
+
+def test_instance_mixture_loglik_hand_case():
+    # 1-d instances: class 0 = {0, 2}, class 1 = {10}; query at 0 (and one far away, chunked)
+    means = torch.tensor([[0.0], [2.0], [10.0]])
+    got = instance_mixture_loglik(torch.tensor([[0.0], [40.0]]), means, torch.tensor([0, 0, 1]), 2, chunk=1)
+    c = -0.5 * math.log(2 * math.pi)
+    assert got[0, 0].item() == pytest.approx(c + math.log((1 + math.exp(-2.0)) / 2), rel=1e-6)
+    assert got[0, 1].item() == pytest.approx(c - 50.0, rel=1e-6)
+    # far from everything: no underflow to -inf (log-sum-exp per class)
+    assert got[1, 0].item() == pytest.approx(c - 0.5 * 38.0 ** 2 + math.log((1 + math.exp(-0.5 * (40**2 - 38**2))) / 2),
+                                             rel=1e-5)
+    assert torch.isfinite(got).all()
+    with pytest.raises(ValueError, match="no instance"):
+        instance_mixture_loglik(torch.zeros(1, 1), means, torch.tensor([0, 0, 0]), 2)
+    with pytest.raises(ValueError, match="one class per instance"):
+        instance_mixture_loglik(torch.zeros(1, 1), means, torch.tensor([0, 1]), 2)
+    with pytest.raises(ValueError, match=r"in \[0, 2\)"):
+        instance_mixture_loglik(torch.zeros(1, 1), means, torch.tensor([0, 1, 2]), 2)
 
 
 def test_vfe_loss_terms_and_weights():

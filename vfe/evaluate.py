@@ -4,6 +4,12 @@ Writes ``--out DIR/metrics.json`` (and prints it) with PNGs beside it:
 
 * **MLE classification** of single views, argmax_c log p_ψ(μ^{sc} | c): overall and per-class
   accuracy, the confusion matrix (``confusion.png``);
+* **MLE with μ^{sC}** (``mle_sC``): the paper writes the class likelihood of (μ^{sc}, μ^{si}) with
+  p_ψ(z | l^c) = p_ψ(z | l^c) p_ψ(z | l^i); for an unseen object the instance is unknown, so its
+  factor enters as the uniform mixture over the class's training instances
+  (:func:`vfe.losses.instance_mixture_loglik`). Reported beside the class-factor MLE above (the
+  API's ``classify``); skipped, with the reason, when the dataset does not hold the checkpoint's
+  training instances;
 * **softmax baselines** (``--baseline NAME=CKPT``, made by ``python -m vfe.classifier``): the same
   encoder trained as a plain classifier, on single views and on full shapes, evaluated on the same
   test samples, so the MLE accuracy is read next to a discriminative model of equal size;
@@ -28,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -37,6 +44,8 @@ import numpy as np
 
 from vfe.dataset import VoxelDataset
 from vfe.fileio import atomic_write_text
+
+log = logging.getLogger("vfe.evaluate")
 
 
 def test_samples(ds: VoxelDataset, split: str = "test", include_noisy: bool = False) -> np.ndarray:
@@ -107,6 +116,28 @@ def per_object(predictions: dict, labels: np.ndarray, objects: np.ndarray, ds: V
         row["mle_confused_with"] = ds.classes[int(np.bincount(wrong).argmax())] if len(wrong) else None
         rows.append(row)
     return rows
+
+
+def instance_classes(checkpoint_instances, ds: VoxelDataset) -> tuple[np.ndarray | None, str]:
+    """The class of each of a checkpoint's instance labels, from the training split of ``ds``.
+
+    Instances are matched by model name (``meta["instances"]`` of the checkpoint and of the dataset),
+    so a dataset that holds the training models under other labels (a superset, another order) still
+    maps. Returns (classes (L_i,), "") or (None, why) when some instance cannot be placed."""
+    names = list(checkpoint_instances or [])
+    ds_names = ds.meta.get("instances") or []
+    if not names:
+        return None, "the checkpoint records no instance names (meta['instances'])"
+    tr = ds.indices("train")
+    cls_of = {}
+    for k, c in zip(ds.label_instance[tr].tolist(), ds.label_class[tr].tolist()):
+        if k < len(ds_names):
+            cls_of[ds_names[k]] = c
+    missing = [n for n in names if n not in cls_of]
+    if missing:
+        return None, (f"{len(missing)} of the checkpoint's {len(names)} training instances are not training models "
+                      f"of this dataset (e.g. {missing[0]!r})")
+    return np.array([cls_of[n] for n in names], dtype=np.int64), ""
 
 
 def prior_distances(prior_means: np.ndarray) -> dict:
@@ -255,6 +286,29 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         # per sample (row of the dataset file, MLE label): for paired comparisons of checkpoints
         "predictions": {"sample": idx.tolist(), "mle": pred.tolist()},
     }
+    # the paper's μ^{sC} = (μ^{sc}, μ^{si}) form: + the instance factor as a mixture over the class's
+    # training instances (vfe.losses.instance_mixture_loglik); reported beside, not instead of, the MLE
+    inst_cls, why = instance_classes(enc.meta.get("instances"), ds)
+    if inst_cls is None:
+        log.warning("mle_sC skipped: %s", why)
+        result["mle_sC"] = {"skipped": why}
+    else:
+        import torch
+
+        from vfe.losses import instance_mixture_loglik
+
+        ll_sc = ll + instance_mixture_loglik(torch.from_numpy(code.mu["instance"]).float(),
+                                             torch.from_numpy(enc.prior_means("instance")).float(),
+                                             torch.from_numpy(inst_cls), len(ds.classes)).numpy()
+        pred_sc = ll_sc.argmax(1)
+        result["mle_sC"] = dict(accuracy_report(labels, pred_sc, ds.classes, ds.model_index[idx]),
+                                definition="argmax_c log N(mu_sc; mu_c, I) + log mean_{i in class c} "
+                                           "N(mu_si; mu_i, I) over the class's training instances")
+        hits = (pred_sc == labels).astype(float) - (pred == labels)
+        result["mle_sC"]["minus_mle"] = {"accuracy_difference": float(hits.mean()),
+                                         "ci95_objects": model_bootstrap_ci(hits, ds.model_index[idx]),
+                                         "samples_that_differ": int((pred_sc != pred).sum())}
+        result["predictions"]["mle_sC"] = pred_sc.tolist()
     vp = enc.viewpoint(code)
     result["viewpoint_accuracy"] = float((vp == ds.label_viewpoint[idx]).mean())
     prior = enc.prior_means("class")
@@ -307,6 +361,8 @@ def summary_line(r: dict) -> dict:
            "retrieval_mAP": r["retrieval"]["mAP"], "retrieval_AUC": r["retrieval"]["AUC"],
            "reconstruction_iou": r["reconstruction_iou"]["mean"], "viewpoint_accuracy": r["viewpoint_accuracy"],
            "samples": r["samples"], "models": r["models"], "precision": r.get("precision")}
+    if "accuracy" in r.get("mle_sC", {}):
+        out["mle_sC_accuracy"] = r["mle_sC"]["accuracy"]
     for name, b in r["baselines"].items():
         out[f"baseline_{name}_accuracy"] = b["accuracy"]
     if r.get("objects"):

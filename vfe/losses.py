@@ -120,6 +120,35 @@ def gaussian_class_loglik(mu: torch.Tensor, prior_means: torch.Tensor) -> torch.
     return -0.5 * d2 - 0.5 * mu.shape[1] * _LOG_2PI
 
 
+def instance_mixture_loglik(mu_i: torch.Tensor, instance_means: torch.Tensor, instance_class: torch.Tensor,
+                            n_classes: int, chunk: int = 1024) -> torch.Tensor:
+    """log p_ψ(μ^{si} | l^c) = log (1/|I_c|) Σ_{i ∈ I_c} N(μ^{si}; μ^i, I) for every class: (N, C).
+
+    The instance part of the paper's p_ψ(z | l^c) = p_ψ(z | l^c) p_ψ(z | l^i) for an object whose
+    instance is unknown: the generative model's p(l^i | l^c) is uniform over the class's (training)
+    instances I_c, so the instance factor enters the class likelihood as that mixture. Adding it to
+    :func:`gaussian_class_loglik` of μ^{sc} gives log p_ψ(μ^{sC} | l^c), μ^{sC} = (μ^{sc}, μ^{si}).
+
+    mu_i (N, Z_i); instance_means (L_i, Z_i); instance_class (L_i,) int class of each instance, every
+    class in [0, n_classes) with at least one instance. Queries go ``chunk`` at a time (N × L_i).
+    """
+    ic = torch.as_tensor(instance_class, dtype=torch.long)
+    if ic.dim() != 1 or len(ic) != instance_means.shape[0]:
+        raise ValueError(f"instance_class must have one class per instance ({instance_means.shape[0]}), "
+                         f"got shape {tuple(ic.shape)}")
+    counts = torch.bincount(ic, minlength=n_classes) if len(ic) else torch.zeros(n_classes, dtype=torch.long)
+    if len(ic) and (ic.min() < 0 or ic.max() >= n_classes):
+        raise ValueError(f"instance_class values must be in [0, {n_classes}), got {ic.min()}..{ic.max()}")
+    if (counts == 0).any():
+        raise ValueError(f"classes {torch.nonzero(counts == 0).flatten().tolist()} have no instance")
+    out = []
+    for s in range(0, mu_i.shape[0], chunk):
+        ll = gaussian_class_loglik(mu_i[s:s + chunk], instance_means)          # (n, L_i)
+        out.append(torch.stack([ll[:, ic == c].logsumexp(1) for c in range(n_classes)], 1)
+                   - counts.to(ll.dtype).log()[None])
+    return torch.cat(out) if out else torch.zeros(0, n_classes)
+
+
 # ---------------------------------------------------------------------------------------------------
 @dataclass
 class LossConfig:
