@@ -171,3 +171,29 @@ def test_instance_classes_by_name_and_skip():
     assert none is None and "not_a_model" in why
     none, why = instance_classes(None, ds)
     assert none is None and "no instance names" in why
+
+
+def test_voxnet_reference_classifier(tmp_path):
+    from vfe.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from vfe.classifier import VoxNet, load_classifier, train_classifier
+
+    data = tmp_path / "syn.npz"
+    ds = make_synthetic_dataset(n_classes=3, models_per_class=2, test_per_class=1, views=2)
+    ds.save(data)
+    m = train_classifier(str(data), "full", str(tmp_path / "vox"), epochs=1, batch_size=4, progress=False,
+                         arch="voxnet")
+    assert m["arch"] == "voxnet" and 0.0 <= m["test_accuracy"] <= 1.0
+    clf = load_classifier(tmp_path / "vox" / "model.pt")
+    assert isinstance(clf.model, VoxNet) and clf.input == "full"
+    assert clf.predict(ds.full_shapes(ds.indices("test"))).shape == (len(ds.indices("test")),)
+    with pytest.raises(ValueError, match="arch 'vfe' only"):
+        train_classifier(str(data), "full", str(tmp_path / "x"), epochs=1, arch="voxnet",
+                         model_overrides={"enc_hidden": 64})
+    with pytest.raises(ValueError, match="arch must be one of"):
+        train_classifier(str(data), "full", str(tmp_path / "x"), epochs=1, arch="resnet")
+    # a checkpoint whose weights do not fit its architecture is a clear CheckpointError
+    state = load_checkpoint(tmp_path / "vox" / "model.pt")
+    state["arch"] = "vfe"
+    save_checkpoint(tmp_path / "bad.pt", state)
+    with pytest.raises(CheckpointError, match="bad.pt"):
+        load_classifier(tmp_path / "bad.pt")

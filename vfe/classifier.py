@@ -8,6 +8,12 @@ more dense layer to C logits. Trained with cross-entropy on single views or on f
     python -m vfe.classifier --data data/modelnet10_12v.npz --input single --out runs/clf_single
     python -m vfe.classifier --data data/modelnet10_12v.npz --input full --out runs/clf_full
 
+``--arch voxnet`` trains VoxNet (Maturana & Scherer, IROS 2015; 92.0 % on ModelNet10 in the paper's
+table) in the same loop instead: an independent reference architecture, *not* the paper's
+equal-size baseline, to tell whether test objects that defeat the VFE encoder defeat a published
+voxel classifier too. Its layers are the original's; the optimiser here is Adam (the original used
+SGD with momentum) and there is no test-time voting over rotations.
+
 This loop is separate from :mod:`vfe.train` on purpose: it has one loss, no priors and no decoder, and
 needs neither DDP nor resume to be a fair baseline (it trains in minutes here). It keeps the same
 data order rule (epoch permutation from ``default_rng([seed, epoch])``), bf16 autocast and atomic
@@ -30,6 +36,7 @@ from vfe.dataset import VoxelDataset
 from vfe.model import FACTORS, Encoder, VFEConfig
 
 INPUTS = ("single", "full")
+ARCHS = ("vfe", "voxnet")
 
 
 class SoftmaxClassifier(nn.Module):
@@ -38,12 +45,42 @@ class SoftmaxClassifier(nn.Module):
     def __init__(self, cfg: VFEConfig):
         super().__init__()
         self.cfg = cfg
+        self.grid = cfg.grid
         self.encoder = Encoder(cfg)
         self.head = nn.Linear(cfg.z_dim, cfg.n_classes)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         mu = self.encoder(x)["mu"]
         return self.head(torch.cat([mu[f] for f in FACTORS], dim=1).float())
+
+
+class VoxNet(nn.Module):
+    """VoxNet: (N, 1, G, G, G) -> (N, C) logits. For G = 32: Conv3d(32, 5, stride 2) -> 14³,
+    Conv3d(32, 3) -> 12³, max-pool 2 -> 6³, dense 128, dense C; leaky ReLU (0.1) after the
+    convolutions, dropout 0.2 / 0.3 / 0.4 after conv 1, the pool and the hidden dense layer."""
+
+    def __init__(self, grid: int, n_classes: int):
+        super().__init__()
+        s = ((grid - 5) // 2 + 1 - 2) // 2
+        if s < 1:
+            raise ValueError(f"VoxNet needs a grid of at least 10 voxels, got {grid}")
+        self.grid = grid
+        self.net = nn.Sequential(
+            nn.Conv3d(1, 32, 5, stride=2), nn.LeakyReLU(0.1), nn.Dropout(0.2),
+            nn.Conv3d(32, 32, 3), nn.LeakyReLU(0.1), nn.MaxPool3d(2), nn.Dropout(0.3),
+            nn.Flatten(), nn.Linear(32 * s ** 3, 128), nn.ReLU(), nn.Dropout(0.4), nn.Linear(128, n_classes))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).float()
+
+
+def build_classifier(arch: str, cfg: VFEConfig) -> nn.Module:
+    """The classifier network of ``arch`` ("vfe": :class:`SoftmaxClassifier`, "voxnet": :class:`VoxNet`)."""
+    if arch == "vfe":
+        return SoftmaxClassifier(cfg)
+    if arch == "voxnet":
+        return VoxNet(cfg.grid, cfg.n_classes)
+    raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
 
 
 class LoadedClassifier:
@@ -57,7 +94,7 @@ class LoadedClassifier:
 
     @torch.inference_mode()
     def predict(self, grids, batch: int = 256) -> np.ndarray:
-        g = self.model.cfg.grid
+        g = self.model.grid
         arr = np.asarray(grids)
         if arr.ndim != 4 or arr.shape[1:] != (g, g, g):
             raise ValueError(f"grids must have shape (N, {g}, {g}, {g}), got {arr.shape}")
@@ -75,7 +112,7 @@ def _inputs(ds: VoxelDataset, idx: np.ndarray, kind: str) -> torch.Tensor:
 
 def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batch_size: int = 64,
                      lr: float = 1e-3, seed: int = 0, model_overrides: dict | None = None,
-                     time_budget_s: float | None = None, progress: bool = True) -> dict:
+                     time_budget_s: float | None = None, progress: bool = True, arch: str = "vfe") -> dict:
     """Train the baseline; writes ``out/model.pt`` and ``out/metrics.json``; returns the metrics."""
     from tqdm import tqdm
 
@@ -83,10 +120,14 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
 
     if input_kind not in INPUTS:
         raise ValueError(f"input must be one of {INPUTS}, got {input_kind!r}")
+    if arch not in ARCHS:
+        raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
+    if arch != "vfe" and model_overrides:
+        raise ValueError(f"model overrides (VFEConfig fields) apply to arch 'vfe' only, not {arch!r}")
     ds = VoxelDataset.load(data)
     torch.manual_seed(seed)
     cfg = VFEConfig.from_dict({**(model_overrides or {}), "grid": ds.grid, "n_classes": len(ds.classes)})
-    model = SoftmaxClassifier(cfg)
+    model = build_classifier(arch, cfg)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     bf16 = bf16_supported()
     train_idx = ds.indices("train")
@@ -124,11 +165,11 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     centre = np.full(len(test_idx), centre_translation(ds))
     grids = ds.single_views(test_idx, centre) if input_kind == "single" else ds.full_shapes(test_idx, centre)
     acc = float((clf.predict(grids) == ds.label_class[test_idx]).mean())
-    metrics = {"input": input_kind, "test_accuracy": acc, "epochs": len(history), "history": history,
+    metrics = {"input": input_kind, "arch": arch, "test_accuracy": acc, "epochs": len(history), "history": history,
                "seconds": round(time.perf_counter() - t0, 1), "data": str(data), "train_samples": int(len(train_idx))}
     outp = Path(out)
     save_checkpoint(outp / "model.pt", {"model": model.state_dict(), "model_config": cfg.to_dict(),
-                                        "kind": "softmax_classifier", "input": input_kind,
+                                        "kind": "softmax_classifier", "arch": arch, "input": input_kind,
                                         "meta": {"classes": ds.classes, "grid": ds.grid}, "metrics": metrics})
     from vfe.evaluate import write_json
 
@@ -140,8 +181,12 @@ def load_classifier(path, device="cpu") -> LoadedClassifier:
     state = load_checkpoint(path)
     if state.get("kind") != "softmax_classifier":
         raise CheckpointError(f"checkpoint {path} is not a softmax classifier (kind={state.get('kind')!r})")
-    model = SoftmaxClassifier(VFEConfig.from_dict(state["model_config"]))
-    model.load_state_dict(state["model"])
+    arch = state.get("arch", "vfe")  # checkpoints from before --arch are all "vfe"
+    try:
+        model = build_classifier(arch, VFEConfig.from_dict(state["model_config"]))
+        model.load_state_dict(state["model"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"checkpoint {path}: cannot build its {arch!r} classifier ({exc})") from exc
     return LoadedClassifier(model, state["input"], state["meta"]["classes"], device)
 
 
@@ -156,13 +201,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--time-budget-s", type=float, default=None)
     ap.add_argument("--model", default=None, help="YAML/JSON dict of VFEConfig overrides (same as the VAE's)")
+    ap.add_argument("--arch", choices=ARCHS, default="vfe",
+                    help="vfe: the VFE encoder + a dense layer (the paper's baseline); voxnet: VoxNet (a reference)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     import yaml
 
     overrides = yaml.safe_load(args.model) if args.model else None
     m = train_classifier(args.data, args.input, args.out, args.epochs, args.batch_size, args.lr, args.seed,
-                         overrides, args.time_budget_s, progress=not args.no_progress)
+                         overrides, args.time_budget_s, progress=not args.no_progress, arch=args.arch)
     print(json.dumps({k: v for k, v in m.items() if k != "history"}, indent=2))
     return 0
 
