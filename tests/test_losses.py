@@ -111,6 +111,8 @@ def test_instance_mixture_loglik_hand_case():
         instance_mixture_loglik(torch.zeros(1, 1), means, torch.tensor([0, 1]), 2)
     with pytest.raises(ValueError, match=r"in \[0, 2\)"):
         instance_mixture_loglik(torch.zeros(1, 1), means, torch.tensor([0, 1, 2]), 2)
+    with pytest.raises(ValueError, match=r"in \[0, 2\)"):
+        instance_mixture_loglik(torch.zeros(1, 1), means, torch.tensor([0, -1, 1]), 2)
 
 
 def test_vfe_loss_terms_and_weights():

@@ -304,10 +304,7 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         result["mle_sC"] = dict(accuracy_report(labels, pred_sc, ds.classes, ds.model_index[idx]),
                                 definition="argmax_c log N(mu_sc; mu_c, I) + log mean_{i in class c} "
                                            "N(mu_si; mu_i, I) over the class's training instances")
-        hits = (pred_sc == labels).astype(float) - (pred == labels)
-        result["mle_sC"]["minus_mle"] = {"accuracy_difference": float(hits.mean()),
-                                         "ci95_objects": model_bootstrap_ci(hits, ds.model_index[idx]),
-                                         "samples_that_differ": int((pred_sc != pred).sum())}
+        result["mle_sC"]["minus_mle"] = paired_hits(pred_sc == labels, pred == labels, ds.model_index[idx])
         result["predictions"]["mle_sC"] = pred_sc.tolist()
     vp = enc.viewpoint(code)
     result["viewpoint_accuracy"] = float((vp == ds.label_viewpoint[idx]).mean())
@@ -390,10 +387,18 @@ def paired_difference(result: dict, reference: dict, ds: VoxelDataset) -> dict:
         raise ValueError("the two evaluations are not on the same samples (same --data, --split, "
                          "--max-samples needed)")
     truth = ds.label_class[a]
-    hit_a = np.asarray(result["predictions"]["mle"]) == truth
-    hit_b = np.asarray(reference["predictions"]["mle"]) == truth
-    return {"reference": reference.get("checkpoint"), "mle_accuracy_difference": float(hit_a.mean() - hit_b.mean()),
-            "ci95_objects": model_bootstrap_ci(hit_a.astype(float) - hit_b, ds.model_index[a]),
+    d = paired_hits(np.asarray(result["predictions"]["mle"]) == truth,
+                    np.asarray(reference["predictions"]["mle"]) == truth, ds.model_index[a])
+    return {"reference": reference.get("checkpoint"), "mle_accuracy_difference": d["accuracy_difference"],
+            "ci95_objects": d["ci95_objects"], "samples_that_differ": d["samples_that_differ"]}
+
+
+def paired_hits(hit_a: np.ndarray, hit_b: np.ndarray, groups: np.ndarray) -> dict:
+    """Accuracy of a minus that of b on the same samples (bool hits), with the object-level bootstrap
+    interval of the difference and the number of samples one gets right and the other wrong."""
+    hit_a, hit_b = np.asarray(hit_a, bool), np.asarray(hit_b, bool)
+    diff = hit_a.astype(float) - hit_b
+    return {"accuracy_difference": float(diff.mean()), "ci95_objects": model_bootstrap_ci(diff, groups),
             "samples_that_differ": int((hit_a != hit_b).sum())}
 
 

@@ -136,9 +136,9 @@ def instance_mixture_loglik(mu_i: torch.Tensor, instance_means: torch.Tensor, in
     if ic.dim() != 1 or len(ic) != instance_means.shape[0]:
         raise ValueError(f"instance_class must have one class per instance ({instance_means.shape[0]}), "
                          f"got shape {tuple(ic.shape)}")
-    counts = torch.bincount(ic, minlength=n_classes) if len(ic) else torch.zeros(n_classes, dtype=torch.long)
-    if len(ic) and (ic.min() < 0 or ic.max() >= n_classes):
+    if len(ic) and (ic.min() < 0 or ic.max() >= n_classes):  # before bincount, which rejects negatives
         raise ValueError(f"instance_class values must be in [0, {n_classes}), got {ic.min()}..{ic.max()}")
+    counts = torch.bincount(ic, minlength=n_classes)
     if (counts == 0).any():
         raise ValueError(f"classes {torch.nonzero(counts == 0).flatten().tolist()} have no instance")
     out = []
