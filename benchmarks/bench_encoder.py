@@ -37,7 +37,8 @@ import torch
 from vfe.checkpoint import load_model, save_checkpoint
 from vfe.losses import LossConfig
 from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
-from vfe.train import _TrainModule, bf16_supported
+from vfe.runtime import bf16_supported
+from vfe.train import _TrainModule
 
 
 def _best(fn, repeats: int, inner: int) -> float:

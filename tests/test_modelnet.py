@@ -23,7 +23,7 @@ def test_mini_rows_load(modelnet_root):
 def test_class_and_split_counts(modelnet_root):
     assert list_classes(modelnet_root) == list(MODELNET10_CLASSES)
     items = modelnet_items(modelnet_root)
-    assert sum(i.split == "train" for i in items) == 2499
+    assert sum(i.split == "train" for i in items) == 3928  # subset dev + extra + extra2 (MANIFEST.tsv)
     assert sum(i.split == "test" for i in items) == 60
     dev = modelnet_items(modelnet_root, select={"subset": "dev"}, splits=("train",))
     assert len(dev) == 1000

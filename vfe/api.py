@@ -85,7 +85,7 @@ class VFEEncoder:
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
         self.device = torch.device(device)
         if precision == "auto":
-            from vfe.train import bf16_supported
+            from vfe.runtime import bf16_supported
 
             precision = "bf16" if self.device.type == "cpu" and bf16_supported() else "fp32"
         #: "bf16": autocast + channels_last_3d (about 1.5-2x faster on CPUs with AMX / AVX-512 bf16);

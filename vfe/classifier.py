@@ -116,7 +116,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     """Train the baseline; writes ``out/model.pt`` and ``out/metrics.json``; returns the metrics."""
     from tqdm import tqdm
 
-    from vfe.train import bf16_supported
+    from vfe.runtime import bf16_supported
 
     if input_kind not in INPUTS:
         raise ValueError(f"input must be one of {INPUTS}, got {input_kind!r}")

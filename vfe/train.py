@@ -50,6 +50,7 @@ from vfe.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from vfe.dataset import VoxelDataset
 from vfe.losses import LossConfig, gaussian_class_loglik, vfe_loss, voxel_iou
 from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
+from vfe.runtime import bf16_supported, resolve_bool
 
 DEFAULTS: dict = {
     "model": {},
@@ -178,30 +179,6 @@ def dataset_summary(ds: VoxelDataset) -> dict:
 
 
 # -- runtime ----------------------------------------------------------------------------------------
-@functools.lru_cache(maxsize=1)
-def bf16_supported() -> bool:
-    """Whether bf16 autocast of a Conv3d runs on this CPU (and oneDNN says it has bf16 support)."""
-    try:
-        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            return False
-        with torch.random.fork_rng(devices=[]):  # the probe's weight init must not move the seeded RNG
-            conv = nn.Conv3d(1, 2, 3, padding=1)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                y = conv(torch.zeros(1, 1, 4, 4, 4))
-            y.float().sum().backward()
-        return True
-    except Exception:
-        return False
-
-
-def _resolve_bool(value, auto: bool, name: str) -> bool:
-    if value == "auto" or value is None:
-        return auto
-    if isinstance(value, bool):
-        return value
-    raise ValueError(f"train.{name} must be true, false or 'auto', got {value!r}")
-
-
 class _Dist:
     def __init__(self):
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -422,11 +399,11 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
     ds = VoxelDataset.load(dc["path"])
     mcfg = model_config_for(cfg, ds)
     loss_cfg = LossConfig.from_dict(cfg["loss"])
-    bf16 = _resolve_bool(tc["bf16"], bf16_supported(), "bf16")
+    bf16 = resolve_bool(tc["bf16"], bf16_supported(), "train.bf16")
     if bf16 and not bf16_supported():
-        print("vfe.train: bf16 requested but not supported on this CPU; using fp32", file=sys.stderr)
+        print("vfe.train: bf16 requested but this CPU has no native bf16 (amx_bf16 / avx512_bf16); using fp32", file=sys.stderr)
         bf16 = False
-    cl = _resolve_bool(tc["channels_last"], True, "channels_last")
+    cl = resolve_bool(tc["channels_last"], True, "train.channels_last")
 
     model = VFE(mcfg)
     if cl:
