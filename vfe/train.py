@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
-import functools
 import math
 import os
 import sys
@@ -401,7 +400,8 @@ def _train(cfg: dict, resume, dd: _Dist) -> dict:
     loss_cfg = LossConfig.from_dict(cfg["loss"])
     bf16 = resolve_bool(tc["bf16"], bf16_supported(), "train.bf16")
     if bf16 and not bf16_supported():
-        print("vfe.train: bf16 requested but this CPU has no native bf16 (amx_bf16 / avx512_bf16); using fp32", file=sys.stderr)
+        print("vfe.train: bf16 requested but this CPU has no native bf16 (amx_bf16 / avx512_bf16); "
+              "using fp32", file=sys.stderr)
         bf16 = False
     cl = resolve_bool(tc["channels_last"], True, "train.channels_last")
 
