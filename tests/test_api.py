@@ -98,5 +98,73 @@ def test_bad_inputs_and_files(enc, tmp_path):
         load_encoder(bad)
 
 
+@pytest.fixture(scope="module")
+def box_grids():
+    g = np.zeros((2, 32, 32, 32), bool)
+    g[:, 10:20, 10:20, 5:25] = True
+    g[1, 4:8, 20:30, 2:6] = True  # not symmetric, so a flip changes the grid
+    return g
+
+
+def test_integer_grids_get_the_range_check(enc, box_grids):
+    """``uint8 * 255`` used to skip the [0, 1] check and give a wrong class."""
+    with pytest.raises(ValueError, match=r"grids of integer dtype uint8 must hold occupancy values in \{0, 1\}, "
+                                         r"found values in \[0, 255\]"):
+        enc.classify(box_grids.astype(np.uint8) * 255)
+    with pytest.raises(ValueError, match=r"int64 .*found values in \[-1, 0\]"):
+        enc.encode(-box_grids.astype(np.int64))
+    with pytest.raises(ValueError, match=r"grids must hold occupancy values in \[0, 1\], found values in \[0, 2\]"):
+        enc.classify(box_grids.astype(np.float32) * 2)
+    with pytest.raises(ValueError, match="found NaN or inf"):
+        enc.classify(np.where(box_grids, np.nan, 0.0))
+    with pytest.raises(ValueError, match="dtype <U1"):
+        enc.classify(box_grids.astype("U1"))
+    ll = enc.class_log_likelihood(box_grids)
+    for ok in (box_grids.astype(np.uint8), torch.from_numpy(box_grids).to(torch.int32), box_grids.astype(np.float64)):
+        assert np.allclose(enc.class_log_likelihood(ok), ll, atol=1e-4)
+
+
+def test_flipped_grids_and_empty_batches(enc, box_grids):
+    flipped = np.flip(box_grids, axis=2)  # negative strides: torch.from_numpy refuses those
+    assert flipped.strides[2] < 0
+    assert np.allclose(enc.class_log_likelihood(flipped), enc.class_log_likelihood(flipped.copy()), atol=1e-5)
+    assert enc.reconstruct(flipped[::-1]).shape == (2, 32, 32, 32)
+    zc = enc.cfg.latent_sizes["class"]
+    for empty in (np.zeros((0, 32, 32, 32), np.float32), np.zeros((0, 32, 32, 32), bool), torch.zeros(0, 1, 32, 32, 32)):
+        assert enc.classify(empty).shape == (0,)
+        assert enc.class_log_likelihood(empty).shape == (0, len(enc.classes))
+        assert enc.encode(empty).mu_C.shape == (0, zc + enc.cfg.latent_sizes["instance"])
+        assert enc.reconstruct(empty).shape == (0, 32, 32, 32)
+        assert enc.viewpoint(empty).shape == (0,) and enc.viewpoint_yaw(empty).shape == (0,)
+    assert enc.class_names([]) == []
+
+
+def test_class_names_refuses_labels_out_of_range(enc):
+    n = len(enc.classes)
+    assert enc.class_names([0, n - 1]) == [enc.classes[0], enc.classes[-1]]
+    assert enc.class_names(np.int64(1)) == [enc.classes[1]]
+    with pytest.raises(ValueError, match=rf"labels must be class indices in \[0, {n}\) .*got -1"):
+        enc.class_names([-1])  # used to wrap round to the last class
+    with pytest.raises(ValueError, match=rf"got {n}"):
+        enc.class_names(np.array([0, n]))
+    with pytest.raises(ValueError, match="integer class indices"):
+        enc.class_names([1.5])
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_encode_depth_refuses_non_finite_pose(enc, bad):
+    """NaN / inf in ``world_from_camera`` used to warn and return a class."""
+    from vfe.camera import Camera, look_at
+
+    cam = Camera(64, 64)
+    pose = look_at([2.0, 0.5, 1.0], [0.0, 0.0, 0.35])
+    pose[1, 3] = bad
+    depth = np.full((64, 64), 2.0, np.float32)
+    with pytest.raises(ValueError, match="world_from_camera holds NaN or inf"):
+        enc.encode_depth(depth, np.ones((64, 64), bool), cam, pose)
+    with pytest.raises(ValueError, match=r"world_from_camera must be a \(4, 4\) numeric pose matrix, got shape \(3, 4\)"):
+        enc.encode_depth(depth, np.ones((64, 64), bool), cam, pose[:3])
+
+
 def test_lazy_top_level_entry_point():
     assert vfe.load_encoder is load_encoder

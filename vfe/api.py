@@ -9,8 +9,9 @@
 (2,)
 
 Everything is batched and runs under ``torch.inference_mode``; inputs are (N, G, G, G) or
-(N, 1, G, G, G) arrays or tensors of bool / integer / float occupancy in [0, 1] (a single (G, G, G)
-grid is accepted too); outputs are NumPy arrays.
+(N, 1, G, G, G) arrays or tensors of bool, integer 0/1 or float occupancy in [0, 1] (a single (G, G, G)
+grid is accepted too, and so is an empty batch, N = 0); anything else is a ValueError naming the
+argument and the values found. Outputs are NumPy arrays.
 """
 
 from __future__ import annotations
@@ -116,23 +117,45 @@ class VFEEncoder:
             return self.model.prior_means(factor).float().cpu().numpy()
 
     # -- input checking ------------------------------------------------------------------------------
-    def _as_batch(self, grids) -> torch.Tensor:
+    def _as_batch(self, grids, name: str = "grids") -> torch.Tensor:
+        """(N, 1, G, G, G) float32 tensor of ``grids``, or a ValueError naming ``name`` and what is wrong:
+        the shape, the dtype, or values outside {0, 1} (bool / integer) or [0, 1] (float, no NaN).
+        Integer grids get the same range check as float ones, so a ``uint8 * 255`` mask is refused
+        rather than fed to the network as occupancy 255. Negative-stride (``np.flip``) arrays and
+        empty batches (N = 0) are fine."""
         g = self.grid
-        t = grids if isinstance(grids, torch.Tensor) else torch.from_numpy(np.asarray(grids))
+        if isinstance(grids, torch.Tensor):
+            t = grids.detach()
+        else:
+            a = np.asarray(grids)
+            if a.dtype.kind not in "biuf":
+                raise ValueError(f"{name} must be a bool, integer or float array, got dtype {a.dtype}")
+            t = torch.from_numpy(np.ascontiguousarray(a))  # a copy only for flipped / strided views
         if t.dim() == 3:
             t = t[None]
         if t.dim() == 4:
             t = t[:, None]
         if t.dim() != 5 or tuple(t.shape[1:]) != (1, g, g, g):
-            raise ValueError(f"grids must have shape (N, {g}, {g}, {g}) or (N, 1, {g}, {g}, {g}) for this "
+            raise ValueError(f"{name} must have shape (N, {g}, {g}, {g}) or (N, 1, {g}, {g}, {g}) for this "
                              f"checkpoint (grid {g}), got {tuple(np.shape(grids))}")
-        if t.dtype == torch.bool or not t.is_floating_point():
-            t = t.to(torch.float32)
-        else:
+        if t.is_complex():
+            raise ValueError(f"{name} must be a bool, integer or float array, got dtype {t.dtype}")
+        if t.dtype == torch.bool or t.numel() == 0:
+            return t.to(torch.float32)
+        if t.is_floating_point():
             t = t.float()
-            if not torch.isfinite(t).all() or t.min() < 0 or t.max() > 1:
-                raise ValueError("float grids must hold occupancy values in [0, 1] (no NaN)")
-        return t
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} must hold occupancy values in [0, 1], found NaN or inf")
+            lo, hi = float(t.min()), float(t.max())
+            if lo < 0 or hi > 1:
+                raise ValueError(f"{name} must hold occupancy values in [0, 1], found values in [{lo:g}, {hi:g}]")
+            return t
+        lo, hi = int(t.min()), int(t.max())
+        if lo < 0 or hi > 1:
+            hint = " (a 0/255 mask? pass mask > 0)" if lo >= 0 else ""
+            raise ValueError(f"{name} of integer dtype {str(t.dtype).removeprefix('torch.')} must hold occupancy "
+                             f"values in {{0, 1}}, found values in [{lo}, {hi}]{hint}")
+        return t.to(torch.float32)
 
     def _batches(self, grids):
         t = self._as_batch(grids)
@@ -189,7 +212,18 @@ class VFEEncoder:
         return self.class_log_likelihood(grids_or_mu).argmax(axis=1)
 
     def class_names(self, labels) -> list[str]:
-        return [self.classes[int(i)] for i in np.asarray(labels).reshape(-1)]
+        """Class names of integer labels in [0, C); anything else is a ValueError naming the valid range
+        (a label of -1 must not wrap round to the last class)."""
+        a = np.asarray(labels).reshape(-1)
+        n = len(self.classes)
+        if a.size == 0:
+            return []
+        if a.dtype.kind == "b" or a.dtype.kind not in "iuf" or (a.dtype.kind == "f" and not np.all(a == np.round(a))):
+            raise ValueError(f"labels must be integer class indices in [0, {n}), got dtype {a.dtype}")
+        bad = a[(a < 0) | (a >= n)]
+        if bad.size:
+            raise ValueError(f"labels must be class indices in [0, {n}) ({n} classes), got {bad[0].item()!r}")
+        return [self.classes[int(i)] for i in a]
 
     def reconstruct(self, grids) -> np.ndarray:
         """p_θ(s^f | z = μ): full-shape occupancy probabilities (N, G, G, G) float32."""
@@ -221,9 +255,15 @@ class VFEEncoder:
         """Depth image + object mask + camera -> single view (:func:`vfe.voxel.single_view`) and
         everything the other methods give: ``{"single_view", "encoding", "class_log_likelihood",
         "label", "class_name", "viewpoint"}``. Raises :class:`vfe.voxel.EmptyViewError` for too few
-        valid pixels."""
+        valid pixels, ValueError for a non-finite or mis-shaped ``world_from_camera``."""
         from vfe.voxel import single_view
 
+        pose = np.asarray(world_from_camera)
+        if pose.shape != (4, 4) or pose.dtype.kind not in "iuf":
+            raise ValueError(f"world_from_camera must be a (4, 4) numeric pose matrix, got shape {pose.shape} "
+                             f"dtype {pose.dtype}")
+        if not np.all(np.isfinite(pose)):
+            raise ValueError("world_from_camera holds NaN or inf; it must be a finite (4, 4) pose matrix")
         sv = single_view(depth, mask, camera, world_from_camera, grid=self.grid)
         enc = self.encode(sv.grid[None])
         ll = self.class_log_likelihood(enc)

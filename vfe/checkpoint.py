@@ -15,12 +15,21 @@ key                 meaning
 ``rng``             {"torch": CPU RNG state tensor}
 ``meta``            dataset summary: classes, grid, views, n_instances, n_translations, source
 ``metrics``         last logged metrics (e.g. validation MLE accuracy)
+``model_sha256``    :func:`weights_digest` of ``model``, written by :func:`save_checkpoint`
 ==================  =========================================================================
+
+Integrity: :func:`load_checkpoint` refuses (:class:`CheckpointError`) a file whose zip members fail
+their CRC-32 (``torch.save`` writes one per member, ``torch.load`` does not check them), whose
+``model_sha256`` does not match its weights, or whose weights hold NaN or inf. Checkpoints from before
+``model_sha256`` load after the CRC and finiteness checks alone.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+import zipfile
+import zlib
 from pathlib import Path
 
 import torch
@@ -35,21 +44,91 @@ class CheckpointError(ValueError):
     """A checkpoint file is unreadable, not a VFE checkpoint, or does not match what is expected."""
 
 
+#: Bytes read per step while checking zip CRCs (bounded memory for large checkpoints).
+_CRC_CHUNK = 1 << 20
+
+
+def weights_digest(weights: dict) -> str:
+    """sha256 (hex) of a state dict: every tensor's name, dtype, shape and raw bytes, in sorted name
+    order, so a digest is independent of dict order and of the zip container it was saved in."""
+    h = hashlib.sha256()
+    for name in sorted(weights):
+        t = weights[name]
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"weights[{name!r}] is a {type(t).__name__}, not a tensor")
+        t = t.detach().to("cpu").contiguous()
+        h.update(f"{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
-    """Write ``state`` (a dict as in the module docstring; ``format`` is added) to ``path`` atomically:
-    a temporary file in the same folder, then ``os.replace``."""
+    """Write ``state`` (a dict as in the module docstring; ``format`` and a fresh ``model_sha256`` are
+    added) to ``path`` atomically: a temporary file in the same folder, then ``os.replace``."""
     path = Path(path)
+    extra = {"model_sha256": weights_digest(state["model"])} if isinstance(state.get("model"), dict) else {}
     with atomic_path(path) as tmp:
-        torch.save({"format": CHECKPOINT_FORMAT, **state}, tmp)
+        torch.save({"format": CHECKPOINT_FORMAT, **state, **extra}, tmp)
     return path
 
 
+def verify_zip_crc(path: str | os.PathLike) -> None:
+    """Raise :class:`CheckpointError` naming ``path`` and the member when the file is not a zip archive
+    (every ``torch.save`` file since PyTorch 1.6 is one) or a member's data fails its stored CRC-32."""
+    path = Path(path)
+    try:
+        is_zip = zipfile.is_zipfile(path)
+    except OSError as err:
+        raise CheckpointError(f"checkpoint {path} cannot be read ({err})") from err
+    if not is_zip:
+        raise CheckpointError(f"checkpoint {path} is not a readable torch checkpoint (not a zip archive: "
+                              f"truncated, or not written by torch.save)")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for info in zf.infolist():
+                crc = 0
+                with zf.open(info) as f:  # zipfile itself raises BadZipFile on a CRC mismatch at EOF
+                    while chunk := f.read(_CRC_CHUNK):
+                        crc = zlib.crc32(chunk, crc)
+                if crc != info.CRC:  # belt and braces: zipfile skips the check for some members
+                    raise zipfile.BadZipFile(f"Bad CRC-32 for file {info.filename!r}")
+    except zipfile.BadZipFile as err:
+        raise CheckpointError(f"checkpoint {path} is corrupt: {err} (the file was damaged after it was "
+                              f"written; restore or re-create it)") from err
+    except (OSError, EOFError, ValueError, NotImplementedError) as err:
+        raise CheckpointError(f"checkpoint {path} is not a readable torch checkpoint ({type(err).__name__}: "
+                              f"{err})") from err
+
+
+def check_weights(path: str | os.PathLike, state: dict) -> None:
+    """Raise :class:`CheckpointError` when ``state["model"]`` is not a dict of tensors, does not match
+    its stored ``model_sha256`` (when there is one), or holds non-finite values (a diverged training
+    must not load silently)."""
+    weights = state["model"]
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise CheckpointError(f"checkpoint {path}: 'model' is not a state dict of tensors")
+    stored = state.get("model_sha256")
+    if stored is not None:
+        found = weights_digest(weights)
+        if found != stored:
+            raise CheckpointError(f"checkpoint {path}: weights do not match their stored sha256 digest "
+                                  f"(stored {str(stored)[:16]}..., found {found[:16]}...): the weights were "
+                                  f"changed after saving")
+    bad = [name for name, t in weights.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        shown = ", ".join(bad[:5]) + (f", ... ({len(bad)} in all)" if len(bad) > 5 else "")
+        raise CheckpointError(f"checkpoint {path}: {len(bad)} of {len(weights)} weight tensors hold NaN or "
+                              f"inf ({shown}); the training that wrote it diverged")
+
+
 def load_checkpoint(path: str | os.PathLike, expected_model_config: dict | VFEConfig | None = None) -> dict:
-    """Read a checkpoint; clear errors for a missing file (FileNotFoundError), an unreadable or foreign
-    one, or a model config that differs from ``expected_model_config`` (:class:`CheckpointError`)."""
+    """Read a checkpoint; clear errors for a missing file (FileNotFoundError), an unreadable, corrupt
+    (zip CRC, weights digest), non-finite or foreign one, or a model config that differs from
+    ``expected_model_config`` (:class:`CheckpointError`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
+    verify_zip_crc(path)
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle / zip / EOF errors of a truncated or foreign file
@@ -61,6 +140,7 @@ def load_checkpoint(path: str | os.PathLike, expected_model_config: dict | VFECo
     for key in ("model", "model_config"):
         if key not in state:
             raise CheckpointError(f"checkpoint {path} lacks {key!r}")
+    check_weights(path, state)
     if expected_model_config is not None:
         check_model_config(state["model_config"], expected_model_config, where=str(path))
     return state
