@@ -17,7 +17,8 @@ import shutil
 from pathlib import Path
 
 from vfe.checkpoint import load_checkpoint, save_checkpoint
-from vfe.evaluate import evaluate, parse_baselines, summary_line, write_json
+from vfe.evaluate import evaluate, parse_baselines, summary_line
+from vfe.fileio import write_json
 
 
 def main():

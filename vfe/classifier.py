@@ -171,7 +171,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     save_checkpoint(outp / "model.pt", {"model": model.state_dict(), "model_config": cfg.to_dict(),
                                         "kind": "softmax_classifier", "arch": arch, "input": input_kind,
                                         "meta": {"classes": ds.classes, "grid": ds.grid}, "metrics": metrics})
-    from vfe.evaluate import write_json
+    from vfe.fileio import write_json
 
     write_json(outp / "metrics.json", metrics)
     return metrics

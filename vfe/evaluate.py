@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from vfe.dataset import VoxelDataset
-from vfe.fileio import atomic_write_text
+from vfe.fileio import write_json
 
 log = logging.getLogger("vfe.evaluate")
 
@@ -345,11 +345,6 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         plot_pr({"VFE μ^{sC}": result["retrieval"]}, out / "pr_curve.png")
         write_json(out / "metrics.json", result)
     return result
-
-
-def write_json(path: Path, obj) -> None:
-    """Atomic JSON write."""
-    atomic_write_text(path, json.dumps(obj, indent=2))
 
 
 def summary_line(r: dict) -> dict:

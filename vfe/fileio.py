@@ -32,3 +32,10 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text)
     return Path(path)
+
+
+def write_json(path: str | os.PathLike, obj, indent: int = 2) -> Path:
+    """Atomic JSON write of ``obj`` (a results file is either the old one or the whole new one)."""
+    import json
+
+    return atomic_write_text(path, json.dumps(obj, indent=indent) + "\n")

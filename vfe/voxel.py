@@ -22,9 +22,21 @@ single view, so the two always agree:
   voxels in front of the nearest visible point and reaches E + pad voxels behind it, because
   the unseen part of an object lies behind what the camera sees.
 
-Parts of the full shape that fall outside the grid are cut off (rare: it needs an object deeper than
-its largest visible extent). The environment calls :func:`single_view` on its segmented depth with
-the same defaults, which is what makes its encodings comparable with the training data.
+Parts of the full shape that fall outside the grid are cut off (it needs an object deeper than its
+largest visible extent, which a desk or a bed seen from its narrow side is).
+
+``scale="footprint"`` (or ``"footprint:A"``) takes E = max(A · visible height along gravity, diameter
+of the visible points' horizontal footprint) instead, A = 1 by default. The diameter (the largest
+distance between two visible points in the ground plane) does not depend on the direction the
+footprint is seen from once the object's top is in view, and an object whose footprint was seen
+whole fits the grid whatever its yaw. Where the top is not in view (a box-like night stand seen from
+slightly below its top), the diameter is that of the visible faces and varies with the view; the
+height, seen from every side, then holds the scale: A = √2 makes a cube's E the same from every
+azimuth. The price is a coarser grid for tall or long, thin objects. ``scale="extent"`` (the above)
+is the default and the frame of the bundled checkpoints; a dataset records its scale.
+
+The environment calls :func:`single_view` on its segmented depth with the same settings as the
+encoder's training data, which is what makes its encodings comparable with them.
 
 Translations (the label l^t)
 ----------------------------
@@ -45,6 +57,26 @@ from vfe.camera import Camera, backproject
 DEFAULT_GRID = 32
 DEFAULT_PAD = 3
 DEFAULT_MIN_POINTS = 20
+#: How :func:`frame_from_points` sets the voxel size (module docstring): "extent", or "footprint" with
+#: an optional height factor, "footprint:A".
+FRAME_SCALES = ("extent", "footprint")
+DEFAULT_SCALE = "extent"
+
+
+def parse_scale(scale: str) -> tuple[str, float]:
+    """"extent" -> ("extent", 1.0); "footprint" -> ("footprint", 1.0); "footprint:1.4" -> ("footprint", 1.4)."""
+    if not isinstance(scale, str):
+        raise ValueError(f"scale must be a string such as 'extent' or 'footprint:1.4', got {scale!r}")
+    kind, _, factor = scale.partition(":")
+    if kind not in FRAME_SCALES or (kind == "extent" and factor):
+        raise ValueError(f"scale must be 'extent', 'footprint' or 'footprint:A' (A > 0), got {scale!r}")
+    try:
+        a = float(factor) if factor else 1.0
+    except ValueError:
+        raise ValueError(f"scale {scale!r}: the height factor A of 'footprint:A' must be a number") from None
+    if not (math.isfinite(a) and a > 0):
+        raise ValueError(f"scale {scale!r}: the height factor A must be finite and > 0")
+    return kind, a
 
 
 class EmptyViewError(ValueError):
@@ -98,14 +130,39 @@ def occupancy(coords: np.ndarray, grid: int) -> np.ndarray:
     return out
 
 
+def footprint_diameter(xy: np.ndarray) -> float:
+    """The largest distance between two of the points ``xy`` (n, 2): the diameter of their convex hull
+    (scipy's Qhull), compared over hull vertices only; collinear or repeated points are handled."""
+    xy = np.asarray(xy, dtype=np.float64)
+    if len(xy) < 2:
+        return 0.0
+    hull_pts = xy
+    if len(xy) > 3:
+        from scipy.spatial import ConvexHull, QhullError
+
+        try:
+            hull_pts = xy[ConvexHull(xy).vertices]
+        except (QhullError, ValueError):  # collinear / degenerate: the diameter is the end-to-end span
+            d = xy - xy.mean(axis=0)
+            axis = np.linalg.svd(d, full_matrices=False)[2][0]
+            t = d @ axis
+            return float(t.max() - t.min())
+    diff = hull_pts[:, None, :] - hull_pts[None, :, :]
+    return float(np.sqrt((diff**2).sum(-1)).max())
+
+
 def frame_from_points(points: np.ndarray, camera_position, grid: int = DEFAULT_GRID,
-                      pad: int = DEFAULT_PAD) -> GridFrame:
-    """The grid frame (module docstring) of visible world points (n, 3) seen from ``camera_position``."""
+                      pad: int = DEFAULT_PAD, scale: str = DEFAULT_SCALE) -> GridFrame:
+    """The grid frame (module docstring) of visible world points (n, 3) seen from ``camera_position``;
+    ``scale`` is "extent", "footprint" or "footprint:A" (module docstring)."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
         raise ValueError(f"points must be a non-empty (n, 3) array, got shape {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError("points must be finite (NaN or inf found)")
     if not 2 * pad < grid:
         raise ValueError(f"pad={pad} leaves no room in a grid of {grid}")
+    kind, height_factor = parse_scale(scale)
     centroid = pts.mean(axis=0)
     cam = np.asarray(camera_position, dtype=np.float64)
     d = centroid[:2] - cam[:2]
@@ -116,7 +173,10 @@ def frame_from_points(points: np.ndarray, camera_position, grid: int = DEFAULT_G
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     local = (pts - centroid) @ rot
     lo, hi = local.min(axis=0), local.max(axis=0)
-    extent = float(np.max(hi - lo))
+    if kind == "extent":
+        extent = float(np.max(hi - lo))
+    else:
+        extent = max(height_factor * float(hi[2] - lo[2]), footprint_diameter(pts[:, :2]))
     extent = max(extent, 1e-3)
     voxel = extent / (grid - 2 * pad)
     half = 0.5 * grid * voxel
@@ -127,7 +187,7 @@ def frame_from_points(points: np.ndarray, camera_position, grid: int = DEFAULT_G
 
 def single_view(depth: np.ndarray, mask: np.ndarray, camera: Camera, world_from_camera: np.ndarray,
                 grid: int = DEFAULT_GRID, pad: int = DEFAULT_PAD,
-                min_points: int = DEFAULT_MIN_POINTS) -> SingleView:
+                min_points: int = DEFAULT_MIN_POINTS, scale: str = DEFAULT_SCALE) -> SingleView:
     """Single-view grid s° of one object from a depth image, its mask and the camera.
 
     This is THE function that makes single views, both for the dataset and for the environment's
@@ -139,6 +199,7 @@ def single_view(depth: np.ndarray, mask: np.ndarray, camera: Camera, world_from_
         camera: the camera intrinsics.
         world_from_camera: (4, 4) OpenCV camera pose in a gravity-aligned (z up) world frame.
         grid, pad: grid size and margin (module docstring).
+        scale: "extent", "footprint" or "footprint:A": how the voxel size is set (module docstring).
         min_points: fewer valid pixels raise :class:`EmptyViewError`.
 
     Returns:
@@ -147,7 +208,7 @@ def single_view(depth: np.ndarray, mask: np.ndarray, camera: Camera, world_from_
     pts = backproject(depth, camera, world_from_camera, mask)
     if len(pts) < min_points:
         raise EmptyViewError(f"only {len(pts)} valid object pixels (need {min_points})")
-    frame = frame_from_points(pts, np.asarray(world_from_camera)[:3, 3], grid=grid, pad=pad)
+    frame = frame_from_points(pts, np.asarray(world_from_camera)[:3, 3], grid=grid, pad=pad, scale=scale)
     return SingleView(grid=occupancy(frame.world_to_grid(pts), grid), frame=frame, n_points=len(pts),
                       centroid=tuple(float(v) for v in pts.mean(axis=0)))
 
