@@ -23,12 +23,14 @@ option, the code version), so a rebuild only does what changed. The output is wr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import logging
 import math
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -38,7 +40,7 @@ import numpy as np
 
 from vfe.camera import Camera, look_at
 from vfe.catalogue import MODELNET10_CLASSES
-from vfe.dataset import VoxelDataset, atomic_save_npz, pack_grids
+from vfe.dataset import VoxelDataset, atomic_save_npz, pack_grids, remove_stale_temps
 from vfe.meshes import MeshItem
 from vfe.voxel import (
     DEFAULT_GRID,
@@ -55,6 +57,14 @@ log = logging.getLogger("vfe.data")
 
 #: Bump when the samples a given configuration produces change (invalidates the cache).
 BUILD_VERSION = 1
+
+
+class BuildConfigError(ValueError):
+    """A build option is out of range; ``field`` names the :class:`BuildConfig` field."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
 
 
 @dataclass(frozen=True)
@@ -76,12 +86,35 @@ class BuildConfig:
     seed: int = 0
 
     def __post_init__(self):
+        def bad(field: str, expected: str):
+            raise BuildConfigError(field, f"{field} must be {expected}, got {getattr(self, field)!r}")
+
+        for name in ("views", "grid", "pad", "image_size", "translation_max", "surface_samples", "seed"):
+            if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), (int, np.integer)):
+                bad(name, "an integer")
         if self.views not in (12, 24) and not 1 <= self.views <= 360:
-            raise ValueError(f"views must be 12 or 24 (or 1..360), got {self.views}")
-        if self.grid < 8 or self.grid % 8:
-            raise ValueError(f"grid must be a multiple of 8 and >= 8, got {self.grid}")
-        if self.translation_max < 0 or 2 * (self.pad - self.translation_max) < 0:
-            raise ValueError(f"translation_max must be in [0, pad={self.pad}], got {self.translation_max}")
+            bad("views", "12 or 24 (or 1..360)")
+        if self.grid < 8 or self.grid % 8 or self.grid > 256:
+            bad("grid", "a multiple of 8 in [8, 256]")
+        if not 0 <= self.pad < self.grid // 2:
+            bad("pad", f"in [0, grid/2 = {self.grid // 2})")
+        if not 8 <= self.image_size <= 2048:
+            bad("image_size", "in [8, 2048] pixels")
+        if not -90.0 < self.elevation_deg < 90.0:  # math.isfinite is implied
+            bad("elevation_deg", "in (-90, 90) degrees")
+        if not 0.0 < self.fov_deg < 180.0:
+            bad("fov_deg", "in (0, 180) degrees")
+        if not (math.isfinite(self.fit) and self.fit > 0):
+            bad("fit", "a finite number > 0")
+        if not 0 <= self.translation_max <= self.pad:
+            bad("translation_max", f"in [0, pad = {self.pad}] voxels")
+        for name in ("noise_drop", "noise_spawn"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                bad(name, "a probability in [0, 1]")
+        if self.surface_samples < 1:
+            bad("surface_samples", ">= 1")
+        if self.seed < 0:
+            bad("seed", ">= 0")
 
     @property
     def camera(self) -> Camera:
@@ -159,37 +192,102 @@ def render_model(item: MeshItem, cfg: BuildConfig, renderer) -> dict:
 
 # -- worker processes and cache ----------------------------------------------------------------------
 _RENDERER = None
+#: Models a worker process renders before it is replaced by a fresh one (see :func:`build_dataset`).
+MODELS_PER_WORKER = 64
 
 
 def _init_worker():
+    """The process's one renderer (created once: a second build in the same process reuses it)."""
     global _RENDERER
     from vfe.render import DepthRenderer
+
+    if _RENDERER is not None and _RENDERER.client is not None:
+        return
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     _RENDERER = DepthRenderer()
 
 
 def cache_key(item: MeshItem, cfg: BuildConfig) -> str:
+    """The cache entry name of ``item``'s samples under ``cfg``: a hash of the mesh's content (see
+    :meth:`MeshItem.cache_key`), every build option and :data:`BUILD_VERSION`. Raises ``OSError`` for
+    a mesh file that cannot be read (missing, a dangling symbolic link, a link loop)."""
     blob = json.dumps({"item": item.cache_key(), "cfg": asdict(cfg), "v": BUILD_VERSION}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 
+#: The arrays of one cache entry (:func:`render_model`'s output).
+CACHE_ARRAYS = ("single_view", "full_shape", "viewpoint", "noisy", "full_row", "translation")
+
+
+def check_entry(out: dict, cfg: BuildConfig) -> None:
+    """Raise ``ValueError`` unless ``out`` holds exactly what :func:`render_model` returns for ``cfg``
+    (keys, dtypes, shapes, row references), so a damaged or foreign cache entry is never used."""
+    keys = sorted(out)
+    if keys != sorted(CACHE_ARRAYS):
+        raise ValueError(f"has the arrays {keys}, expected {sorted(CACHE_ARRAYS)}")
+    nbytes = cfg.grid**3 // 8
+    n, m = len(out["single_view"]), len(out["full_shape"])
+    for k in ("single_view", "full_shape"):
+        a = out[k]
+        if a.dtype != np.uint8 or a.ndim != 2 or a.shape[1] != nbytes:
+            raise ValueError(f"{k} is {a.dtype} {a.shape}, expected uint8 (*, {nbytes})")
+    for k in ("viewpoint", "noisy", "full_row", "translation"):
+        if out[k].shape != (n,):
+            raise ValueError(f"{k} has shape {out[k].shape}, expected ({n},)")
+    if n == 0 or out["full_row"].min() < 0 or out["full_row"].max() >= m:
+        raise ValueError(f"full_row outside [0, {m}) or no samples")
+
+
+def read_cache_entry(path: Path, cfg: BuildConfig) -> tuple[dict | None, str | None]:
+    """``(samples, None)`` from a usable cache entry; ``(None, why)`` for a missing one, or for an
+    unusable one (truncated, bad CRC, wrong arrays), which is then deleted so that it is rebuilt."""
+    if not path.is_file():
+        return None, None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in z.files}
+        check_entry(out, cfg)
+    except Exception as err:  # noqa: BLE001 - whatever is wrong with the entry, the cure is a rebuild
+        path.unlink(missing_ok=True)
+        return None, f"cache entry {path} is unusable ({type(err).__name__}: {err}); rebuilt it"
+    return out, None
+
+
+def _unreadable(item: MeshItem, err: OSError) -> str:
+    if item.path is None:
+        return f"{item.name}: {type(err).__name__}: {err}"
+    from vfe.meshes.modelnet import unreadable
+
+    return unreadable(item.path, err)
+
+
 def _work(args):
+    """One model in a worker: ``(index, samples or None, cache hit, error or None, notes to log)``."""
     index, item, cfg, cache_dir = args
-    path = Path(cache_dir) / f"{cache_key(item, cfg)}.npz" if cache_dir else None
-    if path is not None and path.is_file():
+    notes: list[str] = []
+    path = None
+    if cache_dir:
         try:
-            with np.load(path) as z:
-                return index, {k: z[k] for k in z.files}, True, None
-        except (OSError, ValueError, EOFError):
-            log.warning("cache entry %s unreadable, rebuilding", path)
+            path = Path(cache_dir) / f"{cache_key(item, cfg)}.npz"  # reads (hashes) the mesh file
+        except OSError as err:
+            return index, None, False, _unreadable(item, err), notes
+        out, why = read_cache_entry(path, cfg)
+        if why:
+            notes.append(why)
+        if out is not None:
+            return index, out, True, None, notes
     try:
         out = render_model(item, cfg, _RENDERER)
-    except Exception as err:  # reported with the file name by the parent
-        return index, None, False, f"{item.path or item.name}: {type(err).__name__}: {err}"
+    except OSError as err:
+        return index, None, False, _unreadable(item, err), notes
+    except Exception as err:  # noqa: BLE001 - reported with the file name by the parent
+        where = str(item.path or item.name)
+        what = str(err) if str(err).startswith(where) else f"{where}: {type(err).__name__}: {err}"
+        return index, None, False, what, notes
     if path is not None:
         atomic_save_npz(path, **out)
-    return index, out, False, None
+    return index, out, False, None, notes
 
 
 def default_cache_dir() -> Path:
@@ -213,8 +311,13 @@ def build_dataset(items: list[MeshItem], cfg: BuildConfig, workers: int | None =
         raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
     if not items:
         raise ValueError("build_dataset: no models given")
-    workers = os.cpu_count() or 1 if workers is None else workers
+    workers = (os.cpu_count() or 1) if workers is None else workers
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise ValueError(f"workers must be an integer >= 0 (0 = render in this process), got {workers!r}")
     cache_dir = str(cache_dir) if cache_dir else None
+    if cache_dir:
+        for stale in remove_stale_temps(cache_dir):
+            log.warning("removed %s, a cache entry left half-written by an interrupted build", stale)
     jobs = [(i, it, cfg, cache_dir) for i, it in enumerate(items)]
     results: dict[int, dict] = {}
     hits = 0
@@ -222,7 +325,9 @@ def build_dataset(items: list[MeshItem], cfg: BuildConfig, workers: int | None =
 
     def take(res):
         nonlocal hits
-        index, out, hit, err = res
+        index, out, hit, err, notes = res
+        for note in notes:
+            log.warning("%s", note)
         if err is not None:
             if on_error == "raise":
                 raise RuntimeError(f"building the dataset failed on {err}")
@@ -232,16 +337,20 @@ def build_dataset(items: list[MeshItem], cfg: BuildConfig, workers: int | None =
             hits += hit
         bar.update(1)
 
-    if workers == 0:
-        _init_worker()
-        for job in jobs:
-            take(_work(job))
-    else:
-        ctx = mp.get_context("spawn")  # a fresh interpreter per worker: PyBullet and torch dislike fork
-        with ctx.Pool(workers, initializer=_init_worker) as pool:
-            for res in pool.imap_unordered(_work, jobs, chunksize=4):
-                take(res)
-    bar.close()
+    try:
+        if workers == 0:
+            _init_worker()
+            for job in jobs:
+                take(_work(job))
+        else:
+            ctx = mp.get_context("spawn")  # a fresh interpreter per worker: PyBullet and torch dislike fork
+            # PyBullet keeps every visual shape until its process ends (disconnecting frees nothing),
+            # so workers are replaced after a bounded number of models: memory stays flat on a full ModelNet.
+            with ctx.Pool(workers, initializer=_init_worker, maxtasksperchild=MODELS_PER_WORKER) as pool:
+                for res in pool.imap_unordered(_work, jobs, chunksize=1):
+                    take(res)
+    finally:
+        bar.close()  # before any error message, so that the message is the last line
     if not results:
         raise RuntimeError("no model produced any sample")
 
@@ -287,20 +396,36 @@ def build_dataset(items: list[MeshItem], cfg: BuildConfig, workers: int | None =
 
 
 # -- mesh selection ----------------------------------------------------------------------------------
+#: ``--split`` choices: one official split, or both.
+SPLIT_CHOICES = {"train": ("train",), "test": ("test",), "all": ("train", "test")}
+
+
 def select_items(source: str, root: str | None = None, select: dict | None = None, classes=None,
                  n_per_class: int = 120, test_per_class: int = 20, seed: int = 0,
-                 on_error: str = "raise") -> list[MeshItem]:
+                 on_error: str = "raise", split: str = "all") -> list[MeshItem]:
+    """The models to build: every item of ``source`` in ``split`` ("train", "test" or "all").
+
+    For ModelNet, ``split`` picks the ``<class>/<split>/`` folders that are read, so a root with only
+    ``test/`` folders builds with ``split="test"``, with or without a MANIFEST.tsv ``select``ion.
+    """
+    if split not in SPLIT_CHOICES:
+        raise ValueError(f"split must be one of {sorted(SPLIT_CHOICES)}, got {split!r}")
+    splits = SPLIT_CHOICES[split]
     if source == "procedural":
         from vfe.meshes.procedural import items as procedural_items
 
         kw = {} if classes is None else {"classes": tuple(classes)}
-        return procedural_items(n_per_class=n_per_class, test_per_class=test_per_class, seed=seed, **kw)
+        out = procedural_items(n_per_class=n_per_class, test_per_class=test_per_class, seed=seed, **kw)
+        out = [it for it in out if it.split in splits]
+        if not out:
+            raise ValueError(f"no procedural models in split {split!r} (test_per_class={test_per_class})")
+        return out
     if source == "modelnet":
         if not root:
             raise ValueError("--source modelnet needs --root DIR (a ModelNet10/40 folder in the official layout)")
         from vfe.meshes.modelnet import modelnet_items
 
-        return modelnet_items(root, classes=classes, select=select, on_error=on_error)
+        return modelnet_items(root, classes=classes, splits=splits, select=select, on_error=on_error)
     raise ValueError(f"--source must be 'procedural' or 'modelnet', got {source!r}")
 
 
@@ -308,7 +433,7 @@ def _parse_select(values: list[str]) -> dict:
     out = {}
     for v in values or []:
         if "=" not in v:
-            raise SystemExit(f"--select expects COLUMN=VALUE (e.g. subset=dev), got {v!r}")
+            raise ValueError(f"--select expects COLUMN=VALUE (e.g. subset=dev), got {v!r}")
         k, val = v.split("=", 1)
         out[k] = val
     return out
@@ -359,15 +484,69 @@ def save_picture(items: list[MeshItem], cfg: BuildConfig, out: str | Path, view:
 
 
 # -- CLI ------------------------------------------------------------------------------------------
+class UsageError(ValueError):
+    """A command-line argument is wrong; the CLI prints it as one line and exits with 2."""
+
+
+#: The flag of each :class:`BuildConfig` field the CLI sets (for error messages).
+_FLAGS = {"views": "--views", "grid": "--grid", "elevation_deg": "--elevation", "image_size": "--image-size",
+          "translation_max": "--translation-max", "seed": "--seed"}
+
+
 def _config_from_args(args) -> BuildConfig:
-    return BuildConfig(views=args.views, grid=args.grid, elevation_deg=args.elevation,
-                       image_size=args.image_size, translation_max=args.translation_max,
-                       noisy_copy=not args.no_noisy_copy, seed=args.seed)
+    try:
+        return BuildConfig(views=args.views, grid=args.grid, elevation_deg=args.elevation,
+                           image_size=args.image_size, translation_max=args.translation_max,
+                           noisy_copy=not args.no_noisy_copy, seed=args.seed)
+    except BuildConfigError as err:
+        raise UsageError(f"{_FLAGS.get(err.field, err.field)}: {err}") from None
+
+
+def _check_args(args) -> None:
+    """Refuse nonsensical CLI values up front, naming the flag (before any mesh is touched)."""
+    checks = [("n_per_class", "--n-per-class", 1), ("test_per_class", "--test-per-class", 0),
+              ("workers", "--workers", 0), ("n", "--n", 1)]
+    for attr, flag, low in checks:
+        value = getattr(args, attr, None)
+        if value is not None and value < low:
+            raise UsageError(f"{flag} must be >= {low}, got {value}")
+    if args.source == "modelnet" and not args.root:
+        raise UsageError("--source modelnet needs --root DIR (a ModelNet10/40 folder in the official layout)")
+    if args.root and not Path(args.root).is_dir():
+        raise UsageError(f"--root {args.root} does not exist or is not a folder; expected "
+                         f"<root>/<class>/{{train,test}}/<class>_NNNN.off")
+    if args.cmd == "build" and Path(args.out).is_dir():
+        raise UsageError(f"--out {args.out} is a folder; expected a .npz file path")
+
+
+@contextlib.contextmanager
+def _terminate_as_exit():
+    """Turn SIGTERM / SIGHUP into ``SystemExit(128 + signum)`` while the CLI runs, so the cleanup of
+    an atomic write (its ``finally``) runs instead of the process dying with a temporary file left."""
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    installed = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is None:
+            continue
+        try:
+            installed[sig] = signal.signal(sig, handler)
+        except ValueError:  # not the main thread: leave the signals alone
+            break
+    try:
+        yield
+    finally:
+        for sig, old in installed.items():
+            signal.signal(sig, old)
 
 
 def _add_common(p: argparse.ArgumentParser):
     p.add_argument("--source", choices=["procedural", "modelnet"], default="procedural")
     p.add_argument("--root", help="ModelNet root (official layout) for --source modelnet")
+    p.add_argument("--split", choices=sorted(SPLIT_CHOICES), default="all",
+                   help="official split(s) to build: a root with only test/ folders needs --split test")
     p.add_argument("--select", action="append", metavar="COLUMN=VALUE",
                    help="keep ModelNet files whose MANIFEST.tsv row matches (repeatable), e.g. subset=dev")
     p.add_argument("--classes", nargs="+", help="restrict to these classes")
@@ -382,7 +561,7 @@ def _add_common(p: argparse.ArgumentParser):
     p.add_argument("--seed", type=int, default=0)
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m vfe.data", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="build a dataset file")
@@ -391,7 +570,8 @@ def main(argv=None) -> int:
     b.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores; 0 = none)")
     b.add_argument("--cache-dir", default=None, help=f"per-model cache (default {default_cache_dir()})")
     b.add_argument("--no-cache", action="store_true")
-    b.add_argument("--skip-bad", action="store_true", help="log and skip unreadable meshes instead of failing")
+    b.add_argument("--skip-bad", action="store_true",
+                   help="log and skip unreadable meshes (and empty class folders) instead of failing")
     s = sub.add_parser("summary", help="print a dataset file's summary as JSON")
     s.add_argument("path")
     pic = sub.add_parser("picture", help="PNG of depth image, single view and full shape for a few models")
@@ -399,16 +579,47 @@ def main(argv=None) -> int:
     pic.add_argument("--out", required=True)
     pic.add_argument("--n", type=int, default=4, help="models to show (one per class, cycling)")
     pic.add_argument("--view", type=int, default=1)
+    return parser
+
+
+def main(argv=None) -> int:
+    """The CLI. Expected errors are one line on stderr: exit 2 for a wrong argument (bad value,
+    missing root or file, unknown class), 1 for a failure on the data (a bad mesh without
+    ``--skip-bad``, a corrupt dataset file, a write error)."""
+    from vfe.dataset import DatasetFileError
+    from vfe.meshes.modelnet import MeshFileError
+
+    parser = _parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        with _terminate_as_exit():
+            return _run(args)
+    except (UsageError, FileNotFoundError, KeyError) as err:
+        msg = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"{parser.prog} {args.cmd}: error: {msg}", file=sys.stderr)
+        return 2
+    except (DatasetFileError, MeshFileError, EmptyViewError, RuntimeError, OSError, ValueError) as err:
+        print(f"{parser.prog} {args.cmd}: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{parser.prog} {args.cmd}: interrupted; the output was not written", file=sys.stderr)
+        return 130
 
+
+def _run(args) -> int:
     if args.cmd == "summary":
         print(json.dumps(VoxelDataset.load(args.path).summary(), indent=2))
         return 0
+    _check_args(args)
     cfg = _config_from_args(args)
     on_error = "skip" if getattr(args, "skip_bad", False) else "raise"
-    items = select_items(args.source, args.root, _parse_select(args.select), args.classes,
-                         args.n_per_class, args.test_per_class, args.seed, on_error=on_error)
+    try:
+        select = _parse_select(args.select)
+        items = select_items(args.source, args.root, select, args.classes, args.n_per_class,
+                             args.test_per_class, args.seed, on_error=on_error, split=args.split)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     if args.cmd == "picture":
         seen, chosen = set(), []
         for it in items:
@@ -417,14 +628,17 @@ def main(argv=None) -> int:
                 chosen.append(it)
         print(save_picture(chosen[: args.n], cfg, args.out, view=args.view))
         return 0
+    out = Path(args.out)
+    for stale in remove_stale_temps(out.parent, out.name):
+        log.warning("removed %s, left behind by an interrupted write of %s", stale, out)
     cache = None if args.no_cache else (args.cache_dir or default_cache_dir())
     t0 = time.perf_counter()
     ds = build_dataset(items, cfg, workers=args.workers, cache_dir=cache, on_error=on_error,
                        source=args.source, extra_meta={"root": str(args.root) if args.root else None,
-                                                       "select": _parse_select(args.select)})
+                                                       "select": select, "split": args.split})
     elapsed = time.perf_counter() - t0
-    ds.save(args.out)
-    summary = dict(ds.summary(), out=str(args.out), seconds=round(elapsed, 1),
+    ds.save(out)
+    summary = dict(ds.summary(), out=str(out), seconds=round(elapsed, 1),
                    cache_hits=ds.meta["cache_hits"], skipped_models=ds.meta["skipped_models"])
     print(json.dumps(summary, indent=2))
     return 0

@@ -27,8 +27,12 @@ so a noisy copy and its clean twin share one stored s^f, and a training loop may
 
 from __future__ import annotations
 
+import glob
 import json
 import os
+import time
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,10 +81,43 @@ def _mean_occupied(packed: np.ndarray, rows: np.ndarray, chunk: int = 4096) -> f
     return round(total / max(1, len(rows)), 1)
 
 
+#: Suffix of the temporary file :func:`atomic_save_npz` writes beside its target.
+TEMP_SUFFIX = ".tmp.npz"
+#: A temporary file untouched this long (seconds) is a leftover of a killed writer, not a live one.
+STALE_TEMP_AGE_S = 60.0
+
+
+class DatasetFileError(ValueError):
+    """A dataset file is missing arrays, truncated or corrupt; the message names it and says to rebuild."""
+
+
 def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
-    """Write ``arrays`` to ``path`` atomically (:func:`vfe.fileio.atomic_path`)."""
-    with atomic_path(path, suffix=".tmp.npz") as tmp:
+    """Write ``arrays`` to ``path`` atomically (:func:`vfe.fileio.atomic_path`): an exception,
+    KeyboardInterrupt included, removes the temporary file; a SIGKILL can leave it, which
+    :func:`remove_stale_temps` clears at the next write of the same target."""
+    with atomic_path(path, suffix=TEMP_SUFFIX) as tmp:
         np.savez(tmp, **arrays)
+
+
+def remove_stale_temps(folder: str | os.PathLike, name: str | None = None,
+                       min_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
+    """Delete the hidden temporary files ``.NAME.*.tmp.npz`` that an interrupted
+    :func:`atomic_save_npz` of ``folder/NAME`` (any name if ``name`` is None) left behind, if not
+    modified for ``min_age_s`` seconds (a writer still at work keeps its file fresh). Returns them."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    pattern = f".{glob.escape(name) if name is not None else '*'}.*{TEMP_SUFFIX}"
+    now = time.time()
+    removed = []
+    for tmp in folder.glob(pattern):
+        try:
+            if tmp.is_file() and not tmp.is_symlink() and now - tmp.stat().st_mtime >= min_age_s:
+                tmp.unlink()
+                removed.append(tmp)
+        except OSError:  # vanished meanwhile (its writer finished) or not ours to delete
+            continue
+    return removed
 
 
 @dataclass
@@ -187,17 +224,23 @@ class VoxelDataset:
         return out
 
     # -- I/O --------------------------------------------------------------------------------------
-    def save(self, path: str | os.PathLike) -> None:
-        """Atomic write of the whole dataset to ``path`` (.npz)."""
+    def save(self, path: str | os.PathLike) -> list[Path]:
+        """Atomic write of the whole dataset to ``path`` (.npz). Leftover temporary files of an
+        earlier, killed write of ``path`` are removed first; returns them."""
         self.validate("<in memory>")
+        path = Path(path)
+        stale = remove_stale_temps(path.parent, path.name)
         meta = dict(self.meta, format_version=FORMAT_VERSION)
         arrays = {k: np.asarray(getattr(self, k), dtype=t) for k, t in _ARRAYS.items()}
         atomic_save_npz(path, meta=np.array(json.dumps(meta)), **arrays)
+        return stale
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> VoxelDataset:
-        """Read a dataset file; a clear error names the file and what is wrong with it."""
+        """Read a dataset file. A missing file is ``FileNotFoundError``; a truncated or corrupt one,
+        or one that lacks arrays, is :class:`DatasetFileError` (a ``ValueError``); both name the file."""
         path = Path(path)
+        rebuild = f"rebuild it with `python -m vfe.data build --out {path}`"
         if not path.is_file():
             raise FileNotFoundError(f"dataset file {path} does not exist; build one with "
                                     f"`python -m vfe.data build --out {path}`")
@@ -205,33 +248,38 @@ class VoxelDataset:
             with np.load(path, allow_pickle=False) as z:
                 missing = [k for k in list(_ARRAYS) + ["meta"] if k not in z.files]
                 if missing:
-                    raise ValueError(f"dataset file {path} lacks the arrays {missing}")
+                    raise DatasetFileError(f"dataset file {path} lacks the arrays {missing}: it is not a "
+                                           f"complete VFE dataset; {rebuild}")
                 meta = json.loads(str(z["meta"]))
                 arrays = {k: z[k] for k in _ARRAYS}
-        except (OSError, ValueError, EOFError) as err:
-            if isinstance(err, ValueError) and str(err).startswith("dataset file"):
-                raise
-            raise ValueError(f"dataset file {path} is not a readable VFE dataset (.npz): {err}") from err
+        except DatasetFileError:
+            raise
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+            raise DatasetFileError(f"dataset file {path} is truncated or corrupt, not a readable VFE "
+                                   f"dataset (.npz) ({type(err).__name__}: {err}); {rebuild}") from err
+        if not isinstance(meta, dict):
+            raise DatasetFileError(f"dataset file {path}: its meta is not a JSON object; {rebuild}")
         if meta.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"dataset file {path} has format_version {meta.get('format_version')!r}, "
-                             f"expected {FORMAT_VERSION}; rebuild it with `python -m vfe.data build`")
+            raise DatasetFileError(f"dataset file {path} has format_version {meta.get('format_version')!r}, "
+                                   f"expected {FORMAT_VERSION}; {rebuild}")
         ds = cls(meta=meta, **arrays)
         ds.validate(str(path))
         return ds
 
     def validate(self, where: str) -> None:
+        """Raise :class:`DatasetFileError` naming ``where`` unless meta and arrays are consistent."""
         for key in ("grid", "views", "n_translations", "classes", "models", "instances"):
             if key not in self.meta:
-                raise ValueError(f"dataset {where}: meta lacks {key!r}")
+                raise DatasetFileError(f"dataset {where}: meta lacks {key!r}")
         n = len(self.label_class)
         for k in _PER_SAMPLE:
             if len(getattr(self, k)) != n:
-                raise ValueError(f"dataset {where}: {k} has {len(getattr(self, k))} rows, expected {n}")
+                raise DatasetFileError(f"dataset {where}: {k} has {len(getattr(self, k))} rows, expected {n}")
         nbytes = self.grid**3 // 8
         for k in ("single_view", "full_shape"):
             a = getattr(self, k)
             if a.ndim != 2 or a.shape[1] != nbytes:
-                raise ValueError(f"dataset {where}: {k} has shape {a.shape}, expected (*, {nbytes}) "
-                                 f"for a {self.grid}³ grid")
+                raise DatasetFileError(f"dataset {where}: {k} has shape {a.shape}, expected (*, {nbytes}) "
+                                       f"for a {self.grid}³ grid")
         if n and (self.full_index.min() < 0 or self.full_index.max() >= len(self.full_shape)):
-            raise ValueError(f"dataset {where}: full_index out of range [0, {len(self.full_shape)})")
+            raise DatasetFileError(f"dataset {where}: full_index out of range [0, {len(self.full_shape)})")

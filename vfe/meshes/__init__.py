@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,10 +50,16 @@ class MeshItem:
         raise ValueError(f"MeshItem {self.name!r}: unknown source {self.source!r}")
 
     def cache_key(self) -> str:
-        """A string that changes whenever the mesh this item loads could change."""
+        """A string that changes whenever the mesh this item loads could change.
+
+        For a file this is the SHA-256 of its bytes (with the class and name, which set the object
+        frame's scale and the sample seeds), not its size and mtime: an edit that keeps both must not
+        reuse stale samples, and a moved root keeps its cache. Raises ``OSError`` for an unreadable file.
+        """
         if self.path is not None:
-            st = Path(self.path).stat()
-            return f"{self.source}:{self.path}:{st.st_size}:{st.st_mtime_ns}"
+            with open(self.path, "rb") as fh:
+                digest = hashlib.file_digest(fh, "sha256").hexdigest()
+            return f"{self.source}:{self.class_name}:{self.name}:sha256:{digest}"
         if self.source == "procedural":
             from vfe.meshes.procedural import GENERATOR_VERSION
 

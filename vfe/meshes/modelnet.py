@@ -8,7 +8,9 @@ ModelNet files where ``OFF`` is glued to the counts (``OFF490 518 0``).
 from __future__ import annotations
 
 import csv
+import errno
 import logging
+import os
 import re
 from pathlib import Path
 
@@ -28,6 +30,21 @@ class MeshFileError(ValueError):
     """A mesh file is missing, empty or malformed; the message names the file."""
 
 
+def unreadable(path: str | Path, err: OSError) -> str:
+    """Why ``path`` cannot be opened, naming it: no such file, a dangling symbolic link, a link loop..."""
+    path = Path(path)
+    if path.is_symlink() and not path.exists():
+        try:
+            target = os.readlink(path)
+        except OSError:
+            target = "?"
+        kind = "a symbolic link loop" if err.errno == errno.ELOOP else "a dangling symbolic link"
+        return f"{path}: cannot read the mesh file: {kind} (to {target})"
+    if isinstance(err, FileNotFoundError):
+        return f"{path}: cannot read the mesh file: no such file"
+    return f"{path}: cannot read the mesh file: {err.strerror or err}"
+
+
 def _data_lines(text: str):
     for line in text.splitlines():
         line = line.split("#", 1)[0].strip()
@@ -44,9 +61,9 @@ def read_off(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8", errors="strict")
-    except FileNotFoundError:
-        raise MeshFileError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
+    except OSError as err:
+        raise MeshFileError(unreadable(path, err)) from None
+    except UnicodeDecodeError as err:
         raise MeshFileError(f"{path}: cannot read as text OFF ({err})") from None
     lines = _data_lines(text)
     head = next(lines, None)
@@ -130,7 +147,7 @@ def modelnet_items(root: str | Path, classes: list[str] | None = None, splits=SP
     Args:
         root: the ModelNet10 or ModelNet40 folder.
         classes: restrict to these classes (default: all folders).
-        splits: which official splits.
+        splits: which official splits (a root with only ``test/`` folders needs ``("test",)``).
         select: keep only files whose MANIFEST.tsv row matches every ``column: value`` (e.g.
             ``{"mini": "1"}`` or ``{"subset": "dev"}``); needs ``<root>/MANIFEST.tsv``.
         on_error: ``"raise"`` (default) for an empty class/split folder, or ``"skip"`` to log it and go on.
@@ -138,6 +155,7 @@ def modelnet_items(root: str | Path, classes: list[str] | None = None, splits=SP
     if on_error not in ("raise", "skip"):
         raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
     root = Path(root)
+    splits = (splits,) if isinstance(splits, str) else tuple(splits)
     all_classes = list_classes(root)
     if classes is None:
         classes = all_classes
@@ -160,7 +178,11 @@ def modelnet_items(root: str | Path, classes: list[str] | None = None, splits=SP
             if not files and keep is None:
                 msg = f"ModelNet class folder {folder} holds no .off files"
                 if on_error == "raise":
-                    raise FileNotFoundError(msg + " (pass on_error='skip' to skip it)")
+                    other = [o for o in SPLITS if o != split and (root / cls / o).is_dir()]
+                    hint = (f"build only the {other[0]} split with --split {other[0]} "
+                            f"(splits=('{other[0]}',)), " if other else "")
+                    raise FileNotFoundError(f"{msg}; {hint}or skip empty folders with --skip-bad "
+                                            f"(on_error='skip')")
                 log.warning("skipping: %s", msg)
                 continue
             items.extend(MeshItem("modelnet", cls, split, f.stem, path=f) for f in files)
