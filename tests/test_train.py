@@ -1,4 +1,8 @@
-"""Training loop: a tiny run, checkpoints, exact resume, time budget, DDP smoke run, bad inputs."""
+"""Training loop: a tiny run, checkpoints, exact resume, time budget, DDP smoke run, bad inputs, an
+existing run folder, non-finite losses/weights and config validation.
+
+The runs pin ``train.bf16=false`` (``_cfg``): fp32 is deterministic on every CPU, so the bit-exact
+resume / init_from / mirror checks hold whatever bf16 "auto" would choose on the test machine."""
 
 from __future__ import annotations
 
@@ -13,8 +17,9 @@ import pytest
 import torch
 
 from vfe.checkpoint import CheckpointError, load_checkpoint, load_model, save_checkpoint
+from vfe.config import ConfigError
 from vfe.model import VFEConfig
-from vfe.train import load_config, main, train
+from vfe.train import NonFiniteError, RunExistsError, load_config, main, train
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _synthetic import make_synthetic_dataset  # noqa: E402
@@ -40,7 +45,7 @@ def data_path(tmp_path_factory) -> Path:
 
 def _cfg(data_path, out_dir, *extra):
     return load_config(TINY, [f"data.path={data_path}", f"train.out_dir={out_dir}", "train.num_threads=1",
-                              *extra])
+                              "train.bf16=false", *extra])
 
 
 def _train_rows(out_dir):
@@ -163,7 +168,7 @@ def test_holdout_validation_and_subset(data_path, tmp_path):
 def test_bad_inputs(data_path, tmp_path):
     with pytest.raises(ValueError, match="unknown config key"):
         load_config(TINY, ["train.epochz=3"])
-    with pytest.raises(ValueError, match="unknown VFEConfig keys"):
+    with pytest.raises(ValueError, match="unknown config key model.z_clas; valid keys in model: .*z_class"):
         load_config(TINY, ["model.z_clas=3"])
     with pytest.raises(ValueError, match="section.key=value"):
         load_config(TINY, ["train.epochs"])
@@ -171,7 +176,7 @@ def test_bad_inputs(data_path, tmp_path):
         load_config(tmp_path / "nope.yaml")
     with pytest.raises(ValueError, match="disagrees with the dataset"):
         train(_cfg(data_path, tmp_path / "x", "model.n_classes=5"))
-    with pytest.raises(ValueError, match="augment_mirror must be a probability"):
+    with pytest.raises(ValueError, match=r"train.augment_mirror must be a number in \[0, 1\], got 1.5"):
         train(_cfg(data_path, tmp_path / "x", "train.augment_mirror=1.5"))
     # missing / corrupt checkpoint
     with pytest.raises(FileNotFoundError, match="does not exist"):
@@ -296,3 +301,166 @@ def test_mirror_labels_match_the_renderer():
                            iou(shapes[n], shapes[j])))
     mirrored_view, plain_view, mirrored_shape, plain_shape = np.mean(scores, axis=0)
     assert mirrored_view > 2 * plain_view and mirrored_shape > 1.5 * plain_shape
+
+
+# -- an existing run folder -----------------------------------------------------------------------------
+def _snapshot(out: Path) -> dict:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+def test_existing_run_is_refused_and_kept(data_path, tmp_path, capsys):
+    out = tmp_path / "run"
+    train(_cfg(data_path, out))
+    before = _snapshot(out)
+    assert {"metrics.csv", "config.yaml", "last.pt", "best.pt"} <= set(before) and any(
+        k.startswith("tb/") for k in before)
+    with pytest.raises(RunExistsError, match=rf"{out}.*already holds a run.*--resume.*--overwrite"):
+        train(_cfg(data_path, out, "train.max_steps=2"))
+    with pytest.raises(ConfigError, match="train.epochs must be an integer >= 1, got -1"):
+        train(_cfg(data_path, out, "train.epochs=-1"))
+    capsys.readouterr()
+    assert main(["--config", str(TINY), f"data.path={data_path}", f"train.out_dir={out}", "train.max_steps=2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("python -m vfe.train: error: train.out_dir") and "--overwrite" in err[0]
+    assert _snapshot(out) == before  # nothing of the old run touched
+    # resuming from a checkpoint of another folder into this one would mix two runs
+    other = tmp_path / "other"
+    train(_cfg(data_path, other, "train.max_steps=2"))
+    with pytest.raises(RunExistsError, match="mix two runs"):
+        train(_cfg(data_path, out, "train.epochs=2"), resume=other / "last.pt")
+    with pytest.raises(ConfigError, match="exclude each other"):
+        train(_cfg(data_path, out), resume=True, overwrite=True)
+    with pytest.raises(SystemExit):
+        main(["--config", str(TINY), f"train.out_dir={out}", "--resume", "--overwrite"])
+    assert _snapshot(out) == before
+    # --overwrite: the old run's files go first, the new run's are all that is left
+    (out / "notes.txt").write_text("mine")
+    s = train(_cfg(data_path, out, "train.max_steps=2"), overwrite=True)
+    assert s["step"] == 2 and s["stopped"] == "max_steps"
+    assert not (out / "best.pt").exists()  # the old run's best.pt removed, this run has no epoch done
+    assert [int(r["step"]) for r in _train_rows(out)] == [1, 2]
+    assert load_checkpoint(out / "last.pt")["step"] == 2
+    assert not any(k in before for k in _snapshot(out) if k.startswith("tb/"))  # old event files gone
+    assert (out / "notes.txt").read_text() == "mine"  # files that are not the run's are left alone
+
+
+def test_empty_existing_folder_is_fine(data_path, tmp_path):
+    out = tmp_path / "empty"
+    out.mkdir()
+    assert train(_cfg(data_path, out, "train.max_steps=1"))["step"] == 1
+
+
+# -- non-finite values ----------------------------------------------------------------------------------
+def _nan_loss_at(monkeypatch, call: int):
+    """Make the `call`-th training loss (1-based) NaN through its reconstruction term."""
+    import vfe.train as vt
+
+    real, calls = vt.vfe_loss, [0]
+
+    def loss(*args, **kwargs):
+        terms = real(*args, **kwargs)
+        calls[0] += 1
+        if calls[0] == call:
+            terms["rc"] = terms["rc"] * float("nan")
+            terms["loss"] = terms["loss"] + terms["rc"]
+        return terms
+
+    monkeypatch.setattr(vt, "vfe_loss", loss)
+
+
+def test_nan_loss_stops_and_keeps_last_finite_checkpoint(data_path, tmp_path, monkeypatch):
+    out = tmp_path / "nan"
+    _nan_loss_at(monkeypatch, 9)  # epoch 2 (6 steps per epoch), step 9
+    with pytest.raises(NonFiniteError, match=r"non-finite rc, loss at step 9 .*last\.pt \(step 6\)") as info:
+        train(_cfg(data_path, out, "train.epochs=2"))
+    assert info.value.step == 9 and set(info.value.terms) == {"rc", "loss"}
+    for name in ("last.pt", "best.pt"):  # the epoch-1 checkpoints, finite (load_checkpoint checks)
+        ck = load_checkpoint(out / name)
+        assert ck["step"] == 6 and ck["epoch"] == 1
+    assert [int(r["step"]) for r in _train_rows(out)] == list(range(1, 9))
+
+
+def test_nan_loss_cli_exit_code(data_path, tmp_path, monkeypatch, capsys):
+    _nan_loss_at(monkeypatch, 1)
+    out = tmp_path / "nan1"
+    args = ["--config", str(TINY), f"data.path={data_path}", f"train.out_dir={out}", "train.bf16=false"]
+    assert main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("python -m vfe.train: error: non-finite rc, loss at step 1") and "no checkpoint" in err
+    assert not (out / "last.pt").exists()
+
+
+def test_non_finite_weights_are_not_saved(data_path, tmp_path, monkeypatch):
+    """Finite losses and gradients, but an optimizer step that leaves an inf weight at the epoch's last
+    step: the checkpoint is refused, nothing with that weight is written."""
+
+    class InfAdam(torch.optim.Adam):
+        steps = 0
+
+        def step(self, closure=None):
+            out = super().step(closure)
+            InfAdam.steps += 1
+            if InfAdam.steps == 6:
+                with torch.no_grad():
+                    self.param_groups[0]["params"][0].view(-1)[0] = float("inf")
+            return out
+
+    monkeypatch.setattr(torch.optim, "Adam", InfAdam)
+    out = tmp_path / "inf"
+    with pytest.raises(NonFiniteError,
+                       match=r"non-finite weights \(encoder\.convs\.0\.weight\) at step 6; not saved, no checkpoint"):
+        train(_cfg(data_path, out))
+    assert not (out / "last.pt").exists() and not (out / "best.pt").exists()
+
+
+# -- config validation ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("override, message", [
+    ("train.lr=abc", "train.lr must be a number >= 0, got 'abc'"),
+    ("train.lr=.nan", "train.lr must be a finite number"),
+    ("train.batch_size=0", "train.batch_size must be an integer >= 1, got 0"),
+    ("train.epochs=-3", "train.epochs must be an integer >= 1, got -3"),
+    ("train.epochs=1.7", "train.epochs must be an integer >= 1, got 1.7"),
+    ("train.max_steps=0", "train.max_steps must be an integer >= 1 or null, got 0"),
+    ("train.seed=-1", "train.seed must be an integer >= 0"),
+    ("train.betas=[0.9]", "train.betas must be a list of 2"),
+    ("train.betas=[0.9, 1.5]", r"train.betas\[1\] must be a number in \[0, 1\)"),
+    ("train.bf16=maybe", "train.bf16 must be a boolean .* or 'auto'"),
+    ("train.lr_schedule=step", "train.lr_schedule must be 'constant' or 'cosine'"),
+    ("train.log_every=0", "train.log_every must be an integer >= 1"),
+    ("data.val=train", "data.val must be 'test' or 'holdout'"),
+    ("data.val_fraction=1", r"data.val_fraction must be a number in \(0, 1\)"),
+    ("data.val_batch_size=0", "data.val_batch_size must be an integer >= 1"),
+    ("loss.rc_weight=abc", "loss.rc_weight must be a number, got 'abc'"),
+    ("model.z_class=0", "VFEConfig.z_class must be a positive int"),
+    ("train.lr.x=1", "train.lr is a value"),
+    ("train=3", "train is a section"),
+])
+def test_bad_values_name_the_key(override, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(TINY, [override])
+
+
+def test_numbers_in_overrides_and_files_and_nothing_written(data_path, tmp_path, capsys):
+    cfg = load_config(TINY, ["train.lr=2e-3", "loss.rc_weight=5e-4", "train.max_steps=1e1", "train.epochs=2.0"])
+    assert cfg["train"]["lr"] == 0.002 and cfg["loss"]["rc_weight"] == 0.0005
+    assert cfg["train"]["max_steps"] == 10 and isinstance(cfg["train"]["max_steps"], int)
+    assert cfg["train"]["epochs"] == 2 and isinstance(cfg["train"]["epochs"], int)
+    path = tmp_path / "c.yaml"
+    path.write_text("train:\n  lr: 2e-3\nloss:\n  kl_weight: 1E-3\n")
+    cfg = load_config(path)
+    assert cfg["train"]["lr"] == 0.002 and cfg["loss"]["kl_weight"] == 0.001
+    path.write_text("train:\n  epochs: -3\n")
+    with pytest.raises(ConfigError, match=rf"config file {path}: train.epochs must be an integer >= 1"):
+        load_config(path)
+    # the python API checks a hand-edited config before it writes anything
+    out = tmp_path / "never"
+    cfg = _cfg(data_path, out)
+    cfg["train"]["batch_size"] = 0
+    with pytest.raises(ConfigError, match="train.batch_size"):
+        train(cfg)
+    assert not out.exists()
+    # the CLI: one argparse-style line, exit code 2, no traceback, no folder
+    assert main(["--config", str(TINY), f"data.path={data_path}", f"train.out_dir={out}", "train.lr=abc"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["python -m vfe.train: error: override 'train.lr=abc': train.lr must be a number >= 0, got 'abc'"]
+    assert not out.exists()

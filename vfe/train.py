@@ -4,16 +4,26 @@ Usage::
 
     python -m vfe.train --config configs/vae/procedural.yaml data.path=data/procedural_12v.npz
     python -m vfe.train --config configs/vae/tiny.yaml train.epochs=3 train.out_dir=runs/x --resume
+    python -m vfe.train --config configs/vae/tiny.yaml train.out_dir=runs/x --overwrite
     torchrun --nproc_per_node=2 -m vfe.train --config configs/vae/procedural.yaml
 
 The config has four sections, ``model`` (:class:`vfe.model.VFEConfig`; the label counts and the grid
-come from the dataset file), ``loss`` (:class:`vfe.losses.LossConfig`), ``train`` and ``data`` (see
-:data:`DEFAULTS`). ``key=value`` overrides (value parsed as YAML) follow the config file; an unknown key
-is an error.
+come from the dataset file), ``loss`` (:class:`vfe.losses.LossConfig`), ``train`` and ``data`` (the
+tables :data:`TRAIN_KEYS` and :data:`DATA_KEYS`: default, type, range and meaning of every key;
+:data:`DEFAULTS` holds their defaults). ``key=value`` overrides follow the config file
+(:mod:`vfe.config`: values are YAML 1.2, so ``train.lr=2e-3`` is a number). The resolved config is
+checked as a whole before anything is read or written: an unknown key, a value of the wrong type or
+out of range is a :class:`vfe.config.ConfigError` naming the key and what it takes.
 
 What one run writes to ``train.out_dir``: ``config.yaml`` (the resolved config), ``last.pt`` (every
 epoch and when stopping; atomic), ``best.pt`` (best validation MLE accuracy), ``metrics.csv`` (every
-loss term every ``log_every`` steps, validation rows every epoch) and ``tb/`` (TensorBoard).
+loss term every ``log_every`` steps, validation rows every epoch) and ``tb/`` (TensorBoard). A folder
+that already holds a run is refused unless the call continues it (``--resume``) or replaces it
+(``--overwrite``: the old run's files are removed first), so two runs' files never mix.
+
+Non-finite values: a step whose loss terms or gradients are NaN or inf stops the run with
+:class:`NonFiniteError` (naming the step and the terms) before the optimizer applies it, and a
+checkpoint is only written with finite weights, so ``last.pt``/``best.pt`` keep the last finite state.
 
 Determinism and resume: ``torch.manual_seed(seed + rank)`` once at start (dropout and the
 reparameterisation noise draw from it); the order of the training samples in epoch e is the
@@ -33,8 +43,10 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import io
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -46,115 +58,114 @@ import yaml
 from torch import nn
 
 from vfe.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from vfe.config import ConfigError, Key, apply_overrides, check_values, defaults_of, load_yaml, merge
 from vfe.dataset import VoxelDataset
+from vfe.fileio import atomic_write_text
 from vfe.losses import LossConfig, gaussian_class_loglik, vfe_loss, voxel_iou
 from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
 from vfe.runtime import bf16_supported, resolve_bool
 
-DEFAULTS: dict = {
-    "model": {},
-    "loss": {},
-    "train": {
-        "epochs": 10,
-        "batch_size": 32,           # per rank; total batch = batch_size × world size
-        "lr": 1e-3,
-        "lr_schedule": "constant",  # "constant" or "cosine": lr → lr_min over epochs × steps/epoch,
-        "lr_min": 0.0,              #  a function of the global step, so --resume continues it exactly
-        "init_from": None,          # checkpoint whose model weights start a fresh run (not a resume:
-                                    # optimizer, step and epoch start anew); ignored with --resume
-        "betas": [0.9, 0.999],
-        "weight_decay": 0.0,        # decoupled (AdamW) when > 0
-        "augment_mirror": 0.0,      # probability of mirroring a training sample left-right
-                                    # (mirror_samples); 0 = off, as the paper
-        "seed": 0,
-        "time_budget_s": None,      # wall clock of this process; stop after the step that exceeds
-                                    # it, saving a checkpoint (resume with --resume)
-        "max_steps": None,          # stop after this many global steps (for tests / smoke runs)
-        "bf16": "auto",             # true / false / "auto" (on where the CPU supports bf16)
-        "channels_last": "auto",    # channels_last_3d memory format; "auto" = on for CPU
-        "num_threads": None,        # torch threads; None: $VFE_NUM_THREADS, else cores / local ranks
-        "log_every": 10,
-        "progress": True,           # tqdm bar (rank 0)
-        "out_dir": "runs/vae/default",
-    },
-    "data": {
-        "path": None,
-        "val": "test",              # "test": the file's test split; "holdout": a fraction of train models
-        "val_fraction": 0.1,        # of train models, for val = "holdout" (seeded)
-        "val_max_samples": 2000,    # seeded subset of the validation samples (None: all)
-        "train_max_samples": None,  # seeded subset of the training samples (None: all), for smoke runs
-        "val_batch_size": 128,
-        "use_noisy": True,          # train on the noisy copies too (the paper: two copies)
-    },
+_AUTO = ("auto",)
+#: The ``train`` section: every key with its default, type, range and meaning (add new keys here).
+TRAIN_KEYS: dict[str, Key] = {
+    "epochs": Key(10, int, "epochs to train; with --resume the total, counting those done", lo=1),
+    "batch_size": Key(32, int, "samples per rank and step; total batch = batch_size × world size", lo=1),
+    "lr": Key(1e-3, float, "learning rate of Adam (AdamW when weight_decay > 0)", lo=0),
+    "lr_schedule": Key("constant", str, "'cosine': lr -> lr_min over epochs × steps/epoch, a function of "
+                       "the global step (so --resume continues it exactly)", choices=("constant", "cosine")),
+    "lr_min": Key(0.0, float, "final learning rate of the cosine schedule", lo=0),
+    "init_from": Key(None, str, "checkpoint whose model weights start a fresh run (not a resume: the "
+                     "optimizer, step and epoch start anew); ignored with --resume"),
+    "betas": Key([0.9, 0.999], list, "Adam betas", length=2, item=Key(0.9, float, lo=0, hi=1, hi_open=True)),
+    "weight_decay": Key(0.0, float, "decoupled (AdamW) weight decay when > 0", lo=0),
+    "augment_mirror": Key(0.0, float, "probability of mirroring a training sample left-right "
+                          "(mirror_samples); 0 = off, as the paper", lo=0, hi=1),
+    "seed": Key(0, int, "seeds the weights, the noise and the epoch permutations", lo=0),
+    "time_budget_s": Key(None, float, "wall clock of this process; stop after the step that exceeds it, "
+                         "saving a checkpoint (continue with --resume)", lo=0),
+    "max_steps": Key(None, int, "stop after this many global steps (tests, smoke runs)", lo=1),
+    "bf16": Key("auto", bool, "bf16 autocast; 'auto': on where the CPU has native bf16", also=_AUTO,
+                optional=True),
+    "channels_last": Key("auto", bool, "channels_last_3d memory format; 'auto': on (CPU)", also=_AUTO,
+                         optional=True),
+    "num_threads": Key(None, int, "torch threads; null: $VFE_NUM_THREADS, else cores / local ranks", lo=1),
+    "log_every": Key(10, int, "steps between metrics.csv rows", lo=1),
+    "progress": Key(True, bool, "tqdm bar (rank 0)"),
+    "out_dir": Key("runs/vae/default", str, "the run's folder (config.yaml, last.pt, best.pt, metrics.csv, tb/)"),
 }
+#: The ``data`` section.
+DATA_KEYS: dict[str, Key] = {
+    "path": Key(None, str, "dataset file (.npz of vfe.data build)"),
+    "val": Key("test", str, "'test': the file's test split; 'holdout': a fraction of the train models",
+               choices=("test", "holdout")),
+    "val_fraction": Key(0.1, float, "fraction of train models held out for val = 'holdout' (seeded)",
+                        lo=0, hi=1, lo_open=True, hi_open=True),
+    "val_max_samples": Key(2000, int, "seeded subset of the validation samples (null: all)", lo=1,
+                           optional=True),
+    "train_max_samples": Key(None, int, "seeded subset of the training samples (null: all), for smoke runs",
+                             lo=1),
+    "val_batch_size": Key(128, int, "validation batch size", lo=1),
+    "use_noisy": Key(True, bool, "train on the noisy copies too (the paper: two copies)"),
+}
+#: What each section is checked against (see :mod:`vfe.config`).
+SCHEMA: dict = {"model": VFEConfig, "loss": LossConfig, "train": TRAIN_KEYS, "data": DATA_KEYS}
+DEFAULTS: dict = {"model": {}, "loss": {}, "train": defaults_of(TRAIN_KEYS), "data": defaults_of(DATA_KEYS)}
 
 TERMS = (["loss", "kl"] + [f"kl_{f}" for f in FACTORS] + ["rc", "rg"] + [f"rg_{f}" for f in FACTORS]
          + ["bce"])
 CSV_FIELDS = (["kind", "epoch", "step", "wall_s", "samples_per_s"] + TERMS
               + ["iou", "val_acc", "val_bce", "val_iou", "val_samples"])
+#: The files and folders one run writes to ``train.out_dir`` (what ``--overwrite`` removes).
+RUN_FILES = ("config.yaml", "metrics.csv", "last.pt", "best.pt", "tb")
 # model fields filled from the dataset file
 _FROM_DATA = ("grid", "n_classes", "n_instances", "n_viewpoints", "n_translations")
 
 
+class NonFiniteError(RuntimeError):
+    """Training produced NaN or inf (loss terms, gradients or weights); ``step`` is the global step
+    (1-based, as in metrics.csv) and ``terms`` the names that went non-finite."""
+
+    def __init__(self, message: str, step: int, terms: list[str]):
+        super().__init__(message)
+        self.step = step
+        self.terms = list(terms)
+
+
+class RunExistsError(ConfigError):
+    """``train.out_dir`` already holds a run, and neither ``--resume`` nor ``--overwrite`` was given."""
+
+
 # -- config -----------------------------------------------------------------------------------------
-def _merge(base: dict, over: dict, where: str, strict: bool) -> dict:
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if strict and k not in base:
-            raise ValueError(f"unknown config key {where}{k!r}; valid keys: {sorted(base)}")
-        if isinstance(v, dict) and isinstance(out.get(k), dict) and out[k]:
-            out[k] = _merge(out[k], v, f"{where}{k}.", strict)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
 def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> dict:
-    """DEFAULTS, then the YAML file, then ``section.key=value`` overrides -> resolved config dict."""
+    """DEFAULTS, then the YAML file, then ``section.key=value`` overrides -> the resolved config,
+    checked by :func:`validate_config`. Errors: ``FileNotFoundError`` for a missing file,
+    :class:`ConfigError` (a ``ValueError``) for anything malformed, unknown or out of range."""
     cfg = copy.deepcopy(DEFAULTS)
     if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file {path} does not exist")
-        with open(path) as fh:
-            user = yaml.safe_load(fh) or {}
-        if not isinstance(user, dict):
-            raise ValueError(f"config file {path} must hold a mapping, got {type(user).__name__}")
-        cfg = _merge_sections(cfg, user, str(path))
-    for ov in overrides:
-        if "=" not in ov:
-            raise ValueError(f"override {ov!r} must look like section.key=value")
-        key, val = ov.split("=", 1)
-        parts = key.split(".")
-        if len(parts) < 2 or parts[0] not in DEFAULTS:
-            raise ValueError(f"override {ov!r}: key must be <section>.<key> with section in {list(DEFAULTS)}")
-        nested: dict = yaml.safe_load(val) if val != "" else None
-        for p in reversed(parts):
-            nested = {p: nested}
-        cfg = _merge_sections(cfg, nested, f"override {ov!r}")
-    # validate the model and loss sections early
-    model = {k: v for k, v in cfg["model"].items()}
-    VFEConfig.from_dict(model)  # unknown keys / bad values -> ValueError
-    LossConfig.from_dict(cfg["loss"])
-    if cfg["data"]["val"] not in ("test", "holdout"):
-        raise ValueError(f"data.val must be 'test' or 'holdout', got {cfg['data']['val']!r}")
-    return cfg
+        cfg = merge(cfg, load_yaml(path), SCHEMA, where=f"config file {path}: ")
+        try:
+            cfg = validate_config(cfg)
+        except ConfigError as err:
+            raise ConfigError(f"config file {path}: {err}") from None
+    cfg = apply_overrides(cfg, list(overrides), SCHEMA)
+    return validate_config(cfg)
 
 
-def _merge_sections(cfg: dict, user: dict, where: str) -> dict:
-    unknown = sorted(set(user) - set(DEFAULTS))
-    if unknown:
-        raise ValueError(f"{where}: unknown config sections {unknown}; valid: {list(DEFAULTS)}")
-    out = copy.deepcopy(cfg)
-    for sec, vals in user.items():
-        if vals is None:
-            continue
-        if not isinstance(vals, dict):
-            raise ValueError(f"{where}: section {sec!r} must be a mapping")
-        if sec in ("train", "data"):
-            out[sec] = _merge(out[sec], vals, f"{where}: {sec}.", strict=True)
-        else:  # model / loss: validated by their dataclasses
-            out[sec] = _merge(out[sec], vals, f"{where}: {sec}.", strict=False)
+def validate_config(cfg: dict) -> dict:
+    """The config checked and normalised: every train/data key against its :class:`Key` (missing
+    ones get their default), the model and loss sections through their dataclasses. Nothing is read
+    or written; a config that passes here fails later only on its files (data, checkpoints)."""
+    cfg = dict(cfg)
+    cfg["model"] = {k: v for k, v in (cfg.get("model") or {}).items() if not (k in _FROM_DATA and v is None)}
+    cfg["loss"] = cfg.get("loss") or {}
+    out = check_values(cfg, SCHEMA)
+    if not out["train"]["out_dir"]:
+        raise ConfigError("train.out_dir must be a folder name, got ''")
+    for name, cls in (("model", VFEConfig), ("loss", LossConfig)):
+        try:
+            cls.from_dict(out[name])
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"{name} section: {err}") from err
     return out
 
 
@@ -220,8 +231,9 @@ class _Dist:
                 dist.destroy_process_group()
 
 
-class _TrainModule(nn.Module):
-    """Model forward + loss in one ``forward`` (so that DDP sees every parameter use)."""
+class TrainModule(nn.Module):
+    """Model forward + loss in one ``forward`` (so that DDP sees every parameter use): the module a
+    training step calls, also used by benchmarks and scripts that time or probe a step."""
 
     def __init__(self, model: VFE, loss_cfg: LossConfig):
         super().__init__()
@@ -241,6 +253,9 @@ class _TrainModule(nn.Module):
             terms = vfe_loss(out, target, tables, self.loss_cfg)
             terms["iou"] = voxel_iou(out["logits"].detach(), target)
         return terms
+
+
+_TrainModule = TrainModule  # the former private name (scripts/, benchmarks/)
 
 
 def mirror_samples(views: np.ndarray, shapes: np.ndarray, labels: dict, flip: np.ndarray,
@@ -268,7 +283,7 @@ def mirror_samples(views: np.ndarray, shapes: np.ndarray, labels: dict, flip: np
     return views, shapes, labels
 
 
-def _to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: float = 0.0,
+def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: float = 0.0,
               rng_key=None):
     """Tensors of samples ``idx``; with ``mirror`` > 0 each is mirrored (:func:`mirror_samples`)
     with that probability, drawn from ``default_rng(rng_key)`` (seed, epoch, batch, rank: the same
@@ -285,6 +300,9 @@ def _to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: fl
         x = x.contiguous(memory_format=torch.channels_last_3d)
     labels = {k: torch.from_numpy(v) for k, v in labels.items()}
     return x, target, labels
+
+
+_to_batch = to_batch  # the former private name (scripts/)
 
 
 def lr_schedule(tc: dict, total_steps: int):
@@ -336,7 +354,7 @@ def validate(model: VFE, ds: VoxelDataset, val_idx: np.ndarray, batch: int, bf16
     sums = torch.zeros(4, dtype=torch.float64)  # correct, bce·n, iou·n, n
     prior_c = model.prior_means("class").float()
     for s in range(0, len(mine), batch):
-        x, target, labels = _to_batch(ds, mine[s:s + batch], cl)
+        x, target, labels = to_batch(ds, mine[s:s + batch], cl)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             out = model(x, sample=False)
         pred = gaussian_class_loglik(out["mu"]["class"], prior_c).argmax(1)
@@ -354,27 +372,109 @@ def validate(model: VFE, ds: VoxelDataset, val_idx: np.ndarray, batch: int, bf16
             "val_samples": int(sums[3].item())}
 
 
+# -- the run's folder -------------------------------------------------------------------------------
+def existing_run_files(out_dir: Path) -> list[str]:
+    """The names of :data:`RUN_FILES` (and leftover temporary files of them) present in ``out_dir``."""
+    if not out_dir.is_dir():
+        return []
+    return sorted(p.name for p in out_dir.iterdir()
+                  if p.name in RUN_FILES or any(p.name.startswith(f".{f}.") for f in RUN_FILES))
+
+
+def _check_out_dir(out_dir: Path, resume_path: Path | None, overwrite: bool, dd: _Dist) -> None:
+    """Refuse (:class:`RunExistsError`, on every rank) to start a run in a folder holding another one:
+    a fresh run needs an empty (or new) folder or ``overwrite``; a resume from a checkpoint outside
+    ``out_dir`` needs a folder without a run."""
+    message = ""
+    if dd.main:
+        if out_dir.exists() and not out_dir.is_dir():
+            message = f"train.out_dir {out_dir} exists and is not a folder"
+        found = existing_run_files(out_dir)
+        continues = resume_path is not None and resume_path.resolve().parent == out_dir.resolve()
+        if found and not overwrite and not continues:
+            what = (f"resuming from {resume_path} (outside it) would mix two runs' files; give an empty "
+                    f"train.out_dir" if resume_path is not None else
+                    "use --resume to continue it or --overwrite to replace it (its files are removed first)")
+            message = f"train.out_dir {out_dir} already holds a run ({', '.join(found)}): {what}"
+    if dd.any(bool(message)):
+        raise RunExistsError(message or f"train.out_dir {out_dir} was refused on rank 0")
+
+
+def _remove_run_files(out_dir: Path) -> None:
+    """Remove the files of an earlier run from ``out_dir`` (``--overwrite``); other files stay."""
+    for name in existing_run_files(out_dir):
+        p = out_dir / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
 def _csv_prepare(path: Path, resume_step: int | None) -> None:
-    """Start a fresh metrics file, or on resume drop rows written after the checkpoint's step."""
-    if resume_step is None or not path.is_file():
-        with open(path, "w", newline="") as fh:
-            csv.DictWriter(fh, CSV_FIELDS).writeheader()
-        return
-    with open(path, newline="") as fh:
-        rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= resume_step]
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, CSV_FIELDS, restval="")
-        w.writeheader()
-        w.writerows(rows)
+    """Start a fresh metrics file, or on resume drop rows written after the checkpoint's step
+    (atomically: a reader or a crash never sees a truncated file)."""
+    rows = []
+    if resume_step is not None and path.is_file():
+        with open(path, newline="") as fh:
+            rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= resume_step]
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, CSV_FIELDS, restval="")
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+class _RunLog:
+    """metrics.csv rows and TensorBoard scalars of rank 0 (other ranks: no-ops)."""
+
+    def __init__(self, out_dir: Path, main: bool, resume_step: int | None):
+        self.path = out_dir / "metrics.csv"
+        self.main = main
+        self.writer = None
+        if not main:
+            return
+        _csv_prepare(self.path, resume_step)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(out_dir / "tb"), purge_step=resume_step)
+        except Exception as err:  # tensorboard missing: CSV only
+            print(f"vfe.train: TensorBoard disabled ({err})", file=sys.stderr)
+
+    def row(self, row: dict) -> None:
+        if not self.main:
+            return
+        with open(self.path, "a", newline="") as fh:
+            csv.DictWriter(fh, CSV_FIELDS, restval="").writerow(row)
+        if self.writer is not None:
+            for k, v in row.items():
+                if k not in ("kind", "epoch", "step") and v != "" and v is not None:
+                    self.writer.add_scalar(f"{row['kind']}/{k}", float(v), row["step"])
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
+def nonfinite_tensors(tensors: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the floating-point tensors holding NaN or inf."""
+    return [k for k, t in tensors.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
 
 
 # -- main loop --------------------------------------------------------------------------------------
-def train(cfg: dict, resume: str | os.PathLike | bool | None = None) -> dict:
-    """Run training with a resolved config (see :func:`load_config`). ``resume``: True for
-    ``out_dir/last.pt``, or a checkpoint path. Returns a summary dict (last metrics, paths)."""
+def train(cfg: dict, resume: str | os.PathLike | bool | None = None, overwrite: bool = False) -> dict:
+    """Run training with a config (see :func:`load_config`; checked again by :func:`validate_config`
+    before anything is written). ``resume``: True for ``out_dir/last.pt``, or a checkpoint path.
+    ``overwrite``: replace a run already in ``out_dir`` (without it such a folder is refused with
+    :class:`RunExistsError`). Returns a summary dict (last metrics, paths)."""
+    if resume and overwrite:
+        raise ConfigError("resume and overwrite exclude each other: continue the run in train.out_dir, "
+                          "or replace it")
+    cfg = validate_config(cfg)
     dd = _Dist()
     try:
-        result = _train(cfg, resume, dd)
+        result = _Trainer(cfg, resume, overwrite, dd).run()
     except BaseException:
         dd.close(barrier=False)
         raise
@@ -382,227 +482,303 @@ def train(cfg: dict, resume: str | os.PathLike | bool | None = None) -> dict:
     return result
 
 
-def _train(cfg: dict, resume, dd: _Dist) -> dict:
-    tc, dc = cfg["train"], cfg["data"]
-    t_start = time.perf_counter()
-    threads = tc.get("num_threads") or os.environ.get("VFE_NUM_THREADS")
-    if threads:
-        torch.set_num_threads(int(threads))
-    elif dd.enabled:
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // dd.local_world))
-    seed = int(tc["seed"])
-    torch.manual_seed(seed + dd.rank)
+class _Trainer:
+    """One training run, in the order its steps happen (the order of the seeded RNG draws is part of
+    what makes ``--resume`` exact: seed, model init, then the restored RNG state)."""
 
-    if not dc.get("path"):
-        raise ValueError("data.path is not set (give it in the config or as data.path=FILE)")
-    ds = VoxelDataset.load(dc["path"])
-    mcfg = model_config_for(cfg, ds)
-    loss_cfg = LossConfig.from_dict(cfg["loss"])
-    bf16 = resolve_bool(tc["bf16"], bf16_supported(), "train.bf16")
-    if bf16 and not bf16_supported():
-        print("vfe.train: bf16 requested but this CPU has no native bf16 (amx_bf16 / avx512_bf16); "
-              "using fp32", file=sys.stderr)
-        bf16 = False
-    cl = resolve_bool(tc["channels_last"], True, "train.channels_last")
+    def __init__(self, cfg: dict, resume, overwrite: bool, dd: _Dist):
+        self.cfg, self.tc, self.dc, self.dd = cfg, cfg["train"], cfg["data"], dd
+        self.t_start = time.perf_counter()
+        self.out_dir = Path(self.tc["out_dir"])
+        self.resume_path = (self.out_dir / "last.pt" if resume is True else Path(resume)) if resume else None
+        _check_out_dir(self.out_dir, self.resume_path, overwrite, dd)
+        self.overwrite = overwrite
+        self.epoch, self.batch_done, self.step, self.best_acc = 0, 0, 0, -1.0
+        self.saved_step: int | None = None  # step of the last checkpoint this process wrote
+        self.last_metrics: dict = {}
+        self._set_threads()
+        self.seed = int(self.tc["seed"])
+        torch.manual_seed(self.seed + dd.rank)
+        self._load_data()
+        self._choose_precision()
+        self._build_model()
+        state = self._restore()
+        self._plan_batches(state)
 
-    model = VFE(mcfg)
-    if cl:
-        model = model.to(memory_format=torch.channels_last_3d)
-    wd = float(tc["weight_decay"])
-    if not 0.0 <= float(tc.get("augment_mirror") or 0.0) <= 1.0:
-        raise ValueError(f"train.augment_mirror must be a probability in [0, 1], got {tc['augment_mirror']}")
-    if not wd >= 0.0:
-        raise ValueError(f"train.weight_decay must be >= 0, got {wd}")
-    opt_cls = torch.optim.AdamW if wd > 0 else torch.optim.Adam  # equal at wd = 0
-    opt = opt_cls(model.parameters(), lr=float(tc["lr"]), betas=tuple(tc["betas"]), weight_decay=wd)
-    out_dir = Path(tc["out_dir"])
-    epoch, batch_done, step, best_acc = 0, 0, 0, -1.0
-    resume_path = None
-    if resume:
-        resume_path = out_dir / "last.pt" if resume is True else Path(resume)
-        state = load_checkpoint(resume_path, expected_model_config=mcfg)
-        old_loss = state.get("config", {}).get("loss")
-        if old_loss is not None and LossConfig.from_dict(old_loss) != loss_cfg:
-            raise CheckpointError(f"checkpoint {resume_path} was trained with loss config {old_loss}, "
-                                  f"not {cfg['loss']}")
-        model.load_state_dict(state["model"])
-        if "optimizer" not in state:
-            raise CheckpointError(f"checkpoint {resume_path} has no optimizer state; cannot resume")
-        opt.load_state_dict(state["optimizer"])
-        epoch, batch_done, step = int(state["epoch"]), int(state["batch_in_epoch"]), int(state["step"])
-        best_acc = float(state.get("best_val_acc", -1.0))
-        rngs = state.get("rng", {}).get("torch", [])
-        if len(rngs) == dd.world:
-            torch.set_rng_state(rngs[dd.rank])
-        elif dd.main:
-            print(f"vfe.train: checkpoint has {len(rngs)} RNG states for world size {dd.world}; "
-                  f"continuing with fresh seeds (not bit-identical)", file=sys.stderr)
+    # -- setup ------------------------------------------------------------------------------------
+    def _set_threads(self) -> None:
+        threads = self.tc.get("num_threads") or os.environ.get("VFE_NUM_THREADS")
+        if threads:
+            torch.set_num_threads(int(threads))
+        elif self.dd.enabled:
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // self.dd.local_world))
 
-    elif tc.get("init_from"):
-        init = load_checkpoint(tc["init_from"], expected_model_config=mcfg)
-        model.load_state_dict(init["model"])
-        if dd.main:
-            print(f"vfe.train: model weights from {tc['init_from']} (step {init.get('step', '?')})",
-                  file=sys.stderr)
+    def _load_data(self) -> None:
+        if not self.dc.get("path"):
+            raise ConfigError("data.path is not set (give it in the config or as data.path=FILE)")
+        self.ds = VoxelDataset.load(self.dc["path"])
+        self.mcfg = model_config_for(self.cfg, self.ds)
+        self.loss_cfg = LossConfig.from_dict(self.cfg["loss"])
 
-    train_idx, val_idx = split_indices(ds, dc, seed)
-    per_rank = int(tc["batch_size"])
-    if len(train_idx) < 2 * dd.world:
-        raise ValueError(f"{len(train_idx)} training samples are too few for {dd.world} rank(s)")
-    per_rank = min(per_rank, len(train_idx) // dd.world)
-    total_batch = per_rank * dd.world
-    steps_per_epoch = len(train_idx) // total_batch  # drop_last: every rank the same batch size
+    def _choose_precision(self) -> None:
+        bf16 = resolve_bool(self.tc["bf16"], bf16_supported(), "train.bf16")
+        if bf16 and not bf16_supported():
+            print("vfe.train: bf16 requested but this CPU has no native bf16 (amx_bf16 / avx512_bf16); "
+                  "using fp32", file=sys.stderr)
+            bf16 = False
+        self.bf16 = bf16
+        self.cl = resolve_bool(self.tc["channels_last"], True, "train.channels_last")
 
-    if resume_path is not None and int(state.get("total_batch", total_batch)) != total_batch:
-        raise CheckpointError(f"checkpoint {resume_path} was trained with a total batch of "
-                              f"{state['total_batch']} (batch_size × world size), this run has {total_batch}: "
-                              f"the position in the epoch would not carry over")
-    lr_at = lr_schedule(tc, int(tc["epochs"]) * steps_per_epoch)
-    net = _TrainModule(model, loss_cfg)
-    if dd.enabled:
-        net = nn.parallel.DistributedDataParallel(net)
+    def _build_model(self) -> None:
+        self.model = VFE(self.mcfg)
+        if self.cl:
+            self.model = self.model.to(memory_format=torch.channels_last_3d)
+        wd = float(self.tc["weight_decay"])
+        opt_cls = torch.optim.AdamW if wd > 0 else torch.optim.Adam  # equal at wd = 0
+        self.opt = opt_cls(self.model.parameters(), lr=float(self.tc["lr"]), betas=tuple(self.tc["betas"]),
+                           weight_decay=wd)
 
-    writer = None
-    if dd.main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        with open(out_dir / "config.yaml", "w") as fh:
-            yaml.safe_dump({**cfg, "model": mcfg.to_dict()}, fh, sort_keys=False)
-        _csv_prepare(out_dir / "metrics.csv", step if resume_path else None)
+    def _restore(self) -> dict | None:
+        """Load the resume checkpoint (weights, optimizer, position, RNG) or the ``init_from``
+        weights; returns the resume checkpoint (None for a fresh run)."""
+        dd, path = self.dd, self.resume_path
+        if path is not None:
+            state = load_checkpoint(path, expected_model_config=self.mcfg)
+            old_loss = state.get("config", {}).get("loss")
+            if old_loss is not None and LossConfig.from_dict(old_loss) != self.loss_cfg:
+                raise CheckpointError(f"checkpoint {path} was trained with loss config {old_loss}, "
+                                      f"not {self.cfg['loss']}")
+            self.model.load_state_dict(state["model"])
+            if "optimizer" not in state:
+                raise CheckpointError(f"checkpoint {path} has no optimizer state; cannot resume")
+            self.opt.load_state_dict(state["optimizer"])
+            self.epoch, self.batch_done = int(state["epoch"]), int(state["batch_in_epoch"])
+            self.step = int(state["step"])
+            self.best_acc = float(state.get("best_val_acc", -1.0))
+            rngs = state.get("rng", {}).get("torch", [])
+            if len(rngs) == dd.world:
+                torch.set_rng_state(rngs[dd.rank])
+            elif dd.main:
+                print(f"vfe.train: checkpoint has {len(rngs)} RNG states for world size {dd.world}; "
+                      f"continuing with fresh seeds (not bit-identical)", file=sys.stderr)
+            return state
+        if self.tc.get("init_from"):
+            init = load_checkpoint(self.tc["init_from"], expected_model_config=self.mcfg)
+            self.model.load_state_dict(init["model"])
+            if dd.main:
+                print(f"vfe.train: model weights from {self.tc['init_from']} (step {init.get('step', '?')})",
+                      file=sys.stderr)
+        return None
+
+    def _plan_batches(self, state: dict | None) -> None:
+        dd, tc = self.dd, self.tc
+        self.train_idx, self.val_idx = split_indices(self.ds, self.dc, self.seed)
+        if len(self.train_idx) < 2 * dd.world:
+            raise ValueError(f"{len(self.train_idx)} training samples are too few for {dd.world} rank(s)")
+        self.per_rank = min(int(tc["batch_size"]), len(self.train_idx) // dd.world)
+        self.total_batch = self.per_rank * dd.world
+        self.steps_per_epoch = len(self.train_idx) // self.total_batch  # drop_last: equal batches per rank
+        if state is not None and int(state.get("total_batch", self.total_batch)) != self.total_batch:
+            raise CheckpointError(f"checkpoint {self.resume_path} was trained with a total batch of "
+                                  f"{state['total_batch']} (batch_size × world size), this run has "
+                                  f"{self.total_batch}: the position in the epoch would not carry over")
+        self.lr_at = lr_schedule(tc, int(tc["epochs"]) * self.steps_per_epoch)
+        self.net: nn.Module = TrainModule(self.model, self.loss_cfg)
+        if dd.enabled:
+            self.net = nn.parallel.DistributedDataParallel(self.net)
+
+    def _open_run_dir(self) -> _RunLog:
+        """The first writes (rank 0): the old run removed (``--overwrite``), ``config.yaml``, the
+        metrics file (continued on resume) and TensorBoard."""
+        resume_step = self.step if self.resume_path is not None else None
+        if self.dd.main:
+            if self.overwrite:
+                _remove_run_files(self.out_dir)
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(self.out_dir / "config.yaml",
+                              yaml.safe_dump({**self.cfg, "model": self.mcfg.to_dict()}, sort_keys=False))
+            print(f"vfe.train: {count_parameters(self.model):,} parameters, {len(self.train_idx)} train / "
+                  f"{len(self.val_idx)} val samples, batch {self.per_rank}×{self.dd.world}, "
+                  f"{self.steps_per_epoch} steps/epoch, bf16={self.bf16}, channels_last={self.cl}, "
+                  f"threads={torch.get_num_threads()}", file=sys.stderr)
+        return _RunLog(self.out_dir, self.dd.main, resume_step)
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def run(self) -> dict:
+        self.log = self._open_run_dir()
+        self.acc = torch.zeros(len(TERMS) + 1, dtype=torch.float64)
+        self.acc_n, self.t_log = 0, time.perf_counter()
+        stopped = None
+        self.model.train()
         try:
-            from torch.utils.tensorboard import SummaryWriter
+            while self.epoch < int(self.tc["epochs"]) and stopped is None:
+                stopped = self._train_epoch()
+                if stopped is None or self.batch_done == 0:  # the epoch finished
+                    self._end_epoch()
+        finally:
+            self.log.close()
+        last = self.out_dir / "last.pt"
+        return {"epoch": self.epoch, "step": self.step, "stopped": stopped, "metrics": self.last_metrics,
+                "checkpoint": str(last) if last.is_file() else None, "best_val_acc": self.best_acc,
+                "bf16": self.bf16, "channels_last": self.cl, "world_size": self.dd.world,
+                "wall_s": time.perf_counter() - self.t_start}
 
-            writer = SummaryWriter(str(out_dir / "tb"), purge_step=step if resume_path else None)
-        except Exception as err:  # tensorboard missing: CSV only
-            print(f"vfe.train: TensorBoard disabled ({err})", file=sys.stderr)
-        print(f"vfe.train: {count_parameters(model):,} parameters, {len(train_idx)} train / "
-              f"{len(val_idx)} val samples, batch {per_rank}×{dd.world}, {steps_per_epoch} steps/epoch, "
-              f"bf16={bf16}, channels_last={cl}, threads={torch.get_num_threads()}", file=sys.stderr)
-
-    def log_row(row: dict) -> None:
-        if not dd.main:
-            return
-        with open(out_dir / "metrics.csv", "a", newline="") as fh:
-            csv.DictWriter(fh, CSV_FIELDS, restval="").writerow(row)
-        if writer is not None:
-            for k, v in row.items():
-                if k not in ("kind", "epoch", "step") and v != "" and v is not None:
-                    writer.add_scalar(f"{row['kind']}/{k}", float(v), row["step"])
-
-    def checkpoint(epoch_: int, batch_: int, metrics: dict, best: bool = False) -> None:
-        rngs = dd.gather_rng()
-        if not dd.main:
-            return
-        st = {"model": model.state_dict(), "model_config": mcfg.to_dict(), "config": cfg,
-              "optimizer": opt.state_dict(), "epoch": epoch_, "batch_in_epoch": batch_, "step": step,
-              "rng": {"torch": rngs}, "meta": dataset_summary(ds), "metrics": metrics,
-              "best_val_acc": best_acc, "world_size": dd.world, "total_batch": total_batch}
-        save_checkpoint(out_dir / "last.pt", st)
-        if best:
-            save_checkpoint(out_dir / "best.pt", st)
-
-    log_every = max(1, int(tc["log_every"]))
-    budget = tc.get("time_budget_s")
-    max_steps = tc.get("max_steps")
-    epochs = int(tc["epochs"])
-    last_metrics: dict = {}
-    stopped = None
-    acc = torch.zeros(len(TERMS) + 1, dtype=torch.float64)
-    acc_n, t_log = 0, time.perf_counter()
-    model.train()
-    bar = None
-    mid_epoch = False
-    while epoch < epochs and stopped is None:
-        perm = np.random.default_rng([seed, epoch]).permutation(train_idx)
+    def _train_epoch(self) -> str | None:
+        """The remaining batches of ``self.epoch``; returns why it stopped early (None: finished).
+        A stop mid-epoch saves a checkpoint there; a stop at the epoch's end leaves ``batch_done``
+        at 0 so that :meth:`_end_epoch` validates and saves."""
+        tc, dd = self.tc, self.dd
+        perm = np.random.default_rng([self.seed, self.epoch]).permutation(self.train_idx)
+        bar = None
         if dd.main and tc.get("progress", True):
             from tqdm import tqdm
 
-            bar = tqdm(total=steps_per_epoch, initial=batch_done, desc=f"epoch {epoch + 1}/{epochs}",
-                       leave=False, dynamic_ncols=True, file=sys.stderr)
-        for b in range(batch_done, steps_per_epoch):
-            lo = b * total_batch + dd.rank * per_rank
-            x, target, labels = _to_batch(ds, perm[lo:lo + per_rank], cl,
-                                          float(tc.get("augment_mirror") or 0.0),
-                                          [seed, epoch, b, dd.rank, 17])
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                terms = net(x, target, labels)
-            opt.zero_grad(set_to_none=True)
-            terms["loss"].backward()
-            for group in opt.param_groups:
-                group["lr"] = lr_at(step)
-            opt.step()
-            step += 1
-            acc += torch.tensor([float(terms[k].detach()) for k in TERMS] + [float(terms["iou"])],
-                                dtype=torch.float64)
-            acc_n += 1
+            bar = tqdm(total=self.steps_per_epoch, initial=self.batch_done,
+                       desc=f"epoch {self.epoch + 1}/{tc['epochs']}", leave=False, dynamic_ncols=True,
+                       file=sys.stderr)
+        budget, max_steps = tc.get("time_budget_s"), tc.get("max_steps")
+        try:
+            for b in range(self.batch_done, self.steps_per_epoch):
+                lo = b * self.total_batch + dd.rank * self.per_rank
+                x, target, labels = to_batch(self.ds, perm[lo:lo + self.per_rank], self.cl,
+                                             float(tc.get("augment_mirror") or 0.0),
+                                             [self.seed, self.epoch, b, dd.rank, 17])
+                values = self._step(x, target, labels)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{values[0]:.1f}", iou=f"{values[-1]:.2f}")
+                if self.step % int(tc["log_every"]) == 0 or b == self.steps_per_epoch - 1:
+                    self._log_train()
+                over_budget = dd.any(budget is not None and time.perf_counter() - self.t_start > float(budget))
+                if over_budget or (max_steps is not None and self.step >= int(max_steps)):
+                    if b < self.steps_per_epoch - 1:  # mid-epoch: save where we are
+                        self.batch_done = b + 1
+                        self._save(self.epoch, b + 1)
+                    else:
+                        self.batch_done = 0
+                    return "time_budget_s" if over_budget else "max_steps"
+        finally:
             if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{float(terms['loss']):.1f}", iou=f"{float(terms['iou']):.2f}")
-            if step % log_every == 0 or b == steps_per_epoch - 1:
-                mean = dd.all_sum(acc.clone()) / (acc_n * dd.world)
-                now = time.perf_counter()
-                row = {"kind": "train", "epoch": epoch, "step": step,
-                       "wall_s": round(now - t_start, 3),
-                       "samples_per_s": round(acc_n * total_batch / max(now - t_log, 1e-9), 2),
-                       **{k: float(mean[i]) for i, k in enumerate(TERMS)}, "iou": float(mean[-1])}
-                log_row(row)
-                last_metrics.update(row)
-                acc.zero_()
-                acc_n, t_log = 0, now
-            over_budget = dd.any(budget is not None and time.perf_counter() - t_start > float(budget))
-            over_steps = max_steps is not None and step >= int(max_steps)
-            if over_budget or over_steps:
-                stopped = "time_budget_s" if over_budget else "max_steps"
-                if b < steps_per_epoch - 1:  # mid-epoch: save where we are and stop
-                    checkpoint(epoch, b + 1, dict(last_metrics))
-                    mid_epoch = True
-                break
-        if bar is not None:
-            bar.close()
-            bar = None
-        if mid_epoch:
-            break
-        # epoch finished: validate, checkpoint
-        v = validate(model, ds, val_idx, int(dc["val_batch_size"]), bf16, cl, dd) if len(val_idx) else {}
-        epoch += 1
-        batch_done = 0
+                bar.close()
+        self.batch_done = 0
+        return None
+
+    def _step(self, x: torch.Tensor, target: torch.Tensor, labels: dict) -> list[float]:
+        """One optimizer step; refuses (:class:`NonFiniteError`) to apply non-finite loss terms or
+        gradients. Returns the step's term values (TERMS, then IoU)."""
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            terms = self.net(x, target, labels)
+        values = [float(terms[k].detach()) for k in TERMS] + [float(terms["iou"])]
+        self.opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        bad = [k for k, v in zip(TERMS, values) if not math.isfinite(v)]
+        bad.sort(key=lambda k: k == "loss")  # the culprit terms first, then their sum
+        grads = [p.grad for p in self.model.parameters() if p.grad is not None]
+        if not bad and grads and not math.isfinite(float(torch.nn.utils.get_total_norm(grads))):
+            bad = ["gradient"]
+        if self.dd.any(bool(bad)):
+            self._non_finite(self.step + 1, bad or ["(on another rank)"], f" (epoch {self.epoch + 1})",
+                             "stopped without applying the step")
+        for group in self.opt.param_groups:
+            group["lr"] = self.lr_at(self.step)
+        self.opt.step()
+        self.step += 1
+        self.acc += torch.tensor(values, dtype=torch.float64)
+        self.acc_n += 1
+        return values
+
+    def _non_finite(self, step: int, terms: list[str], where: str, done: str) -> None:
+        if self.saved_step is not None:
+            kept = f"the last finite checkpoint is {self.out_dir / 'last.pt'} (step {self.saved_step})"
+        elif self.resume_path is not None:
+            kept = f"the last finite checkpoint is {self.resume_path} (resumed from)"
+        else:
+            kept = "no checkpoint was written by this run"
+        hint = ("bf16 autocast was on: try train.bf16=false, or a lower train.lr" if self.bf16 else
+                "try a lower train.lr or loss weights")
+        raise NonFiniteError(f"non-finite {', '.join(terms)} at step {step}{where}; {done}, {kept}; {hint}",
+                             step, terms)
+
+    def _log_train(self) -> None:
+        mean = self.dd.all_sum(self.acc.clone()) / (self.acc_n * self.dd.world)
+        now = time.perf_counter()
+        row = {"kind": "train", "epoch": self.epoch, "step": self.step, "wall_s": round(now - self.t_start, 3),
+               "samples_per_s": round(self.acc_n * self.total_batch / max(now - self.t_log, 1e-9), 2),
+               **{k: float(mean[i]) for i, k in enumerate(TERMS)}, "iou": float(mean[-1])}
+        self.log.row(row)
+        self.last_metrics.update(row)
+        self.acc.zero_()
+        self.acc_n, self.t_log = 0, now
+
+    def _end_epoch(self) -> None:
+        """Validate, count the epoch done, checkpoint (``best.pt`` too when the accuracy improved)."""
+        v = {}
+        if len(self.val_idx):
+            v = validate(self.model, self.ds, self.val_idx, int(self.dc["val_batch_size"]), self.bf16,
+                         self.cl, self.dd)
+        self.epoch += 1
+        self.batch_done = 0
         if v:
-            vrow = {"kind": "val", "epoch": epoch - 1, "step": step,
-                    "wall_s": round(time.perf_counter() - t_start, 3), **v}
-            log_row(vrow)
-            last_metrics.update(v)
-            if dd.main:
-                print(f"vfe.train: epoch {epoch}/{epochs} step {step} loss {last_metrics.get('loss', 0):.1f} "
-                      f"val MLE acc {v['val_acc']:.3f} IoU {v['val_iou']:.3f}", file=sys.stderr)
-        is_best = bool(v) and v["val_acc"] > best_acc
+            self.log.row({"kind": "val", "epoch": self.epoch - 1, "step": self.step,
+                          "wall_s": round(time.perf_counter() - self.t_start, 3), **v})
+            self.last_metrics.update(v)
+            if self.dd.main:
+                print(f"vfe.train: epoch {self.epoch}/{self.tc['epochs']} step {self.step} loss "
+                      f"{self.last_metrics.get('loss', 0):.1f} val MLE acc {v['val_acc']:.3f} IoU "
+                      f"{v['val_iou']:.3f}", file=sys.stderr)
+        is_best = bool(v) and v["val_acc"] > self.best_acc
         if is_best:
-            best_acc = v["val_acc"]
-        checkpoint(epoch, 0, dict(last_metrics), best=is_best)
-    if writer is not None:
-        writer.close()
-    return {"epoch": epoch, "step": step, "stopped": stopped, "metrics": last_metrics,
-            "checkpoint": str(out_dir / "last.pt"), "best_val_acc": best_acc,
-            "bf16": bf16, "channels_last": cl, "world_size": dd.world,
-            "wall_s": time.perf_counter() - t_start}
+            self.best_acc = v["val_acc"]
+        self._save(self.epoch, 0, best=is_best)
+
+    def _save(self, epoch: int, batch: int, best: bool = False) -> None:
+        """``last.pt`` (and ``best.pt``) of rank 0; refused with :class:`NonFiniteError` when a weight
+        is not finite (the files keep the last finite state)."""
+        rngs = self.dd.gather_rng()
+        weights = self.model.state_dict()
+        bad = nonfinite_tensors(weights)
+        if self.dd.any(bool(bad)):
+            shown = ", ".join(bad[:5]) + (f", ... ({len(bad)} in all)" if len(bad) > 5 else "")
+            self._non_finite(self.step, [f"weights ({shown})"] if bad else ["weights (on another rank)"], "",
+                             "not saved")
+        if not self.dd.main:
+            return
+        st = {"model": weights, "model_config": self.mcfg.to_dict(), "config": self.cfg,
+              "optimizer": self.opt.state_dict(), "epoch": epoch, "batch_in_epoch": batch, "step": self.step,
+              "rng": {"torch": rngs}, "meta": dataset_summary(self.ds), "metrics": dict(self.last_metrics),
+              "best_val_acc": self.best_acc, "world_size": self.dd.world, "total_batch": self.total_batch}
+        save_checkpoint(self.out_dir / "last.pt", st)
+        if best:
+            save_checkpoint(self.out_dir / "best.pt", st)
+        self.saved_step = self.step
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The CLI; expected errors (config, files, checkpoints, a non-finite run) are one line on stderr
+    in argparse style (``python -m vfe.train: error: ...``), exit code 2 (1 for a non-finite run)."""
     ap = argparse.ArgumentParser(prog="python -m vfe.train", description=__doc__.split("\n")[0])
     ap.add_argument("--config", required=True, help="YAML config (configs/vae/*.yaml)")
-    ap.add_argument("--resume", nargs="?", const=True, default=None,
-                    help="continue from train.out_dir/last.pt, or from the given checkpoint")
-    ap.add_argument("overrides", nargs="*", help="section.key=value (value parsed as YAML)")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--resume", nargs="?", const=True, default=None,
+                      help="continue from train.out_dir/last.pt, or from the given checkpoint")
+    mode.add_argument("--overwrite", action="store_true",
+                      help="replace a run already in train.out_dir (its files are removed first)")
+    ap.add_argument("overrides", nargs="*", help="section.key=value (value parsed as YAML 1.2)")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config, args.overrides)
-        summary = train(cfg, resume=args.resume)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"vfe.train: error: {err}", file=sys.stderr)
+        summary = train(cfg, resume=args.resume, overwrite=args.overwrite)
+    except NonFiniteError as err:
+        print(f"{ap.prog}: error: {err}", file=sys.stderr)
+        return 1
+    except (OSError, ValueError) as err:  # ConfigError, CheckpointError, missing files
+        print(f"{ap.prog}: error: {err}", file=sys.stderr)
         return 2
     if int(os.environ.get("RANK", "0")) == 0:
         m = summary["metrics"]
         print(f"vfe.train: done: epoch {summary['epoch']} step {summary['step']} "
               f"stopped={summary['stopped']} val_acc={m.get('val_acc', math.nan):.3f} -> "
-              f"{summary['checkpoint']}", file=sys.stderr)
+              f"{summary['checkpoint'] or 'no checkpoint written'}", file=sys.stderr)
     return 0
 
 
