@@ -1,6 +1,7 @@
 """VFE: variational feature encoding of 3D objects for probabilistic semantic SLAM.
 
-The library layer of the project (it never imports gymnasium, stable_baselines3 or vfe_env).
+The library layer of the project: it never imports gymnasium, stable_baselines3, vfe_env or agents,
+and its import graph has no circle (``tests/test_structure.py`` checks both).
 ``vfe.load_encoder()`` is the entry point of the encoder API (:mod:`vfe.api`).
 """
 

@@ -33,7 +33,9 @@ from torch import nn
 
 from vfe.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from vfe.dataset import VoxelDataset
+from vfe.fileio import write_json
 from vfe.model import FACTORS, Encoder, VFEConfig
+from vfe.protocol import centre_translation, test_samples
 
 INPUTS = ("single", "full")
 ARCHS = ("vfe", "voxnet")
@@ -133,8 +135,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     train_idx = ds.indices("train")
     if input_kind == "full":  # one full shape per (model, view): the noisy copies share it
         train_idx = train_idx[~ds.noisy[train_idx]]
-    test_idx = ds.indices("test")
-    test_idx = test_idx[~ds.noisy[test_idx]]
+    test_idx = test_samples(ds, "test")  # the samples vfe.evaluate scores the MLE on
     t0 = time.perf_counter()
     history = []
     for epoch in range(epochs):
@@ -160,8 +161,6 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
         if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
             break
     clf = LoadedClassifier(model, input_kind, ds.classes)
-    from vfe.evaluate import centre_translation
-
     centre = np.full(len(test_idx), centre_translation(ds))
     grids = ds.single_views(test_idx, centre) if input_kind == "single" else ds.full_shapes(test_idx, centre)
     acc = float((clf.predict(grids) == ds.label_class[test_idx]).mean())
@@ -171,8 +170,6 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     save_checkpoint(outp / "model.pt", {"model": model.state_dict(), "model_config": cfg.to_dict(),
                                         "kind": "softmax_classifier", "arch": arch, "input": input_kind,
                                         "meta": {"classes": ds.classes, "grid": ds.grid}, "metrics": metrics})
-    from vfe.fileio import write_json
-
     write_json(outp / "metrics.json", metrics)
     return metrics
 

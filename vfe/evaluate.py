@@ -7,7 +7,7 @@ Writes ``--out DIR/metrics.json`` (and prints it) with PNGs beside it:
 * **MLE with μ^{sC}** (``mle_sC``): the paper writes the class likelihood of (μ^{sc}, μ^{si}) with
   p_ψ(z | l^c) = p_ψ(z | l^c) p_ψ(z | l^i); for an unseen object the instance is unknown, so its
   factor enters as the uniform mixture over the class's training instances
-  (:func:`vfe.losses.instance_mixture_loglik`). Reported beside the class-factor MLE above (the
+  (:func:`vfe.model.instance_mixture_loglik`). Reported beside the class-factor MLE above (the
   API's ``classify``); skipped, with the reason, when the dataset does not hold the checkpoint's
   training instances;
 * **softmax baselines** (``--baseline NAME=CKPT``, made by ``python -m vfe.classifier``): the same
@@ -44,18 +44,9 @@ import numpy as np
 
 from vfe.dataset import VoxelDataset
 from vfe.fileio import write_json
+from vfe.protocol import centre_translation, test_samples
 
 log = logging.getLogger("vfe.evaluate")
-
-
-def test_samples(ds: VoxelDataset, split: str = "test", include_noisy: bool = False) -> np.ndarray:
-    idx = ds.indices(split)
-    return idx if include_noisy else idx[~ds.noisy[idx]]
-
-
-def centre_translation(ds: VoxelDataset) -> int:
-    k = ds.translation_max
-    return k * (2 * k + 1) + k
 
 
 def confusion_matrix(true: np.ndarray, pred: np.ndarray, n: int) -> np.ndarray:
@@ -287,7 +278,7 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         "predictions": {"sample": idx.tolist(), "mle": pred.tolist()},
     }
     # the paper's μ^{sC} = (μ^{sc}, μ^{si}) form: + the instance factor as a mixture over the class's
-    # training instances (vfe.losses.instance_mixture_loglik); reported beside, not instead of, the MLE
+    # training instances (vfe.model.instance_mixture_loglik); reported beside, not instead of, the MLE
     inst_cls, why = instance_classes(enc.meta.get("instances"), ds)
     if inst_cls is None:
         log.warning("mle_sC skipped: %s", why)
@@ -295,7 +286,7 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
     else:
         import torch
 
-        from vfe.losses import instance_mixture_loglik
+        from vfe.model import instance_mixture_loglik
 
         ll_sc = ll + instance_mixture_loglik(torch.from_numpy(code.mu["instance"]).float(),
                                              torch.from_numpy(enc.prior_means("instance")).float(),

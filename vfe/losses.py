@@ -1,12 +1,14 @@
-"""Loss terms of the VFE (section IV-B) and the Gaussian class log-likelihood of the MLE (III-B).
+"""Loss terms of the VFE (section IV-B).
 
 * :func:`kl_diag_gauss` — KL(q‖p) of diagonal Gaussians in closed form, summed over dimensions.
 * :func:`reconstruction_loss` — the paper's l^rc: Bernoulli cross-entropy with targets moved from
   {0, 1} to {-1, 2}.
 * :func:`prior_separation_loss` — L^rg, pushing prior means of different labels ≥ δ apart.
 * :func:`vfe_loss` — the total loss with config weights, every term returned separately.
-* :func:`gaussian_class_loglik` — log N(μ; μ_l, I) for every label l (used by the MLE and the SLAM
-  side).
+
+:func:`gaussian_class_loglik` and :func:`instance_mixture_loglik` (the Gaussian likelihoods under the
+prior nets, used by the MLE and the SLAM side) live beside the prior nets in :mod:`vfe.model`; they are
+re-exported here, where callers have always imported them from.
 """
 
 from __future__ import annotations
@@ -17,9 +19,10 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
-from vfe.model import FACTORS
+from vfe.model import FACTORS, gaussian_class_loglik, instance_mixture_loglik
 
-_LOG_2PI = math.log(2.0 * math.pi)
+__all__ = ["LossConfig", "bce_loss", "gaussian_class_loglik", "instance_mixture_loglik",
+           "kl_diag_gauss", "prior_separation_loss", "reconstruction_loss", "vfe_loss", "voxel_iou"]
 
 
 def kl_diag_gauss(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor | float = 0.0,
@@ -103,50 +106,6 @@ def prior_separation_loss(prior_means: torch.Tensor, delta: float) -> torch.Tens
     d = torch.sqrt(d2[off].clamp(min=1e-12))                             # safe gradient at d = 0
     gap = (delta - d).clamp(min=0.0)                                     # > 0 iff d < δ
     return gap.pow(2).sum()
-
-
-def gaussian_class_loglik(mu: torch.Tensor, prior_means: torch.Tensor) -> torch.Tensor:
-    """log N(μ; μ_l, I) for every label l: mu (N, D), prior_means (L, D) -> (N, L).
-
-    = −½‖μ − μ_l‖² − (D/2) log 2π. The MLE label is the argmax over L (eq. argmax_approximated); for
-    μ^{sC} = (μ^{sc}, μ^{si}) pass the concatenated means of both factors.
-    """
-    if mu.dim() != 2 or prior_means.dim() != 2 or mu.shape[1] != prior_means.shape[1]:
-        raise ValueError(f"mu (N, D) and prior_means (L, D) must agree in D, got {tuple(mu.shape)} and "
-                         f"{tuple(prior_means.shape)}")
-    mu = mu.float()
-    pm = prior_means.float()
-    d2 = (mu.pow(2).sum(1, keepdim=True) - 2.0 * mu @ pm.t() + pm.pow(2).sum(1)[None, :]).clamp(min=0)
-    return -0.5 * d2 - 0.5 * mu.shape[1] * _LOG_2PI
-
-
-def instance_mixture_loglik(mu_i: torch.Tensor, instance_means: torch.Tensor, instance_class: torch.Tensor,
-                            n_classes: int, chunk: int = 1024) -> torch.Tensor:
-    """log p_ψ(μ^{si} | l^c) = log (1/|I_c|) Σ_{i ∈ I_c} N(μ^{si}; μ^i, I) for every class: (N, C).
-
-    The instance part of the paper's p_ψ(z | l^c) = p_ψ(z | l^c) p_ψ(z | l^i) for an object whose
-    instance is unknown: the generative model's p(l^i | l^c) is uniform over the class's (training)
-    instances I_c, so the instance factor enters the class likelihood as that mixture. Adding it to
-    :func:`gaussian_class_loglik` of μ^{sc} gives log p_ψ(μ^{sC} | l^c), μ^{sC} = (μ^{sc}, μ^{si}).
-
-    mu_i (N, Z_i); instance_means (L_i, Z_i); instance_class (L_i,) int class of each instance, every
-    class in [0, n_classes) with at least one instance. Queries go ``chunk`` at a time (N × L_i).
-    """
-    ic = torch.as_tensor(instance_class, dtype=torch.long)
-    if ic.dim() != 1 or len(ic) != instance_means.shape[0]:
-        raise ValueError(f"instance_class must have one class per instance ({instance_means.shape[0]}), "
-                         f"got shape {tuple(ic.shape)}")
-    if len(ic) and (ic.min() < 0 or ic.max() >= n_classes):  # before bincount, which rejects negatives
-        raise ValueError(f"instance_class values must be in [0, {n_classes}), got {ic.min()}..{ic.max()}")
-    counts = torch.bincount(ic, minlength=n_classes)
-    if (counts == 0).any():
-        raise ValueError(f"classes {torch.nonzero(counts == 0).flatten().tolist()} have no instance")
-    out = []
-    for s in range(0, mu_i.shape[0], chunk):
-        ll = gaussian_class_loglik(mu_i[s:s + chunk], instance_means)          # (n, L_i)
-        out.append(torch.stack([ll[:, ic == c].logsumexp(1) for c in range(n_classes)], 1)
-                   - counts.to(ll.dtype).log()[None])
-    return torch.cat(out) if out else torch.zeros(0, n_classes)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -1,5 +1,8 @@
 """The VFE networks of Yu & Lee (sections III and IV-C): encoder q_φ(z|s°), decoder p_θ(s^f|z) and the
-prior networks f_ψ(l^ω) -> μ^ω. Pure ``nn.Module`` code, no I/O.
+prior networks f_ψ(l^ω) -> μ^ω, and the Gaussian likelihoods under those priors (Σ^ω = I) that the MLE
+classifier and the SLAM side score codes with (:func:`gaussian_class_loglik`,
+:func:`instance_mixture_loglik`). Pure ``nn.Module``/tensor code, no I/O; it imports nothing else of
+:mod:`vfe` (:mod:`vfe.losses` builds on it, never the reverse).
 
 Latent factors ω ∈ {c, i, v, t} (class, instance, viewpoint, translation); the full latent is their
 concatenation in :data:`FACTORS` order, z = (z^c, z^i, z^v, z^t), of size Z = Σ_ω Z_ω.
@@ -40,6 +43,8 @@ from torch import nn
 FACTORS: tuple[str, ...] = ("class", "instance", "viewpoint", "translation")
 
 SIGMA_MIN = 1e-4
+
+_LOG_2PI = math.log(2.0 * math.pi)
 
 
 @dataclass
@@ -311,11 +316,54 @@ class VFE(nn.Module):
         The paper's MLE uses μ^{sC} = (μ^{sc}, μ^{si}) with the landmark label l^c = (class, instance).
         For a new object at test time the instance is unknown (no instance prior exists for it), so
         the class likelihood uses the class factor only. The SLAM side can score known landmarks on
-        (class, instance) by calling :func:`vfe.losses.gaussian_class_loglik` with concatenated means.
+        (class, instance) by calling :func:`gaussian_class_loglik` with concatenated means.
         """
-        from vfe.losses import gaussian_class_loglik
-
         return gaussian_class_loglik(mu_c, self.prior_means("class"))
+
+
+# -- Gaussian likelihoods under the prior nets (Σ^ω = I) --------------------------------------------
+def gaussian_class_loglik(mu: torch.Tensor, prior_means: torch.Tensor) -> torch.Tensor:
+    """log N(μ; μ_l, I) for every label l: mu (N, D), prior_means (L, D) -> (N, L).
+
+    = −½‖μ − μ_l‖² − (D/2) log 2π. The MLE label is the argmax over L (eq. argmax_approximated); for
+    μ^{sC} = (μ^{sc}, μ^{si}) pass the concatenated means of both factors.
+    """
+    if mu.dim() != 2 or prior_means.dim() != 2 or mu.shape[1] != prior_means.shape[1]:
+        raise ValueError(f"mu (N, D) and prior_means (L, D) must agree in D, got {tuple(mu.shape)} and "
+                         f"{tuple(prior_means.shape)}")
+    mu = mu.float()
+    pm = prior_means.float()
+    d2 = (mu.pow(2).sum(1, keepdim=True) - 2.0 * mu @ pm.t() + pm.pow(2).sum(1)[None, :]).clamp(min=0)
+    return -0.5 * d2 - 0.5 * mu.shape[1] * _LOG_2PI
+
+
+def instance_mixture_loglik(mu_i: torch.Tensor, instance_means: torch.Tensor, instance_class: torch.Tensor,
+                            n_classes: int, chunk: int = 1024) -> torch.Tensor:
+    """log p_ψ(μ^{si} | l^c) = log (1/|I_c|) Σ_{i ∈ I_c} N(μ^{si}; μ^i, I) for every class: (N, C).
+
+    The instance part of the paper's p_ψ(z | l^c) = p_ψ(z | l^c) p_ψ(z | l^i) for an object whose
+    instance is unknown: the generative model's p(l^i | l^c) is uniform over the class's (training)
+    instances I_c, so the instance factor enters the class likelihood as that mixture. Adding it to
+    :func:`gaussian_class_loglik` of μ^{sc} gives log p_ψ(μ^{sC} | l^c), μ^{sC} = (μ^{sc}, μ^{si}).
+
+    mu_i (N, Z_i); instance_means (L_i, Z_i); instance_class (L_i,) int class of each instance, every
+    class in [0, n_classes) with at least one instance. Queries go ``chunk`` at a time (N × L_i).
+    """
+    ic = torch.as_tensor(instance_class, dtype=torch.long)
+    if ic.dim() != 1 or len(ic) != instance_means.shape[0]:
+        raise ValueError(f"instance_class must have one class per instance ({instance_means.shape[0]}), "
+                         f"got shape {tuple(ic.shape)}")
+    if len(ic) and (ic.min() < 0 or ic.max() >= n_classes):  # before bincount, which rejects negatives
+        raise ValueError(f"instance_class values must be in [0, {n_classes}), got {ic.min()}..{ic.max()}")
+    counts = torch.bincount(ic, minlength=n_classes)
+    if (counts == 0).any():
+        raise ValueError(f"classes {torch.nonzero(counts == 0).flatten().tolist()} have no instance")
+    out = []
+    for s in range(0, mu_i.shape[0], chunk):
+        ll = gaussian_class_loglik(mu_i[s:s + chunk], instance_means)          # (n, L_i)
+        out.append(torch.stack([ll[:, ic == c].logsumexp(1) for c in range(n_classes)], 1)
+                   - counts.to(ll.dtype).log()[None])
+    return torch.cat(out) if out else torch.zeros(0, n_classes)
 
 
 def count_parameters(module: nn.Module) -> int:
