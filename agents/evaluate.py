@@ -70,10 +70,64 @@ def make_env(kwargs: dict, render_mode: str | None = None) -> gym.Env:
 
 
 # -- agents ------------------------------------------------------------------------------------------
+class PolicyFileError(ValueError):
+    """A policy file is missing, unreadable or not a model of this env; the message names the file."""
+
+
 def load_policy(path: str | os.PathLike, device: str = "cpu"):
+    """An SB3 PPO model from ``path`` (a ``model.zip`` written by train_ppo.py), with errors that name
+    the file: missing (SB3 would look for ``model.zip.zip``), not a zip or truncated (SB3 says
+    ``AssertionError: No data found``), or its spaces not those of VFEObjectSearch-v0 (checked here
+    against :data:`EXPECTED_ACTION_SPACE` and a Dict observation; the shapes are checked against the
+    env in :func:`check_observation_space`)."""
+    import zipfile
+
     from stable_baselines3 import PPO
 
-    return PPO.load(str(path), device=device)
+    path = Path(path)
+    expected = "an SB3 PPO model.zip written by agents/train_ppo.py"
+    if not path.is_file():
+        raise FileNotFoundError(f"policy {str(path)!r}: no such file (expected {expected})")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = set(zf.namelist())
+            bad = zf.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as err:
+        raise PolicyFileError(f"policy {str(path)!r} is not a readable zip (truncated or corrupt? {err}); "
+                              f"expected {expected}") from None
+    if bad is not None:
+        raise PolicyFileError(f"policy {str(path)!r}: member {bad!r} fails its CRC check (corrupt file); "
+                              f"expected {expected}")
+    missing = {"data", "policy.pth"} - names
+    if missing:
+        # a truncated SB3 zip can still open: Python finds the end record of the torch zip nested inside
+        raise PolicyFileError(f"policy {str(path)!r} lacks the members {sorted(missing)}: truncated, corrupt or not an "
+                              f"SB3 model (expected {expected})")
+    try:
+        model = PPO.load(str(path), device=device)
+    except Exception as err:  # SB3 raises assorted errors (AssertionError, KeyError, pickle errors)
+        raise PolicyFileError(f"policy {str(path)!r} could not be loaded by stable_baselines3.PPO "
+                              f"({type(err).__name__}: {err}); expected {expected}") from err
+    check_policy_spaces(path, model)
+    return model
+
+
+#: the action space of VFEObjectSearch-v0 (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT)
+EXPECTED_ACTION_SPACE = gym.spaces.Discrete(4)
+
+
+def check_policy_spaces(path, model) -> None:
+    """Refuse, naming the file, a policy whose action space is not ``Discrete(4)`` or whose
+    observation space is not a Dict with the env's keys (e.g. a CartPole policy), before any episode."""
+    act = getattr(model, "action_space", None)
+    obs = getattr(model, "observation_space", None)
+    if act != EXPECTED_ACTION_SPACE:
+        raise PolicyFileError(f"policy {str(path)!r} acts in {act}, VFEObjectSearch-v0 expects "
+                              f"{EXPECTED_ACTION_SPACE}: is it a policy of another env?")
+    keys = {"target", "landmark_position", "landmark_mask"}
+    if not isinstance(obs, gym.spaces.Dict) or not keys <= set(obs.spaces):
+        raise PolicyFileError(f"policy {str(path)!r} observes {obs}, VFEObjectSearch-v0 gives a Dict with keys "
+                              f"'target', 'landmark_position', 'landmark_mask', ...: is it a policy of another env?")
 
 
 def run_config_of(policy_path: str | os.PathLike) -> dict:
@@ -183,11 +237,16 @@ def summarise(episodes: list[dict], level: float = 0.95) -> dict:
 
 def check_observation_space(name: str, agent, env: gym.Env) -> None:
     """A clear error when a policy was trained on observations of other shapes than ``env`` gives
-    (other features, slots or camera), instead of SB3's shape error deep inside ``predict``."""
+    (other features, slots or camera), or acts in another action space, instead of SB3's shape
+    error deep inside ``predict``."""
     space = getattr(agent, "observation_space", None)
-    if space is None or not hasattr(space, "spaces"):
+    if space is None or not hasattr(agent, "policy"):
         return
     env_space = env.observation_space
+    if getattr(agent, "action_space", env.action_space) != env.action_space:
+        raise ValueError(f"policy {name!r} acts in {agent.action_space}, this env in {env.action_space}")
+    if not hasattr(space, "spaces"):
+        raise ValueError(f"policy {name!r} observes {space}, this env gives a Dict {sorted(env_space.spaces)}")
     for k, sub in space.spaces.items():
         if k not in env_space.spaces:
             raise ValueError(f"policy {name!r}: its observation {k!r} is not in this env's observations "
@@ -385,6 +444,13 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if not args.policy and not args.baseline:
         ap.error("give at least one --policy or --baseline")
+    try:
+        _main(args)
+    except (PolicyFileError, FileNotFoundError) as err:  # expected user errors: one line, no traceback
+        sys.exit(f"evaluate.py: error: {err}")
+
+
+def _main(args) -> None:
     run_cfg = run_config_of(args.policy[0]) if args.policy else {}
     deterministic = args.deterministic
     if deterministic is None:  # as the run was evaluated during training (default: deterministic)

@@ -107,17 +107,20 @@ def test_baselines_predict_shapes_and_heuristic_rules():
     assert STOP not in acts and any(a in (2, 3) for a in acts[1:])
 
 
-def _run(args, timeout=120):
+HANG_GUARD_S = 900  # only against a hang: the CLIs take seconds, but a loaded 2-core machine is slow
+
+
+def _run(args, timeout=HANG_GUARD_S):
     proc = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, f"{args[0]} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     return proc.stdout + proc.stderr
 
 
 @pytest.mark.slow
-def test_train_resume_and_evaluate_cli(tiny_checkpoint, tmp_path):
+def test_train_resume_and_evaluate_cli(tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "ppo"
     tiny = [f"env.checkpoint={tiny_checkpoint}", "env.room_size=[3.0, 3.0]", "env.n_objects=2", "env.max_steps=20",
-            "ppo.n_steps=64", "ppo.batch_size=32", "ppo.n_epochs=2", "eval.episodes=2", "eval.freq=128",
+            "ppo.n_steps=64", "ppo.batch_size=32", "ppo.n_epochs=2", "eval.episodes=1", "eval.freq=128",
             "checkpoint.freq=64", "progress_bar=false", "env.robot={image_width: 64, image_height: 48}"]
     _run(["agents/train_ppo.py", "total_timesteps=128", *tiny, "--n-envs", "1", "--seed", "3", "--out", str(out)])
     for name in ("model.zip", "config.yaml", "learning_curve.png", "evals.json", "train_episodes.csv",
@@ -170,8 +173,12 @@ def test_train_resume_and_evaluate_cli(tiny_checkpoint, tmp_path):
     (short / "model.zip").write_bytes((out / "model.zip").read_bytes())
     (short / "config.yaml").write_text(yaml.safe_dump({**cfg, "env": {**cfg["env"], "max_steps": 6}}))
     ev2 = tmp_path / "eval2"
-    log = _run(["agents/evaluate.py", "--policy", str(out / "model.zip"), "--policy", str(short / "model.zip"),
-                "--episodes", "2", "--seed", "5", "--out", str(ev2)])
+    from agents import evaluate
+
+    # in-process from here on (the CLI itself ran above): saves a torch + SB3 start per call
+    evaluate.main(["--policy", str(out / "model.zip"), "--policy", str(short / "model.zip"),
+                   "--episodes", "2", "--seed", "5", "--out", str(ev2)])
+    log = capsys.readouterr().err
     assert "ppo_short: evaluated in its own run's env (differs from the first policy's in ['max_steps'])" in log
     res2 = json.loads((ev2 / "results.json").read_text())
     assert res2["meta"]["env"]["max_steps"] == 20 and res2["meta"]["agent_env"]["ppo_short"]["max_steps"] == 6
@@ -179,10 +186,8 @@ def test_train_resume_and_evaluate_cli(tiny_checkpoint, tmp_path):
     assert [e["target_class"] for e in res2["results"]["ppo_short"]["episodes"]] == targets["ppo"]
     # a policy trained on other features (another observation shape) in this env: a clear error
     (short / "config.yaml").write_text(yaml.safe_dump({**cfg, "env": {**cfg["env"], "features": "geometry"}}))
-    proc = subprocess.run([sys.executable, "agents/evaluate.py", "--policy", str(short / "model.zip"), "--episodes",
-                           "1", "--out", str(tmp_path / "eval3")],
-                          cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "policy 'ppo_short': observation 'landmark_" in proc.stderr, proc.stderr[-2000:]
+    with pytest.raises(ValueError, match="policy 'ppo_short': observation 'landmark_"):
+        evaluate.main(["--policy", str(short / "model.zip"), "--episodes", "1", "--out", str(tmp_path / "eval3")])
 
 
 def test_paired_differences_by_hand():
@@ -256,3 +261,29 @@ def test_policy_without_new_observation_keys_still_plays(tiny_checkpoint):
         run_episode(newer, old_env, seed=1)
     old_env.close()
     new_env.close()
+
+
+def test_evaluate_refuses_bad_policy_files_naming_them(tmp_path, capsys):
+    """A missing policy, a truncated zip and a policy of another env: one clear line naming the file."""
+    from stable_baselines3 import PPO
+
+    from agents import evaluate
+
+    def fails(path, *match):
+        with pytest.raises(SystemExit) as err:
+            evaluate.main(["--policy", str(path), "--episodes", "1", "--out", str(tmp_path / "out")])
+        msg = str(err.value.code)
+        assert msg.startswith("evaluate.py: error: ") and str(path) in msg and ".zip.zip" not in msg, msg
+        for m in match:
+            assert m in msg, msg
+        assert not (tmp_path / "out").exists()  # nothing written
+
+    fails(tmp_path / "model.zip", "no such file", "expected an SB3 PPO model.zip")
+    cartpole = PPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, seed=0, device="cpu")
+    cartpole.save(tmp_path / "cartpole.zip")
+    fails(tmp_path / "cartpole.zip", "Discrete(4)", "another env")
+    data = (tmp_path / "cartpole.zip").read_bytes()
+    (tmp_path / "cut.zip").write_bytes(data[: len(data) // 2])
+    fails(tmp_path / "cut.zip", "truncated")
+    (tmp_path / "empty.zip").write_bytes(b"")
+    fails(tmp_path / "empty.zip", "not a readable zip")

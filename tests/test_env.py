@@ -199,3 +199,129 @@ def test_action_history_observation(make):
     assert obs["collided"][0] == 0 and obs["last_action"][TURN_RIGHT] == 1
     off = make(include_action_history=False)
     assert "last_action" not in off.observation_space.spaces and "last_action" not in off.reset(seed=0)[0]
+
+
+# -- hardening (issue 15): argument validation, capacity, closing, the registered step limit, bad meshes ----
+@pytest.mark.parametrize("kw, name", [
+    ({"success_distance": -1}, "success_distance"), ({"success_distance": float("nan")}, "success_distance"),
+    ({"room_size": (float("nan"), 6.0)}, r"room_size\[0\]"), ({"room_size": (1e6, 1e6)}, r"room_size\[0\]"),
+    ({"room_size": (6.0,)}, "room_size"), ({"n_objects": 2.5}, "n_objects"), ({"n_objects": 0}, "n_objects"),
+    ({"max_steps": 0}, "max_steps"), ({"step_penalty": float("inf")}, "step_penalty"),
+    ({"loglik_clip": 0}, "loglik_clip"), ({"placement_clearance": -0.1}, "placement_clearance"),
+    ({"n_slots": True}, "n_slots"), ({"depth_obs_size": (0, 32)}, r"depth_obs_size\[0\]"),
+    ({"robot": {"radius": float("nan")}}, "robot.radius"), ({"robot": {"depth_min": 7.0}}, "robot.depth_min"),
+    ({"robot": {"odometry_noise": (0.01, -1, 0.0)}}, r"robot.odometry_noise\[1\]"),
+    ({"robot": {"wheels": 3}}, "robot: .*wheels"), ({"placement": "tight"}, "placement"),
+])
+def test_bad_numeric_arguments_are_refused_at_construction(kw, name):
+    with pytest.raises(ValueError, match=name) as err:
+        gym.make(vfe_env.ENV_ID, features="geometry", **kw)
+    if "room_size" in kw and len(kw["room_size"]) == 2:
+        assert "[2, 20]" in str(err.value)  # the valid range is stated
+
+
+def test_n_objects_beyond_the_room_is_refused_and_placement_is_bounded(make):
+    import time
+
+    with pytest.raises(ValueError, match=r"n_objects=1000 cannot fit.*holds at most 193"):
+        gym.make(vfe_env.ENV_ID, features="geometry", n_objects=1000)
+    # within the area bound but far more than fit: "all" names how many fitted, fast
+    env = make(features="geometry", n_objects=60, placement="all")
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match=r"n_objects=60 do not fit.*the best placed \d+ before"):
+        env.reset(seed=0)
+    assert time.perf_counter() - t0 < 600  # a hang guard only (~1 s here; n_objects=1000 took 24 s before)
+    # "best_effort" (default) leaves objects out, says so once and counts them in info
+    env = make(features="geometry", n_objects=60)
+    with pytest.warns(UserWarning, match="n_objects=60 is a maximum"):
+        _, info = env.reset(seed=0)
+    assert info["n_objects_placed"] == len(env.unwrapped.room.objects) < 60
+    # "all" with a count that fits places exactly that many
+    env = make(features="geometry", n_objects=5, placement="all")
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        assert info["n_objects_placed"] == 5
+
+
+def test_closed_env_reopens_on_reset_and_refuses_step(make):
+    env = make(features="geometry", max_steps=10)
+    obs0, _ = env.reset(seed=4)
+    env.close()
+    with pytest.raises(RuntimeError, match="is closed.*call reset"):
+        env.unwrapped.step(1)
+    env.close()  # idempotent
+    obs1, _ = env.reset(seed=4)  # a new PyBullet client, the same episode
+    for k in obs0:
+        np.testing.assert_array_equal(obs0[k], obs1[k], err_msg=k)
+    env.step(1)
+    fresh = vfe_env.VFEObjectSearchEnv(features="geometry")
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step"):
+        fresh.step(1)
+    fresh.close()
+
+
+def test_registered_step_limit_matches_the_env_budget(make):
+    from gymnasium.wrappers import TimeAwareObservation
+
+    assert make(features="geometry").spec.max_episode_steps == 500
+    env = make(features="geometry", max_steps=7)
+    assert env.spec.max_episode_steps == 7
+    # TimeAwareObservation refused the env before (spec.max_episode_steps was None)
+    tenv = TimeAwareObservation(env, flatten=False, normalize_time=True)
+    obs, _ = tenv.reset(seed=0)
+    assert "time" in obs
+    for t in range(1, 8):
+        obs, _, term, trunc, info = tenv.step(TURN_LEFT)
+        assert trunc == (t == 7) and not term and info["steps"] == t
+    assert obs["time"][0] == pytest.approx(1.0)  # normalised by the budget that applied
+    # max_steps beyond the default is not cut at 500 by a second TimeLimit
+    long = make(features="geometry", max_steps=600)
+    long.reset(seed=0)
+    assert long.spec.max_episode_steps == 600
+    u = long.unwrapped
+    u._steps = 499
+    assert not long.step(TURN_LEFT)[3]
+
+
+def _copy_modelnet_subset(src, dst, per_class=2):
+    import shutil
+
+    for cls in ("bed", "chair"):
+        files = sorted((src / cls / "train").glob("*.off"))[:per_class]
+        (dst / cls / "train").mkdir(parents=True)
+        for f in files:
+            shutil.copy(f, dst / cls / "train" / f.name)
+    return dst
+
+
+def test_bad_mesh_under_modelnet_root_fails_at_construction_or_is_skipped(make, modelnet_root, tmp_path, caplog):
+    root = _copy_modelnet_subset(modelnet_root, tmp_path / "mn")
+    bad = root / "chair" / "train" / "chair_9999.off"
+    bad.write_text("OFF\n8 12 0\n0 0 0\n1 1 1\n")  # truncated
+    kw = dict(modelnet_root=str(root), classes=("bed", "chair"), features="geometry")
+    with pytest.raises(ValueError, match=r"chair_9999\.off.*header promises 8 vertices.*skip_bad_meshes"):
+        vfe_env.VFEObjectSearchEnv(**kw)
+    env = make(**kw, skip_bad_meshes=True)
+    assert "chair_9999" in caplog.text and "skipping bad mesh" in caplog.text
+    assert [it.name for it in env.unwrapped._items["chair"]] == sorted(
+        f.stem for f in (root / "chair" / "train").glob("chair_0*.off"))
+    env.reset(seed=0)
+    # a file whose header passes but whose numbers do not: found by mesh_check="full" at construction
+    bad.write_text("OFF\n3 1 0\n0 0 0\nnan 1 1\n1 0 0\n3 0 1 2\n")
+    with pytest.raises(ValueError, match=r"chair_9999\.off.*finite"):
+        vfe_env.VFEObjectSearchEnv(**kw, mesh_check="full")
+    # ... and, with the cheap header check, at the reset that draws it: skipped when asked
+    env = vfe_env.VFEObjectSearchEnv(**kw, skip_bad_meshes=True, n_objects=3)
+    assert "chair_9999" in [it.name for it in env._items["chair"]]  # passed the header check
+    caplog.clear()
+    for seed in range(6):
+        env.reset(seed=seed)
+        assert all(o.name != "chair_9999" for o in env.room.objects)
+    assert "chair_9999" not in [it.name for it in env._items["chair"]]  # drawn, failed to load, left out
+    assert "skipping bad mesh" in caplog.text and "chair_9999" in caplog.text
+    env.close()
+    strict = vfe_env.VFEObjectSearchEnv(**kw, n_objects=3)
+    with pytest.raises(ValueError, match=r"chair_9999\.off.*skip_bad_meshes"):
+        for seed in range(6):
+            strict.reset(seed=seed)
+    strict.close()

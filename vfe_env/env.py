@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -16,8 +19,75 @@ from vfe.render import render_rgbd
 from vfe.slam import EMConfig, SemanticEMMapper
 from vfe.slam.geometry import world_to_robot
 from vfe_env.perception import FEATURE_MODES, Perception
-from vfe_env.robot import ACTION_NAMES, STOP, RobotConfig, camera_pose, motion, noisy_odometry, wrap
+from vfe_env.robot import (
+    ACTION_NAMES,
+    STOP,
+    RobotConfig,
+    camera_pose,
+    check_int,
+    check_real,
+    motion,
+    noisy_odometry,
+    wrap,
+)
 from vfe_env.scene import Room
+
+log = logging.getLogger(__name__)
+
+#: the valid room side range (m): below 2 m no furniture fits beside the robot; above 20 m the
+#: observation boxes (positions and pose within ±20 m) would clip
+ROOM_SIDE_RANGE = (2.0, 20.0)
+#: hard cap of ``n_objects`` whatever the room (a bound for placement time)
+MAX_OBJECTS = 200
+#: room layouts drawn per reset before giving up ("all": every object placed; "best_effort": as before)
+MAX_LAYOUTS = {"all": 100, "best_effort": 20}
+PLACEMENTS = tuple(MAX_LAYOUTS)
+MESH_CHECKS = ("header", "full")
+
+
+def object_capacity(room_size, clearance: float) -> int:
+    """An upper bound on the objects a room can hold with ``placement_clearance`` = ``clearance``.
+
+    Placement keeps every footprint ``clearance`` away from the walls and from the other
+    footprints, so the footprints grown by ``clearance``/2 are disjoint discs-or-larger inside the
+    room shrunk by ``clearance``/2: at most (W − c)(D − c) / (π c² / 4) of them (capped at
+    :data:`MAX_OBJECTS`). It ignores the footprints' own area, so real rooms hold far fewer
+    (a 6 × 6 m room with c = 0.45 m: bound 193, about 15-20 fit); :meth:`VFEObjectSearchEnv.reset`
+    reports the number that did fit when a layout fails.
+    """
+    w, d = room_size
+    c = float(clearance)
+    if c <= 0:
+        return MAX_OBJECTS
+    return max(1, min(MAX_OBJECTS, int((w - c) * (d - c) / (math.pi * c * c / 4.0))))
+
+
+def check_off_header(path: str | Path) -> None:
+    """A cheap check of an OFF file (about 0.1 ms per ModelNet file against 9 ms for a full load):
+    readable UTF-8 text, an ``OFF`` header with ``n_vertices n_faces`` counts > 0, and at least as
+    many data lines as the counts promise. Raises :class:`vfe.meshes.modelnet.MeshFileError` naming
+    the file. Bad numbers inside the lines are only found by a full load (``mesh_check="full"``)."""
+    from vfe.meshes.modelnet import _COUNTS, MeshFileError, _data_lines
+
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8", errors="strict")
+    except (OSError, UnicodeDecodeError) as err:
+        raise MeshFileError(f"{path}: cannot read as text OFF ({err})") from None
+    lines = _data_lines(text) if "#" in text else (ln for ln in (x.strip() for x in text.splitlines()) if ln)
+    head = next(lines, None)
+    if head is None or not head.startswith("OFF"):
+        raise MeshFileError(f"{path}: expected an 'OFF' header, got {head!r}")
+    counts = head[3:].strip() or next(lines, "")
+    m = _COUNTS.match(counts)
+    if not m:
+        raise MeshFileError(f"{path}: expected 'n_vertices n_faces [n_edges]' after OFF, got {counts!r}")
+    nv, nf = int(m.group(1)), int(m.group(2))
+    if nv < 3 or nf < 1:
+        raise MeshFileError(f"{path}: header promises {nv} vertices and {nf} faces (need >= 3 and >= 1)")
+    n_body = sum(1 for _ in lines)
+    if n_body < nv + nf:
+        raise MeshFileError(f"{path}: header promises {nv} vertices and {nf} faces, file has {n_body} data lines")
 
 _ENCODERS: dict = {}  # one encoder per process and checkpoint: loaded once, not per reset
 
@@ -64,22 +134,81 @@ class EnvConfig:
     semantic_views: str = "complete"  # "complete": class evidence only from whole, unoccluded views; "all"
     loglik_clip: float = 30.0
     placement_clearance: float = 0.45
+    # "best_effort" (default): n_objects is a maximum: an object that does not fit in 50 tries is left
+    # out (info["n_objects_placed"] counts those placed; a warning says so once per env). The rule
+    # every shipped policy and result was made with: in the Quickstart's 3.5 m room only 27 % of
+    # layouts hold all 3 objects. "all": exactly n_objects (a layout where one does not fit is redrawn,
+    # keeping the target class; reset raises, naming n_objects and how many fitted, after
+    # MAX_LAYOUTS["all"] failed layouts; infeasible for 15 % of the Quickstart's seeds: bed or sofa
+    # targets leave no room for two more objects and a start 1 m away)
+    placement: str = "best_effort"
+    # meshes under modelnet_root are checked at construction: "header" (the OFF header and line
+    # count of every file, ~0.4 s for the 3,928 train files of modelnet10-dev) or "full" (load each
+    # once: ~35 s for them); a file that fails a later full load at reset is treated the same way
+    mesh_check: str = "header"
+    skip_bad_meshes: bool = False  # True: log bad meshes and leave them out instead of raising
     robot: RobotConfig = field(default_factory=RobotConfig)
     mapper: EMConfig = field(default_factory=EMConfig)
 
     def __post_init__(self):
+        """Refuse bad arguments at construction with an error naming the argument and its valid range."""
         if self.features not in FEATURE_MODES:
             raise ValueError(f"features must be one of {FEATURE_MODES}, got {self.features!r}")
         if self.split not in ("train", "eval"):
             raise ValueError(f"split must be 'train' or 'eval', got {self.split!r}")
-        if self.n_objects < 1:
-            raise ValueError(f"n_objects must be >= 1, got {self.n_objects}")
-        if self.n_slots < 1:
-            raise ValueError(f"n_slots must be >= 1, got {self.n_slots}")
+        if self.semantic_views not in ("complete", "all"):
+            raise ValueError(f"semantic_views must be 'complete' or 'all', got {self.semantic_views!r}")
+        if self.placement not in PLACEMENTS:
+            raise ValueError(f"placement must be one of {PLACEMENTS}, got {self.placement!r}")
+        if self.mesh_check not in MESH_CHECKS:
+            raise ValueError(f"mesh_check must be one of {MESH_CHECKS}, got {self.mesh_check!r}")
+        for name in ("include_depth", "include_action_history", "skip_bad_meshes"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if isinstance(self.classes, str) or not self.classes or len(set(self.classes)) != len(self.classes):
+            raise ValueError(f"classes must be a non-empty sequence of distinct class names, got {self.classes!r}")
+        self.classes = tuple(self.classes)
+        self.room_size = self._pair("room_size", self.room_size, lambda n, v: check_real(n, v, *ROOM_SIDE_RANGE))
+        self.depth_obs_size = self._pair("depth_obs_size", self.depth_obs_size, lambda n, v: check_int(n, v, 1, 1024))
+        check_real("placement_clearance", self.placement_clearance, 0.0, 2.0)
+        cap = object_capacity(self.room_size, self.placement_clearance)
+        if isinstance(self.n_objects, int) and not isinstance(self.n_objects, bool) and self.n_objects > cap:
+            w, d = self.room_size
+            raise ValueError(f"n_objects={self.n_objects} cannot fit: a {w:g} x {d:g} m "
+                             f"room with placement_clearance={self.placement_clearance:g} m holds at most {cap} "
+                             f"objects (an upper bound; far fewer fit in practice); valid: 1..{cap}")
+        check_int("n_objects", self.n_objects, 1, cap)
+        check_int("procedural_per_class", self.procedural_per_class, 1, 100_000)
+        check_int("procedural_test_per_class", self.procedural_test_per_class, 1, 100_000)
+        if self.torch_threads is not None:
+            check_int("torch_threads", self.torch_threads, 1, 1024)
+        check_int("n_slots", self.n_slots, 1, 256)
+        check_int("max_steps", self.max_steps, 1, 10**7)
+        check_int("min_pixels", self.min_pixels, 1, 10**7)
+        check_real("success_distance", self.success_distance, 0.0, max(self.room_size), lo_open=True)
+        for name in ("success_reward", "step_penalty", "shaping_weight", "collision_penalty"):
+            check_real(name, getattr(self, name), 0.0, 1e6)
+        check_real("loglik_clip", self.loglik_clip, 0.0, 1e4, lo_open=True)
         if isinstance(self.robot, dict):
-            self.robot = RobotConfig(**self.robot)
+            try:
+                self.robot = RobotConfig(**self.robot)
+            except TypeError as err:
+                raise ValueError(f"robot: {err}; valid keys: {sorted(RobotConfig.__dataclass_fields__)}") from None
+        if not isinstance(self.robot, RobotConfig):
+            raise ValueError(f"robot must be a dict of RobotConfig fields, got {self.robot!r}")
         if isinstance(self.mapper, dict):
-            self.mapper = EMConfig(**self.mapper)
+            try:
+                self.mapper = EMConfig(**self.mapper)
+            except TypeError as err:
+                raise ValueError(f"mapper: {err}; valid keys: {sorted(EMConfig.__dataclass_fields__)}") from None
+        if not isinstance(self.mapper, EMConfig):
+            raise ValueError(f"mapper must be a dict of vfe.slam.EMConfig fields, got {self.mapper!r}")
+
+    @staticmethod
+    def _pair(name: str, value, check) -> tuple:
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+            raise ValueError(f"{name} must be two numbers, got {value!r}")
+        return tuple(check(f"{name}[{i}]", v) for i, v in enumerate(value))
 
 
 class VFEObjectSearchEnv(gym.Env):
@@ -148,8 +277,27 @@ class VFEObjectSearchEnv(gym.Env):
     their non-overlapping placements and yaws, and the robot's start pose (free, with the goal
     reachable and at least 1 m beyond the success distance).
 
+    ``n_objects`` above :func:`object_capacity` (an area bound) is refused at construction. With
+    ``placement="best_effort"`` (default) it is a maximum: an object that does not fit in 50 tries
+    is left out, ``info["n_objects_placed"]`` counts those placed and a warning says so once per
+    env. ``placement="all"`` places every one of them: a layout where one does not fit is redrawn
+    with the same target class (so the other objects lean towards the smaller classes in a crowded
+    room), and after 100 failed layouts ``reset`` raises an error naming ``n_objects`` and the most
+    that fitted. Placement is bounded: at most 20 (100) layouts of n_objects × 50 tries.
+
     ## Episode End
-    Terminated when the agent calls STOP (success or not); truncated after ``max_steps`` (500).
+    Terminated when the agent calls STOP (success or not); truncated after ``max_steps`` (500):
+    ``truncated`` is True at step ``max_steps`` even if that step also terminates, as
+    :class:`gymnasium.wrappers.TimeLimit` does. ``gym.make`` wraps the env in a ``TimeLimit`` of
+    ``max_steps``, so ``env.spec.max_episode_steps`` is the step budget that applies and
+    spec-reading wrappers (``TimeAwareObservation``) work; change the budget with
+    ``gym.make(..., max_steps=N)`` (Gymnasium's ``max_episode_steps=M`` adds a second limit that can
+    only shorten it).
+
+    ## Closing
+    ``close()`` releases the PyBullet client; a later ``reset()`` opens a new one (the env is then
+    as good as new: the same seed gives the same episode), while ``step()`` or ``render()`` on a
+    closed env raise ``RuntimeError("... is closed ...")``.
 
     ## Arguments
     Any field of :class:`EnvConfig`, e.g. ``features``, ``split``, ``modelnet_root``, ``n_objects``,
@@ -181,8 +329,8 @@ class VFEObjectSearchEnv(gym.Env):
         cfg = self.cfg
         self.classes = list(cfg.classes)
         self.n_classes = len(self.classes)
-        self._items = self._mesh_items()
         self._meshes: dict[str, object] = {}
+        self._items = self._mesh_items()
 
         if cfg.torch_threads is not None:
             import torch
@@ -206,8 +354,8 @@ class VFEObjectSearchEnv(gym.Env):
                              sensor_fov=cfg.mapper.sensor_fov or math.radians(self.camera.fov_x))
         self.mapper = SemanticEMMapper(mapper_cfg)
 
-        self.client = p.connect(p.DIRECT)
-        self.room = Room(self.client, cfg.room_size, robot_radius=cfg.robot.radius)
+        self.client = None
+        self._open()
 
         k, c, z = cfg.n_slots, self.n_classes, self.feature_dim
         box = lambda lo, hi, shape: spaces.Box(lo, hi, shape=shape, dtype=np.float32)
@@ -230,7 +378,20 @@ class VFEObjectSearchEnv(gym.Env):
         self.action_space = spaces.Discrete(4)
         self._rgb = None
         self._last_action, self._collided = None, False
+        self._steps = None  # None until the first reset
+        self._warned_placement = False
         self.timings: dict[str, float] = {}
+
+    def _open(self) -> None:
+        """Connect a PyBullet client and build the room's shell in it (at construction, and at the
+        first reset after ``close()``)."""
+        self.client = p.connect(p.DIRECT)
+        self.room = Room(self.client, self.cfg.room_size, robot_radius=self.cfg.robot.radius)
+
+    def _check_open(self, what: str) -> None:
+        if self.client is None:
+            raise RuntimeError(f"VFEObjectSearch-v0 is closed: {what}() needs its PyBullet client; "
+                               f"call reset() to reopen it")
 
     # -- objects ---------------------------------------------------------------------------------------
     def _mesh_items(self):
@@ -246,10 +407,35 @@ class VFEObjectSearchEnv(gym.Env):
 
             all_items = modelnet_items(cfg.modelnet_root, classes=list(self.classes), splits=(split,))
         by_class = {c: [it for it in all_items if it.class_name == c and it.split == split] for c in self.classes}
+        if cfg.modelnet_root is not None:
+            by_class = {c: [it for it in pool if self._validate(it)] for c, pool in by_class.items()}
         empty = [c for c, v in by_class.items() if not v]
         if empty:
-            raise ValueError(f"no {split} models of classes {empty} in the mesh source")
+            raise ValueError(f"no {split} models of classes {empty} in the mesh source"
+                             + (" (after skipping bad meshes)" if cfg.modelnet_root is not None else ""))
         return by_class
+
+    def _bad_mesh(self, item, err: Exception) -> None:
+        """Log a bad mesh when ``skip_bad_meshes``; otherwise raise an error naming the file."""
+        if not self.cfg.skip_bad_meshes:
+            raise type(err)(f"{err} (mesh of VFEObjectSearch-v0's modelnet_root; pass skip_bad_meshes=True "
+                            f"to leave bad meshes out)") from err
+        log.warning("VFEObjectSearch-v0: skipping bad mesh %s: %s", item.path, err)
+
+    def _validate(self, item) -> bool:
+        """True if ``item``'s file passes ``mesh_check``; False (logged) for a bad one with
+        ``skip_bad_meshes``, else the error naming the file."""
+        from vfe.meshes.modelnet import MeshFileError
+
+        try:
+            if self.cfg.mesh_check == "full":
+                self._meshes[item.name] = item.load()
+            else:
+                check_off_header(item.path)
+        except (MeshFileError, ValueError) as err:
+            self._bad_mesh(item, err)
+            return False
+        return True
 
     def _mesh(self, item):
         if item.name not in self._meshes:
@@ -259,13 +445,41 @@ class VFEObjectSearchEnv(gym.Env):
     # -- gymnasium API ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        if self.client is None:  # closed: reopen (a new PyBullet client; cached meshes are kept)
+            self._open()
+        cfg = self.cfg
         rng = self.np_random
-        for _ in range(20):
-            if self._populate(rng):
-                break
+        keep_target = cfg.placement == "all"
+        target, most, tries = None, 0, MAX_LAYOUTS[cfg.placement]
+        for _ in range(tries):
+            placed = self._populate(rng, target)
+            if placed == cfg.n_objects or (placed > 0 and not keep_target):
+                if self._place_robot(rng):
+                    break
+            most = max(most, placed)
+            if keep_target:
+                target = self.target
         else:
-            raise RuntimeError("could not lay out a room with a reachable target in 20 tries; "
-                               "use fewer objects or a larger room")
+            w, d = cfg.room_size
+            if most == 0 and keep_target:
+                raise RuntimeError(f"the target class {self.classes[self.target]!r} did not fit in {tries} layouts "
+                                   f"of the {w:g} x {d:g} m room (placement_clearance={cfg.placement_clearance:g} "
+                                   f"m); use a larger room or a smaller placement_clearance")
+            if most < cfg.n_objects and keep_target:
+                raise RuntimeError(f"n_objects={cfg.n_objects} do not fit (placement='all'): in {tries} layouts of the "
+                                   f"{w:g} x {d:g} m room (placement_clearance={cfg.placement_clearance:g} m) the "
+                                   f"best placed {most} before one did not fit; use n_objects <= {max(most, 1)}, a "
+                                   f"larger room or placement='best_effort'")
+            raise RuntimeError(f"could not lay out the {w:g} x {d:g} m room with a reachable target in {tries} "
+                               f"tries (n_objects={cfg.n_objects}, success_distance={cfg.success_distance:g}); "
+                               f"use fewer objects or a larger room")
+        placed = len(self.room.objects)
+        if placed < cfg.n_objects and not self._warned_placement:
+            self._warned_placement = True
+            # one message per n_objects, so Python's default filter shows it once per process
+            warnings.warn(f"VFEObjectSearch-v0: n_objects={cfg.n_objects} is a maximum with placement='best_effort': "
+                          f"objects that do not fit are left out (info['n_objects_placed'] counts those placed); "
+                          f"pass placement='all' to require every object", stacklevel=2)
         self._steps = 0
         self._path_length = 0.0
         self._path = [self._pose[:2].copy()]
@@ -278,16 +492,23 @@ class VFEObjectSearchEnv(gym.Env):
         self._perceive(np.zeros(3))
         return self._observation(), self._info(reward_terms={}, collided=False)
 
-    def _populate(self, rng) -> bool:
+    def _populate(self, rng, target: int | None = None) -> int:
+        """Lay out the room's objects, the target class first (``target``, or drawn when None);
+        returns how many were placed: 0 when the target itself does not fit, fewer than
+        ``n_objects`` when one did not fit in 50 tries (``placement="all"`` stops there; with
+        "best_effort" it goes on without that object). At most n_objects × 50 placement tries."""
         cfg = self.cfg
         self.room.clear_objects()
-        self.target = int(rng.integers(self.n_classes))
+        self.target = int(rng.integers(self.n_classes)) if target is None else int(target)
         classes = [self.target] + [int(rng.integers(self.n_classes)) for _ in range(cfg.n_objects - 1)]
         w, d = self.room.size
         for n, cls in enumerate(classes):
             pool = self._items[self.classes[cls]]
             item = pool[int(rng.integers(len(pool)))]
-            mesh = self._mesh(item)
+            mesh = self._load_for_layout(item, pool)
+            if mesh is None:  # a bad mesh, left out (skip_bad_meshes): redraw the layout
+                self.room.refresh_free()
+                return 0
             lo, hi = mesh.bounds
             half = 0.5 * (hi[:2] - lo[:2])
             for _ in range(50):
@@ -297,11 +518,41 @@ class VFEObjectSearchEnv(gym.Env):
                 corners = np.array([[half[0], half[1]], [-half[0], half[1]], [-half[0], -half[1]],
                                     [half[0], -half[1]]]) @ np.array([[c, -s], [s, c]]).T + pos
                 if self.room.can_place(corners, cfg.placement_clearance):
-                    self.room.add_object(mesh, self.classes[cls], cls, item.name, pos, yaw, colour_index=cls)
+                    self._add(item, mesh, cls, pos, yaw)
                     break
             else:
-                if n == 0:
-                    return False  # the target itself does not fit
+                if n == 0 or cfg.placement == "all":
+                    self.room.refresh_free()
+                    return n  # the target itself (n = 0) or object n does not fit
+        self.room.refresh_free()
+        return len(self.room.objects)
+
+    def _load_for_layout(self, item, pool: list):
+        """``item``'s mesh, or None for a bad one with ``skip_bad_meshes`` (then dropped from ``pool``)."""
+        from vfe.meshes.modelnet import MeshFileError
+
+        try:
+            return self._mesh(item)
+        except (MeshFileError, ValueError) as err:
+            self._bad_mesh(item, err)
+            pool.remove(item)
+            if not pool:
+                raise ValueError(f"no usable {item.split} models of class {item.class_name!r} left after "
+                                 f"skipping bad meshes") from err
+            return None
+
+    def _add(self, item, mesh, cls: int, pos, yaw: float) -> None:
+        try:
+            self.room.add_object(mesh, self.classes[cls], cls, item.name, pos, yaw, colour_index=cls,
+                                 update_free=False)
+        except p.error as err:
+            raise RuntimeError(f"PyBullet could not add the mesh of {item.path or item.name} "
+                               f"({len(mesh.faces)} faces): {err}") from err
+
+    def _place_robot(self, rng) -> bool:
+        """Goal region, distance field and a start pose at least 1 m (geodesic) from the goal;
+        False when no free start reaches the goal."""
+        cfg = self.cfg
         targets = [o for o in self.room.objects if o.class_id == self.target]
         self._goal = self.room.goal_mask(targets, cfg.success_distance)
         self._dist = self.room.distance_field(self._goal)
@@ -323,6 +574,9 @@ class VFEObjectSearchEnv(gym.Env):
                    if o.class_id == self.target)
 
     def step(self, action):
+        self._check_open("step")
+        if self._steps is None:
+            raise RuntimeError("VFEObjectSearch-v0: call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(f"invalid action {action!r}; expected an int in [0, 4): {ACTION_NAMES}")
         action = int(action)
@@ -358,7 +612,7 @@ class VFEObjectSearchEnv(gym.Env):
         self._success = terminated and self._target_distance(self._pose) <= cfg.success_distance
         if self._success:
             terms["reward_success"] = cfg.success_reward
-        truncated = not terminated and self._steps >= cfg.max_steps
+        truncated = self._steps >= cfg.max_steps  # as gymnasium's TimeLimit: also on a terminating step
         reward = float(sum(terms.values()))
         self.timings["total"] = time.perf_counter() - t0
         # per-stage wall times live in ``env.unwrapped.timings`` (not in info: info must be deterministic)
@@ -454,6 +708,7 @@ class VFEObjectSearchEnv(gym.Env):
             "steps": self._steps,
             "target_class": self.classes[self.target],
             "n_landmarks": len(self.mapper.landmarks),
+            "n_objects_placed": len(self.room.objects),
             "n_detections": len(self._last_detections),
             **reward_terms,
         }
@@ -465,14 +720,17 @@ class VFEObjectSearchEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
+        self._check_open("render")
         from vfe_env.render import compose_frame
 
         return compose_frame(self)
 
     def close(self):
+        """Release the PyBullet client (idempotent); ``reset()`` reopens one, ``step()`` refuses."""
         if getattr(self, "client", None) is not None and p.isConnected(self.client):
             p.disconnect(self.client)
         self.client = None
+        self._steps = None
 
     def world_from_map(self, points: np.ndarray) -> np.ndarray:
         """Mapper coordinates (start frame) -> world coordinates, for drawing."""
@@ -484,3 +742,19 @@ class VFEObjectSearchEnv(gym.Env):
     def config(self) -> dict:
         return asdict(self.cfg)
 
+
+def make_env(**kwargs) -> gym.Env:
+    """The registered entry point of ``VFEObjectSearch-v0``: the env in a ``TimeLimit`` of its own
+    ``max_steps``.
+
+    Registering a fixed ``max_episode_steps`` would make ``gym.make`` add a ``TimeLimit`` of that
+    value whatever ``max_steps`` says: ``gym.make(id, max_steps=1000)`` would be cut at 500 and
+    ``max_steps=20`` would report ``spec.max_episode_steps == 500`` to spec-reading wrappers
+    (``TimeAwareObservation`` would normalise time by the wrong budget). Wrapping here makes the
+    spec of every made env carry the budget that applies, and both counters truncate on the same step.
+    """
+    env = VFEObjectSearchEnv(**kwargs)
+    return gym.wrappers.TimeLimit(env, max_episode_steps=env.cfg.max_steps)
+
+
+make_env.metadata = VFEObjectSearchEnv.metadata  # gym.make reads the render modes from the entry point

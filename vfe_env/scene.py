@@ -130,16 +130,27 @@ class Room:
         self.free = self._free_space()
 
     def can_place(self, corners: np.ndarray, clearance: float) -> bool:
+        """True if a footprint with these (4, 2) corners stays ``clearance`` from the walls and from
+        every object's footprint. Objects whose bounding circles are apart are skipped before the
+        exact separating-axis test (the same answer, in time that grows little with the object count)."""
         lo, hi = corners.min(axis=0), corners.max(axis=0)
         if lo.min() < clearance or hi[0] > self.size[0] - clearance or hi[1] > self.size[1] - clearance:
             return False
+        if not self.objects:
+            return True
         grown = _grow(corners, clearance)
-        return not any(rectangles_overlap(grown, o.corners()) for o in self.objects)
+        centre = grown.mean(axis=0)
+        reach = float(np.max(np.hypot(*(grown - centre).T)))
+        centres = np.array([o.position for o in self.objects])
+        radii = np.array([math.hypot(*o.half_extents) for o in self.objects])
+        near = np.hypot(*(centres - centre).T) <= reach + radii + 1e-9
+        return not any(rectangles_overlap(grown, self.objects[i].corners()) for i in np.flatnonzero(near))
 
     def add_object(self, mesh, class_name: str, class_id: int, name: str, position, yaw: float,
-                   colour_index: int = 0) -> SceneObject:
+                   colour_index: int = 0, update_free: bool = True) -> SceneObject:
         """Place ``mesh`` (object frame of :mod:`vfe.catalogue`) with its footprint centre at
-        ``position`` (2,) and heading ``yaw``."""
+        ``position`` (2,) and heading ``yaw``. ``update_free=False`` leaves the free-space grid for
+        one :meth:`refresh_free` after a whole layout (``can_place`` does not read it)."""
         lo, hi = mesh.bounds
         if name not in self._visuals:
             rgb = tuple(c / 255 for c in class_colour(colour_index))
@@ -151,8 +162,13 @@ class Room:
                           half_extents=0.5 * (hi[:2] - lo[:2]), height=float(hi[2]))
         self.objects.append(obj)
         self._rasterise(obj)
-        self.free = self._free_space()
+        if update_free:
+            self.free = self._free_space()
         return obj
+
+    def refresh_free(self) -> None:
+        """Recompute the free-space grid from the objects placed (after ``add_object(update_free=False)``)."""
+        self.free = self._free_space()
 
     def _cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
         xs = (np.arange(self.shape[0]) + 0.5) * self.cell
