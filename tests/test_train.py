@@ -427,7 +427,7 @@ def test_non_finite_weights_are_not_saved(data_path, tmp_path, monkeypatch):
     ("train.bf16=maybe", "train.bf16 must be a boolean .* or 'auto'"),
     ("train.lr_schedule=step", "train.lr_schedule must be 'constant' or 'cosine'"),
     ("train.log_every=0", "train.log_every must be an integer >= 1"),
-    ("data.val=train", "data.val must be 'test' or 'holdout'"),
+    ("data.val=train", "data.val must be 'val' or 'holdout' or 'test'"),
     ("data.val_fraction=1", r"data.val_fraction must be a number in \(0, 1\)"),
     ("data.val_batch_size=0", "data.val_batch_size must be an integer >= 1"),
     ("loss.rc_weight=abc", "loss.rc_weight must be a number, got 'abc'"),
@@ -464,3 +464,45 @@ def test_numbers_in_overrides_and_files_and_nothing_written(data_path, tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["python -m vfe.train: error: override 'train.lr=abc': train.lr must be a number >= 0, got 'abc'"]
     assert not out.exists()
+
+
+def test_translation_augmentation_moves_grids_by_the_drawn_label():
+    """train.augment_translation: every sample gets a fresh l^t, and s° and s^f are the stored
+    (untranslated) grids shifted by exactly that label's offset; the draw is seeded by the batch key."""
+    import numpy as np
+
+    from vfe.train import to_batch
+    from vfe.voxel import translate, translation_offset
+
+    ds = make_synthetic_dataset(n_classes=2, models_per_class=2, test_per_class=0, views=4, n_translations=9)
+    ds.meta["translation_max"] = 1  # stored grids count as untranslated; labels 0..8 <-> (dx, dy) in [-1, 1]²
+    idx = ds.indices("train")[:12]
+    centre = 4
+    x0, t0, _ = to_batch(ds, idx, False, translation=centre)   # label 4 = no shift
+    assert np.array_equal(x0[:, 0].numpy(), ds.single_views(idx, np.full(len(idx), centre)))
+    x, t, lab = to_batch(ds, idx, False, rng_key=[0, 3, 1, 0, 17], translate=True)
+    labels = lab["translation"].numpy()
+    assert len(np.unique(labels)) > 1 and labels.min() >= 0 and labels.max() < 9
+    for n in range(len(idx)):
+        dx, dy = (int(v) for v in translation_offset(labels[n], 1))
+        a, b = x0[n, 0].numpy(), x[n, 0].numpy()
+        # voxel (i, j, k) moved to (i + dx, j + dy, k), the vacated edge zero-filled
+        assert np.array_equal(b[1 + dx:31 + dx, 1 + dy:31 + dy], a[1:31, 1:31]), (n, dx, dy)
+        assert b.sum() <= a.sum()
+        assert np.array_equal(t[n, 0].numpy(), translate(t0[n:n + 1, 0].numpy(), [labels[n]], 1)[0])
+    again = to_batch(ds, idx, False, rng_key=[0, 3, 1, 0, 17], translate=True)[2]["translation"]
+    assert np.array_equal(again.numpy(), labels)  # the same key (seed, epoch, batch, rank) on --resume
+    other = to_batch(ds, idx, False, rng_key=[0, 4, 1, 0, 17], translate=True)[2]["translation"]
+    assert not np.array_equal(other.numpy(), labels)  # a fresh draw in another epoch
+
+
+def test_translation_augmentation_and_validation_split_in_a_run(data_path, tmp_path):
+    # the synthetic file stores its translations baked in (translation_max 0): the switch is refused
+    with pytest.raises(ConfigError, match="augment_translation"):
+        train(_cfg(data_path, tmp_path / "t", "train.augment_translation=true", "train.max_steps=1"))
+    # data.val=val holds out one of each class's two train models: 24 of 48 train samples, clean
+    # views only (12) for validation
+    s = train(_cfg(data_path, tmp_path / "v", "data.val=val", "train.epochs=1"))
+    assert s["step"] == 3  # 24 samples, batch 8
+    rows = [r for r in csv.DictReader(open(tmp_path / "v" / "metrics.csv")) if r["kind"] == "val"]
+    assert rows and int(rows[-1]["val_samples"]) == 12

@@ -63,7 +63,10 @@ from vfe.dataset import VoxelDataset
 from vfe.fileio import atomic_write_text
 from vfe.losses import LossConfig, gaussian_class_loglik, vfe_loss, voxel_iou
 from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
+from vfe.protocol import centre_translation
 from vfe.runtime import bf16_supported, resolve_bool
+from vfe.splits import VAL_FRACTION, VAL_SEED
+from vfe.splits import split_indices as split_samples
 
 _AUTO = ("auto",)
 #: The ``train`` section: every key with its default, type, range and meaning (add new keys here).
@@ -78,6 +81,9 @@ TRAIN_KEYS: dict[str, Key] = {
                      "optimizer, step and epoch start anew); ignored with --resume"),
     "betas": Key([0.9, 0.999], list, "Adam betas", length=2, item=Key(0.9, float, lo=0, hi=1, hi_open=True)),
     "weight_decay": Key(0.0, float, "decoupled (AdamW) weight decay when > 0", lo=0),
+    "augment_translation": Key(False, bool, "draw a fresh translation label l^t (and shift s° and s^f "
+                               "by it) for every training sample in every epoch, as the paper does; "
+                               "false: the label drawn when the dataset was built"),
     "augment_mirror": Key(0.0, float, "probability of mirroring a training sample left-right "
                           "(mirror_samples); 0 = off, as the paper", lo=0, hi=1),
     "seed": Key(0, int, "seeds the weights, the noise and the epoch permutations", lo=0),
@@ -96,10 +102,14 @@ TRAIN_KEYS: dict[str, Key] = {
 #: The ``data`` section.
 DATA_KEYS: dict[str, Key] = {
     "path": Key(None, str, "dataset file (.npz of vfe.data build)"),
-    "val": Key("test", str, "'test': the file's test split; 'holdout': a fraction of the train models",
-               choices=("test", "holdout")),
-    "val_fraction": Key(0.1, float, "fraction of train models held out for val = 'holdout' (seeded)",
+    "val": Key("val", str, "'val': the validation split of vfe.splits (a seeded, class-stratified "
+               "fraction of the train models, held out by object; 'holdout' is a former name of it); "
+               "'test': the file's test split (for reproducing old runs only: choices are made on val)",
+               choices=("val", "holdout", "test")),
+    "val_fraction": Key(VAL_FRACTION, float, "fraction of each class's train models held out for val",
                         lo=0, hi=1, lo_open=True, hi_open=True),
+    "val_seed": Key(VAL_SEED, int, "seed of the validation split (not the training seed: every run, "
+                    "vfe.evaluate --split val and vfe.classifier see the same held-out models)", lo=0),
     "val_max_samples": Key(2000, int, "seeded subset of the validation samples (null: all)", lo=1,
                            optional=True),
     "train_max_samples": Key(None, int, "seeded subset of the training samples (null: all), for smoke runs",
@@ -284,14 +294,25 @@ def mirror_samples(views: np.ndarray, shapes: np.ndarray, labels: dict, flip: np
 
 
 def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: float = 0.0,
-              rng_key=None):
-    """Tensors of samples ``idx``; with ``mirror`` > 0 each is mirrored (:func:`mirror_samples`)
-    with that probability, drawn from ``default_rng(rng_key)`` (seed, epoch, batch, rank: the same
-    on --resume)."""
+             rng_key=None, translate: bool = False, translation=None):
+    """Tensors of samples ``idx``.
+
+    With ``translate``, each sample gets a fresh translation label l^t drawn uniformly from
+    ``default_rng(rng_key)`` (seed, epoch, batch, rank: the same on --resume), and s° and s^f are
+    shifted by its offset (the stored grids are untranslated); ``translation`` (n,) gives the labels
+    instead (validation: the centre). With ``mirror`` > 0 each sample is then mirrored
+    (:func:`mirror_samples`) with that probability, drawn from the same generator."""
     idx = np.sort(idx)  # contiguous reads; the set, not the order, matters within a batch
-    views, shapes, labels = ds.single_views(idx), ds.full_shapes(idx), ds.labels(idx)
+    rng = np.random.default_rng(rng_key)
+    if translate and translation is None:
+        translation = rng.integers(0, ds.n_translations, len(idx))
+    labels = ds.labels(idx)
+    if translation is not None:
+        translation = np.broadcast_to(np.asarray(translation, dtype=np.int64), (len(idx),)).copy()
+        labels["translation"] = translation
+    views, shapes = ds.single_views(idx, translation), ds.full_shapes(idx, translation)
     if mirror > 0:
-        flip = np.random.default_rng(rng_key).random(len(idx)) < mirror
+        flip = rng.random(len(idx)) < mirror
         views, shapes, labels = mirror_samples(views, shapes, labels, flip, ds.views,
                                                ds.translation_max)
     x = torch.from_numpy(np.ascontiguousarray(views)).unsqueeze(1).float()  # (n, 1, G, G, G)
@@ -317,21 +338,18 @@ def lr_schedule(tc: dict, total_steps: int):
 
 
 def split_indices(ds: VoxelDataset, data_cfg: dict, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train sample indices, validation sample indices)."""
-    train = ds.indices("train")
+    """(train sample indices, validation sample indices). The validation samples are the clean views
+    (no noisy copies) of ``data.val``: the protocol :mod:`vfe.evaluate` scores, so the number a run
+    selects on is the number reported on that split."""
+    if data_cfg["val"] == "test":
+        train, val = ds.indices("train"), ds.indices("test")
+    else:  # "val" (and its former name "holdout")
+        frac = float(data_cfg.get("val_fraction", VAL_FRACTION))
+        vseed = int(data_cfg.get("val_seed", VAL_SEED))
+        train, val = split_samples(ds, "train", frac, vseed), split_samples(ds, "val", frac, vseed)
+    val = val[~ds.noisy[val]]
     if not data_cfg.get("use_noisy", True):
         train = train[~ds.noisy[train]]
-    if data_cfg["val"] == "test":
-        val = ds.indices("test")
-    else:
-        models = np.unique(ds.model_index[train])
-        rng = np.random.default_rng([seed, 7])
-        n_val = max(1, int(round(float(data_cfg["val_fraction"]) * len(models))))
-        held = rng.choice(models, size=min(n_val, len(models) - 1), replace=False) if len(models) > 1 \
-            else np.array([], dtype=models.dtype)
-        mask = np.isin(ds.model_index[train], held)
-        val = train[mask]
-        train = train[~mask]
     tmax = data_cfg.get("train_max_samples")
     if tmax is not None and len(train) > int(tmax):
         train = np.sort(np.random.default_rng([seed, 13]).choice(train, size=int(tmax), replace=False))
@@ -353,8 +371,9 @@ def validate(model: VFE, ds: VoxelDataset, val_idx: np.ndarray, batch: int, bf16
     mine = val_idx[dd.rank::dd.world]
     sums = torch.zeros(4, dtype=torch.float64)  # correct, bce·n, iou·n, n
     prior_c = model.prior_means("class").float()
+    centre = centre_translation(ds) if ds.translation_max > 0 else None  # untranslated, as vfe.evaluate
     for s in range(0, len(mine), batch):
-        x, target, labels = to_batch(ds, mine[s:s + batch], cl)
+        x, target, labels = to_batch(ds, mine[s:s + batch], cl, translation=centre)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             out = model(x, sample=False)
         pred = gaussian_class_loglik(out["mu"]["class"], prior_c).argmax(1)
@@ -517,6 +536,9 @@ class _Trainer:
         if not self.dc.get("path"):
             raise ConfigError("data.path is not set (give it in the config or as data.path=FILE)")
         self.ds = VoxelDataset.load(self.dc["path"])
+        if self.tc.get("augment_translation") and self.ds.translation_max == 0:
+            raise ConfigError(f"train.augment_translation needs grids stored untranslated with a translation "
+                              f"range (meta translation_max > 0); {self.dc['path']} has none")
         self.mcfg = model_config_for(self.cfg, self.ds)
         self.loss_cfg = LossConfig.from_dict(self.cfg["loss"])
 
@@ -642,7 +664,8 @@ class _Trainer:
                 lo = b * self.total_batch + dd.rank * self.per_rank
                 x, target, labels = to_batch(self.ds, perm[lo:lo + self.per_rank], self.cl,
                                              float(tc.get("augment_mirror") or 0.0),
-                                             [self.seed, self.epoch, b, dd.rank, 17])
+                                             [self.seed, self.epoch, b, dd.rank, 17],
+                                             translate=bool(tc.get("augment_translation")))
                 values = self._step(x, target, labels)
                 if bar is not None:
                     bar.update(1)
