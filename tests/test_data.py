@@ -66,10 +66,13 @@ def test_build_save_load_and_cache(mini_items, tmp_path):
     assert cache_key(mini_items[0], cfg) != cache_key(mini_items[0], BuildConfig(views=24))
 
 
-def test_build_is_deterministic_across_worker_counts(mini_items):
+def test_build_is_deterministic_across_worker_counts(mini_items, monkeypatch):
+    import vfe.data
+
     cfg = BuildConfig(views=12, surface_samples=20_000)
-    items = mini_items[:2]
+    items = mini_items[:3]
     a = build_dataset(items, cfg, workers=0, progress=False)
+    monkeypatch.setattr(vfe.data, "MODELS_PER_WORKER", 1)  # every model in a fresh worker process
     b = build_dataset(items, cfg, workers=2, progress=False)
     for k in ("single_view", "full_shape", "label_translation", "label_viewpoint"):
         assert np.array_equal(getattr(a, k), getattr(b, k)), k

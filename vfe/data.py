@@ -16,8 +16,16 @@ every sample (:func:`vfe.voxel.add_voxel_noise`); no flipping, which would chang
 viewpoint.
 
 Work is spread over worker processes (one PyBullet client each); each model's samples are cached
-in ``--cache-dir`` under a key of everything that determines them (mesh file identity, every build
-option, the code version), so a rebuild only does what changed. The output is written atomically.
+in ``--cache-dir`` under a key of everything that determines them (the SHA-256 of the mesh file,
+every build option, the code version), so a rebuild only does what changed; an unusable cache entry
+(truncated, bad CRC, other arrays) is logged with its path and rebuilt. Meshes of any size render:
+one above PyBullet's per-shape cap is drawn in pieces (:func:`vfe.render.create_visual_mesh`), the
+same triangles. ``--split`` builds one official split (a root with only ``test/`` folders).
+
+Errors: build options are checked before any mesh is read (:class:`BuildConfigError` naming the
+option); a bad mesh stops the build naming the file, or is logged and skipped with ``--skip-bad``.
+The output is written atomically; temporary files of a killed write are removed by the next build
+of the same output, and SIGTERM / SIGHUP of the CLI clean up like Ctrl-C.
 """
 
 from __future__ import annotations
@@ -196,6 +204,25 @@ _RENDERER = None
 MODELS_PER_WORKER = 64
 
 
+#: Thread-count variables a worker's BLAS / OpenMP read when they load (one worker per core).
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _single_threaded_children():
+    """Processes started inside get single-threaded BLAS (unless the user set the variables): a
+    threaded OpenBLAS on the (100k, 3) @ (3, 3) products of :func:`vfe.voxel.full_shape` is tens of
+    times slower than one thread when the cores are busy, as they are with one worker per core."""
+    added = [k for k in _THREAD_VARS if k not in os.environ]
+    for k in added:
+        os.environ[k] = "1"
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
 def _init_worker():
     """The process's one renderer (created once: a second build in the same process reuses it)."""
     global _RENDERER
@@ -204,7 +231,6 @@ def _init_worker():
     if _RENDERER is not None and _RENDERER.client is not None:
         return
 
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     _RENDERER = DepthRenderer()
 
 
@@ -346,7 +372,8 @@ def build_dataset(items: list[MeshItem], cfg: BuildConfig, workers: int | None =
             ctx = mp.get_context("spawn")  # a fresh interpreter per worker: PyBullet and torch dislike fork
             # PyBullet keeps every visual shape until its process ends (disconnecting frees nothing),
             # so workers are replaced after a bounded number of models: memory stays flat on a full ModelNet.
-            with ctx.Pool(workers, initializer=_init_worker, maxtasksperchild=MODELS_PER_WORKER) as pool:
+            with _single_threaded_children(), \
+                    ctx.Pool(workers, initializer=_init_worker, maxtasksperchild=MODELS_PER_WORKER) as pool:
                 for res in pool.imap_unordered(_work, jobs, chunksize=1):
                     take(res)
     finally:

@@ -14,7 +14,6 @@ import trimesh
 
 from vfe.camera import Camera, view_matrix_gl
 
-
 #: PyBullet's caps on one ``createVisualShape`` mesh (found by bisection on pybullet 3.2.x,
 #: API 202010061: 131,072 vertices and 524,288 indices pass, one more fails). With both windings
 #: a face costs 6 indices, so one visual shape holds at most 87,381 faces; ModelNet10 has originals
