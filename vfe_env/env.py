@@ -63,7 +63,7 @@ def object_capacity(room_size, clearance: float) -> int:
 
 
 def check_off_header(path: str | Path) -> None:
-    """A cheap check of an OFF file (about 0.1 ms per ModelNet file against 9 ms for a full load):
+    """A cheap check of an OFF file (about 0.3 ms per ModelNet file against 9 ms for a full load):
     readable UTF-8 text, an ``OFF`` header with ``n_vertices n_faces`` counts > 0, and at least as
     many data lines as the counts promise. Raises :class:`vfe.meshes.modelnet.MeshFileError` naming
     the file. Bad numbers inside the lines are only found by a full load (``mesh_check="full"``)."""
@@ -74,7 +74,12 @@ def check_off_header(path: str | Path) -> None:
         text = path.read_bytes().decode("utf-8", errors="strict")
     except (OSError, UnicodeDecodeError) as err:
         raise MeshFileError(f"{path}: cannot read as text OFF ({err})") from None
-    lines = _data_lines(text) if "#" in text else (ln for ln in (x.strip() for x in text.splitlines()) if ln)
+    if "#" in text:  # comments: the exact (slower) reading of vfe.meshes.modelnet
+        lines = _data_lines(text)
+    else:  # no comments: C-speed splitting; whitespace-only lines count as data (lenient, never a false refusal)
+        raw = text.split("\n")
+        n_data = len(raw) - raw.count("") - raw.count("\r")
+        lines = iter(ln.strip() for ln in raw[:4] if ln.strip())
     head = next(lines, None)
     if head is None or not head.startswith("OFF"):
         raise MeshFileError(f"{path}: expected an 'OFF' header, got {head!r}")
@@ -85,7 +90,10 @@ def check_off_header(path: str | Path) -> None:
     nv, nf = int(m.group(1)), int(m.group(2))
     if nv < 3 or nf < 1:
         raise MeshFileError(f"{path}: header promises {nv} vertices and {nf} faces (need >= 3 and >= 1)")
-    n_body = sum(1 for _ in lines)
+    if "#" in text:
+        n_body = sum(1 for _ in lines)
+    else:
+        n_body = n_data - (1 if head[3:].strip() else 2)  # minus the header line(s)
     if n_body < nv + nf:
         raise MeshFileError(f"{path}: header promises {nv} vertices and {nf} faces, file has {n_body} data lines")
 
@@ -143,7 +151,7 @@ class EnvConfig:
     # targets leave no room for two more objects and a start 1 m away)
     placement: str = "best_effort"
     # meshes under modelnet_root are checked at construction: "header" (the OFF header and line
-    # count of every file, ~0.4 s for the 3,928 train files of modelnet10-dev) or "full" (load each
+    # count of every file, ~2 s for the 3,928 train files of modelnet10-dev) or "full" (load each
     # once: ~35 s for them); a file that fails a later full load at reset is treated the same way
     mesh_check: str = "header"
     skip_bad_meshes: bool = False  # True: log bad meshes and leave them out instead of raising
