@@ -69,6 +69,9 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     clf = train_classifier(str(data), "full", str(tmp_path / "clf"), epochs=2, batch_size=8, progress=False,
                            model_overrides=cfg["model"])
     assert 0.0 <= clf["test_accuracy"] <= 1.0 and (tmp_path / "clf" / "model.pt").is_file()
+    # the classifier trains without the validation models and reports their accuracy: one of each
+    # class's two train models is held out, 3 models × 4 clean views
+    assert clf["val_samples"] == 12 and 0.0 <= clf["val_accuracy"] <= 1.0 and clf["train_samples"] == 12
     assert load_classifier(tmp_path / "clf" / "model.pt").input == "full"
     res = evaluate(out / "last.pt", data, out=tmp_path / "eval", baselines={"full": tmp_path / "clf" / "model.pt"},
                    precision="fp32")
@@ -96,6 +99,14 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
         assert (tmp_path / "eval" / png).stat().st_size > 1000
     with pytest.raises(FileNotFoundError, match="does not exist"):
         evaluate(tmp_path / "nope.pt", data)
+    # --split val: the clean views of the held-out train models only (vfe.splits)
+    from vfe.dataset import VoxelDataset
+    from vfe.splits import holdout_models
+
+    ds = VoxelDataset.load(data)
+    val = evaluate(out / "last.pt", data, split="val", precision="fp32")
+    tr = ds.indices("train")
+    assert val["samples"] == 12 and val["models"] == len(holdout_models(ds.model_index[tr], ds.label_class[tr]))
     # --compare-to: the same checkpoint against its own metrics.json is a zero paired difference
     from vfe.evaluate import main
 

@@ -36,6 +36,7 @@ from vfe.dataset import VoxelDataset
 from vfe.fileio import write_json
 from vfe.model import FACTORS, Encoder, VFEConfig
 from vfe.protocol import centre_translation, test_samples
+from vfe.splits import VAL_FRACTION, VAL_SEED, split_indices
 
 INPUTS = ("single", "full")
 ARCHS = ("vfe", "voxnet")
@@ -114,7 +115,8 @@ def _inputs(ds: VoxelDataset, idx: np.ndarray, kind: str) -> torch.Tensor:
 
 def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batch_size: int = 64,
                      lr: float = 1e-3, seed: int = 0, model_overrides: dict | None = None,
-                     time_budget_s: float | None = None, progress: bool = True, arch: str = "vfe") -> dict:
+                     time_budget_s: float | None = None, progress: bool = True, arch: str = "vfe",
+                     val_fraction: float | None = VAL_FRACTION, val_seed: int = VAL_SEED) -> dict:
     """Train the baseline; writes ``out/model.pt`` and ``out/metrics.json``; returns the metrics."""
     from tqdm import tqdm
 
@@ -132,10 +134,13 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     model = build_classifier(arch, cfg)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     bf16 = bf16_supported()
-    train_idx = ds.indices("train")
+    # train on the train split without the validation models (vfe.splits); val_fraction None: on all of it
+    held_out = val_fraction is not None and val_fraction > 0
+    train_idx = split_indices(ds, "train", val_fraction, val_seed) if held_out else ds.indices("train")
     if input_kind == "full":  # one full shape per (model, view): the noisy copies share it
         train_idx = train_idx[~ds.noisy[train_idx]]
     test_idx = test_samples(ds, "test")  # the samples vfe.evaluate scores the MLE on
+    val_idx = test_samples(ds, "val", val_fraction=val_fraction, val_seed=val_seed) if held_out else None
     t0 = time.perf_counter()
     history = []
     for epoch in range(epochs):
@@ -161,11 +166,19 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
         if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
             break
     clf = LoadedClassifier(model, input_kind, ds.classes)
-    centre = np.full(len(test_idx), centre_translation(ds))
-    grids = ds.single_views(test_idx, centre) if input_kind == "single" else ds.full_shapes(test_idx, centre)
-    acc = float((clf.predict(grids) == ds.label_class[test_idx]).mean())
-    metrics = {"input": input_kind, "arch": arch, "test_accuracy": acc, "epochs": len(history), "history": history,
-               "seconds": round(time.perf_counter() - t0, 1), "data": str(data), "train_samples": int(len(train_idx))}
+
+    def accuracy(idx):
+        if idx is None or not len(idx):
+            return None
+        centre = np.full(len(idx), centre_translation(ds))
+        grids = ds.single_views(idx, centre) if input_kind == "single" else ds.full_shapes(idx, centre)
+        return float((clf.predict(grids) == ds.label_class[idx]).mean())
+
+    metrics = {"input": input_kind, "arch": arch, "val_accuracy": accuracy(val_idx),
+               "test_accuracy": accuracy(test_idx), "epochs": len(history), "history": history,
+               "seconds": round(time.perf_counter() - t0, 1), "data": str(data), "train_samples": int(len(train_idx)),
+               "val_fraction": val_fraction if held_out else None, "val_seed": val_seed if held_out else None,
+               "val_samples": int(len(val_idx)) if val_idx is not None else 0}
     outp = Path(out)
     save_checkpoint(outp / "model.pt", {"model": model.state_dict(), "model_config": cfg.to_dict(),
                                         "kind": "softmax_classifier", "arch": arch, "input": input_kind,
@@ -200,13 +213,18 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="YAML/JSON dict of VFEConfig overrides (same as the VAE's)")
     ap.add_argument("--arch", choices=ARCHS, default="vfe",
                     help="vfe: the VFE encoder + a dense layer (the paper's baseline); voxnet: VoxNet (a reference)")
+    ap.add_argument("--val-fraction", type=float, default=VAL_FRACTION,
+                    help="fraction of each class's train models held out for val_accuracy (vfe.splits); 0: train "
+                         f"on the whole train split (default {VAL_FRACTION})")
+    ap.add_argument("--val-seed", type=int, default=VAL_SEED)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     import yaml
 
     overrides = yaml.safe_load(args.model) if args.model else None
     m = train_classifier(args.data, args.input, args.out, args.epochs, args.batch_size, args.lr, args.seed,
-                         overrides, args.time_budget_s, progress=not args.no_progress, arch=args.arch)
+                         overrides, args.time_budget_s, progress=not args.no_progress, arch=args.arch,
+                         val_fraction=args.val_fraction, val_seed=args.val_seed)
     print(json.dumps({k: v for k, v in m.items() if k != "history"}, indent=2))
     return 0
 

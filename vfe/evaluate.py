@@ -45,6 +45,7 @@ import numpy as np
 from vfe.dataset import VoxelDataset
 from vfe.fileio import write_json
 from vfe.protocol import centre_translation, test_samples
+from vfe.splits import SPLIT_NAMES, VAL_FRACTION, VAL_SEED
 
 log = logging.getLogger("vfe.evaluate")
 
@@ -248,7 +249,8 @@ def plot_pr(curves: dict[str, dict], path: Path) -> None:
 # -- the evaluation ----------------------------------------------------------------------------------
 def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None = None,
              baselines: dict[str, str] | None = None, split: str = "test", device: str = "cpu",
-             max_samples: int | None = None, precision: str = "auto") -> dict:
+             max_samples: int | None = None, precision: str = "auto", val_fraction: float = VAL_FRACTION,
+             val_seed: int = VAL_SEED) -> dict:
     from vfe.api import load_encoder
 
     t0 = time.perf_counter()
@@ -258,7 +260,9 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         raise ValueError(f"checkpoint classes {enc.classes} differ from the dataset's {ds.classes} ({data})")
     if ds.grid != enc.grid:
         raise ValueError(f"checkpoint grid {enc.grid} differs from the dataset's {ds.grid} ({data})")
-    idx = test_samples(ds, split)
+    idx = test_samples(ds, split, val_fraction=val_fraction, val_seed=val_seed)
+    if not len(idx):
+        raise ValueError(f"split {split!r} of {data} holds no samples")
     if max_samples is not None and len(idx) > max_samples:
         idx = np.sort(np.random.default_rng(0).choice(idx, max_samples, replace=False))
     centre = np.full(len(idx), centre_translation(ds))
@@ -269,6 +273,7 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
     pred = ll.argmax(1)
     result = {
         "checkpoint": str(enc.source), "data": str(data), "split": split, "samples": int(len(idx)),
+        **({"val_fraction": val_fraction, "val_seed": val_seed} if split in ("val", "train") else {}),
         "models": int(len(np.unique(ds.model_index[idx]))), "views": ds.views, "classes": ds.classes,
         "protocol": "clean single views of the split, untranslated; MLE = argmax_c log N(mu_sc; mu_c, I)",
         # the encoder's arithmetic: bf16 autocast and fp32 can differ in a view or two near a class border
@@ -404,7 +409,13 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", default=None, help="checkpoint file or bundled name (default: bundled default)")
     ap.add_argument("--data", required=True, help="dataset file (python -m vfe.data build)")
     ap.add_argument("--out", default=None, help="folder for metrics.json and the PNGs")
-    ap.add_argument("--split", default="test", choices=["train", "test"])
+    ap.add_argument("--split", default="test", choices=list(SPLIT_NAMES),
+                    help="test; val: the validation models held out of train (vfe.splits, --val-fraction, "
+                         "--val-seed; where every choice is made); train: the train split without them; "
+                         "train_all: the whole train split")
+    ap.add_argument("--val-fraction", type=float, default=VAL_FRACTION,
+                    help=f"fraction of each class's train models in the val split (default {VAL_FRACTION})")
+    ap.add_argument("--val-seed", type=int, default=VAL_SEED, help=f"seed of the val split (default {VAL_SEED})")
     ap.add_argument("--baseline", action="append", default=[], metavar="NAME=CKPT",
                     help="a softmax classifier checkpoint (python -m vfe.classifier) to evaluate alongside")
     ap.add_argument("--max-samples", type=int, default=None)
@@ -423,8 +434,10 @@ def main(argv=None) -> int:
         except (OSError, json.JSONDecodeError) as err:
             ap.error(f"--compare-to {args.compare_to}: not a readable JSON file ({err})")
     baselines = parse_baselines(ap, args.baseline)
+    if not 0 < args.val_fraction < 1:
+        ap.error(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
     r = evaluate(args.checkpoint, args.data, args.out, baselines, args.split, args.device, args.max_samples,
-                 args.precision)
+                 args.precision, args.val_fraction, args.val_seed)
     line = summary_line(r)
     if reference is not None:
         r["paired"] = line["paired"] = paired_difference(r, reference, VoxelDataset.load(args.data))

@@ -11,13 +11,19 @@ from __future__ import annotations
 import numpy as np
 
 from vfe.dataset import VoxelDataset
+from vfe.splits import VAL_FRACTION, VAL_SEED, split_indices
 
 __all__ = ["centre_translation", "test_samples"]
 
 
-def test_samples(ds: VoxelDataset, split: str = "test", include_noisy: bool = False) -> np.ndarray:
-    """Sorted row indices of ``split``'s samples; the noisy copies are left out unless ``include_noisy``."""
-    idx = ds.indices(split)
+def test_samples(ds: VoxelDataset, split: str = "test", include_noisy: bool = False,
+                 val_fraction: float = VAL_FRACTION, val_seed: int = VAL_SEED) -> np.ndarray:
+    """Sorted row indices of ``split``'s samples; the noisy copies are left out unless ``include_noisy``.
+
+    ``split`` is one of :data:`vfe.splits.SPLIT_NAMES`: "test", "val" (the held-out train models of
+    :mod:`vfe.splits`, ``val_fraction`` / ``val_seed``), "train" (the train split without them) or
+    "train_all" (the file's whole train split)."""
+    idx = split_indices(ds, split, val_fraction, val_seed)
     return idx if include_noisy else idx[~ds.noisy[idx]]
 
 
