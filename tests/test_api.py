@@ -130,7 +130,8 @@ def test_flipped_grids_and_empty_batches(enc, box_grids):
     assert np.allclose(enc.class_log_likelihood(flipped), enc.class_log_likelihood(flipped.copy()), atol=1e-5)
     assert enc.reconstruct(flipped[::-1]).shape == (2, 32, 32, 32)
     zc = enc.cfg.latent_sizes["class"]
-    for empty in (np.zeros((0, 32, 32, 32), np.float32), np.zeros((0, 32, 32, 32), bool), torch.zeros(0, 1, 32, 32, 32)):
+    for empty in (np.zeros((0, 32, 32, 32), np.float32), np.zeros((0, 32, 32, 32), bool),
+                  torch.zeros(0, 1, 32, 32, 32)):
         assert enc.classify(empty).shape == (0,)
         assert enc.class_log_likelihood(empty).shape == (0, len(enc.classes))
         assert enc.encode(empty).mu_C.shape == (0, zc + enc.cfg.latent_sizes["instance"])
@@ -162,7 +163,8 @@ def test_encode_depth_refuses_non_finite_pose(enc, bad):
     depth = np.full((64, 64), 2.0, np.float32)
     with pytest.raises(ValueError, match="world_from_camera holds NaN or inf"):
         enc.encode_depth(depth, np.ones((64, 64), bool), cam, pose)
-    with pytest.raises(ValueError, match=r"world_from_camera must be a \(4, 4\) numeric pose matrix, got shape \(3, 4\)"):
+    with pytest.raises(ValueError, match=r"world_from_camera must be a \(4, 4\) numeric pose matrix, "
+                                         r"got shape \(3, 4\)"):
         enc.encode_depth(depth, np.ones((64, 64), bool), cam, pose[:3])
 
 

@@ -612,3 +612,120 @@ def test_incremental_em_reassociates_the_window_in_one_iteration():
     assert max(t["associated_frames"] for t in new_only.timings) == 1
     assert max(t["associated_frames"] for t in inc.timings) > 1
     assert all(t["solves"] <= 1 for t in inc.timings)
+
+
+# ------------------------------------------------------------------ numerical / crowd bounds
+def test_degenerate_covariances_are_refused_with_their_eigenvalues():
+    """1e-200·I is positive definite but its determinant is 0.0 in float64: the mapper divided
+    by zero. Covariances must have eigenvalues in [MIN_VARIANCE, MAX_VARIANCE], bounded condition."""
+    with pytest.raises(ValueError, match=r"Detection.covariance has eigenvalues 1e-200, 1e-200 m²; each must lie in "
+                                         r"\[1e-12, 1e\+12\]"):
+        Detection([1.0, 0.0], 1e-200 * np.eye(2))
+    with pytest.raises(ValueError, match=r"Detection.covariance has eigenvalues 1e\+200"):
+        Detection([1.0, 0.0], 1e200 * np.eye(2))
+    with pytest.raises(ValueError, match=r"Landmark.covariance is ill-conditioned: .*condition number 1e\+12"):
+        Landmark(0, [1.0, 0.0], np.diag([1e-9, 1e3]))
+    with pytest.raises(ValueError, match=r"EMConfig.odometry_sigma must lie in \[1e-9, 1e6\]"):
+        EMConfig(odometry_sigma=(1e-200, 1e-200, 1e-200))
+    # the extremes that pass run through the mapper without a floating-point warning
+    with np.errstate(all="raise"):
+        for cov in (1e-12 * np.eye(2), 1e12 * np.eye(2), np.diag([1e-8, 1e2])):
+            m = SemanticEMMapper()
+            for t in range(4):
+                m.step((0.1, 0.0, 0.01), [Detection([2.0 - 0.1 * t, 0.0], cov, [-1.0, -2.0])])
+            assert all(np.all(np.isfinite(lm.position)) for lm in m.landmarks)
+
+
+def _crowd(rng, k, m, sigma2):
+    """Detections and landmarks uniformly in a 0.3 m square (one dense gated component)."""
+    pts, lms = rng.uniform(-0.15, 0.15, (k, 2)), rng.uniform(-0.15, 0.15, (m, 2))
+    d2 = ((pts[:, None] - lms[None]) ** 2).sum(-1) / sigma2
+    ll = -0.5 * d2 - np.log(2 * np.pi * sigma2)
+    ll[d2 > 13.82] = -np.inf
+    return ll, np.full(k, np.log(0.05)), np.full(k, np.log(0.02))
+
+
+def test_belief_propagation_is_close_to_exact_in_dense_clusters():
+    """BP (used above kbest_max_detections) against the exact permanent on crowded 8×8 frames,
+    where the 50 best joint assignments hold a small share of the mass and k-best is far off."""
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        ll, lb, lc = _crowd(rng, 8, 8, 0.01)
+        ref = association_weights(ll, lb, lc, exact_max_size=2, exact_max_detections=8)  # subset DP
+        assert ref.methods["exact"] == 1  # (Ryser's alternating sum cancels on such dense frames)
+        exact = ref.weights
+        bp = association_weights(ll, lb, lc, method="kbest", kbest_max_detections=4)
+        kb = association_weights(ll, lb, lc, method="kbest", kbest_max_detections=None)
+        assert bp.methods["bp"] == 1 and kb.methods["kbest"] == 1
+        err_bp, err_kb = np.abs(bp.weights - exact).max(), np.abs(kb.weights - exact).max()
+        assert err_bp < 0.1 and err_bp < err_kb, (err_bp, err_kb)
+        np.testing.assert_allclose(bp.weights.sum(1), 1.0, atol=1e-12)
+        assert bp.weights[:, :-2].sum(0).max() <= 1.0 + 1e-6  # a landmark takes ≤ one detection
+
+
+def test_large_components_use_belief_propagation_per_frame_and_batched():
+    rng = np.random.default_rng(6)
+    ll, lb, lc = _crowd(rng, 60, 12, 0.01)
+    res = association_weights(ll, lb, lc)  # "auto": one component of 60 detections
+    assert res.sizes == [(60, 12)] and res.methods["bp"] == 1 and res.methods["kbest"] == 0
+    group = np.zeros(60, dtype=np.int64)
+    for kernels in ("numpy", "auto"):
+        np.testing.assert_allclose(association_weights_grouped(ll, lb, lc, group, kernels=kernels),
+                                   res.weights, atol=1e-12)
+    with pytest.raises(ValueError, match="kbest_max_detections must be >= 1"):
+        association_weights(ll, lb, lc, kbest_max_detections=0)
+    with pytest.raises(ValueError, match="EMConfig.kbest_max_detections"):
+        EMConfig(kbest_max_detections=0)
+
+
+def test_crowded_frames_never_reach_murty_with_more_than_the_cap(monkeypatch):
+    """200 detections within 0.3 m a frame took 2-22 s a step (Murty's k-best over one component
+    of 200 detections, and an O(N³) closure over the window's rows). The work is now bounded by
+    construction: no k-best problem above ``kbest_max_detections`` rows (timing-free check)."""
+    from vfe.slam import association
+
+    sizes = []
+    real = association._kbest_component
+
+    def spy(loglik, log_dummy, k_best):
+        sizes.append(loglik.shape[0])
+        return real(loglik, log_dummy, k_best)
+
+    monkeypatch.setattr(association, "_kbest_component", spy)
+    rng = np.random.default_rng(7)
+    cfg = EMConfig()
+    m = SemanticEMMapper(cfg)
+    for _ in range(3):
+        pts = np.array([2.0, 0.0]) + rng.uniform(-0.15, 0.15, (200, 2))
+        m.step((0.0, 0.0, 0.0), [Detection(p, 0.01 * np.eye(2), rng.normal(size=5) - 5.0) for p in pts])
+    assert max(sizes, default=0) <= cfg.kbest_max_detections
+    assert m.landmarks and all(np.all(np.isfinite(lm.position)) for lm in m.landmarks)
+    assert all(np.all(np.isfinite(f.w)) and np.allclose(f.w.sum(1), 1.0) for f in m._window if len(f.z))
+
+
+def test_grouped_component_labels_equal_the_transitive_closure():
+    from vfe.slam.association import _grouped_component_labels
+
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        n, m = int(rng.integers(1, 40)), int(rng.integers(1, 8))
+        adj = rng.random((n, m)) < rng.uniform(0.05, 0.5)
+        group = np.sort(rng.integers(0, 4, n))
+        a = adj.astype(float)
+        reach = ((a @ a.T) > 0) & (group[:, None] == group[None])
+        reach[np.diag_indices(n)] = True
+        while not np.array_equal(nxt := (reach.astype(float) @ reach) > 0, reach):
+            reach = nxt
+        np.testing.assert_array_equal(_grouped_component_labels(adj, group), np.argmax(reach, axis=1))
+
+
+def test_exact_method_stays_exact_where_ryser_cancels():
+    """Ryser's alternating sum loses every digit on a dense 8×8 frame; "exact" used to fall back
+    to k-best silently there. It now falls back to the subset DP (exact, positive terms only)."""
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        ll, lb, lc = _crowd(rng, 8, 8, 0.01)
+        dp = association_weights(ll, lb, lc, exact_max_size=2, exact_max_detections=8).weights
+        res = association_weights(ll, lb, lc, method="exact", exact_max_size=99)
+        assert res.methods == {"exact": 1, "kbest": 0, "bp": 0, "trivial": 0}
+        np.testing.assert_allclose(res.weights, dp, atol=1e-6)  # where Ryser passes its checks: ~1e-8

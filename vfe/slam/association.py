@@ -46,7 +46,12 @@ exact_max_size`` is solved exactly by the subset DP below when it has at most
 ``exact_max_detections`` detections (its cost grows with 2^K_c, not 2^(K_c+M_c): a few detections
 gated to many landmarks, as in clutter, stay exact), else approximated by its k best joint
 assignments (Murty's algorithm over ``scipy.optimize.linear_sum_assignment``), the weights being
-the normalised likelihoods of those assignments. :func:`brute_force_weights` enumerates 𝔻_t directly (tests only).
+the normalised likelihoods of those assignments. A component of more than
+``kbest_max_detections`` detections (a crowd of mutually gated detections: Murty's cost grows as
+k · K_c assignment problems of size K_c × (M_c + K_c), seconds a frame at K_c = 200) is handed to
+loopy belief propagation instead (:func:`_bp_component`, O(K_c M_c) a sweep; in dense clusters its
+marginals are also much closer to the exact ones than the 50 best assignments, which hold a small
+share of the mass there). :func:`brute_force_weights` enumerates 𝔻_t directly (tests only).
 
 Fast paths (exact): a one-detection component is a softmax over its options; several frames are
 associated in one call by :func:`association_weights_grouped` (exclusivity within a frame only),
@@ -75,6 +80,12 @@ from scipy.sparse.csgraph import connected_components
 from . import _kernels
 
 BIRTH = -2  # column index (from the end) of the birth hypothesis
+#: Default largest component (detections) approximated by Murty's k-best; larger ones use belief
+#: propagation (bounded cost; also closer to the exact marginals than 50-best in dense clusters).
+KBEST_MAX_DETECTIONS = 16
+#: Largest component (detections) whose failed Ryser permanent is redone by the exact subset DP
+#: (O(M 2^K) memory) before falling back to k-best.
+DP_FALLBACK_MAX_DETECTIONS = 14
 CLUTTER = -1  # column index (from the end) of the clutter hypothesis
 
 
@@ -231,6 +242,62 @@ def _kbest_component(loglik: np.ndarray, log_dummy: np.ndarray, k_best: int):
 
 
 # ---------------------------------------------------------------------------------------------
+# Belief propagation (large components)
+# ---------------------------------------------------------------------------------------------
+def _loo_logsumexp(x: np.ndarray, axis: int) -> np.ndarray:
+    """``log(1 + Σ_{i' ≠ i} exp(x_{i'}))`` along ``axis`` for every i (leave-one-out, with the
+    constant 1 of the "no association" option), without cancellation: the full sum minus term i
+    is exact to rounding wherever x_i is not the largest term (the difference is at least half
+    the sum); the largest entry gets the sum of the others directly."""
+    x = np.moveaxis(x, axis, -1)
+    top = np.argmax(x, axis=-1)[..., None]
+    xmax = np.take_along_axis(x, top, axis=-1)
+    shift = np.maximum(xmax, 0.0)  # the constant term exp(0) is part of every sum
+    e = np.exp(x - shift)
+    one = np.exp(-shift)
+    total = one + e.sum(-1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):  # the largest entry: replaced below
+        out = shift + np.log(total - e)  # total − e ≥ total / 2 off the largest entry: no cancellation
+        np.put_along_axis(e, top, 0.0, axis=-1)
+        np.put_along_axis(out, top, shift + np.log(one + e.sum(-1, keepdims=True)), axis=-1)
+    return np.moveaxis(out, -1, axis)
+
+
+def _bp_component(loglik: np.ndarray, log_dummy: np.ndarray, max_iterations: int = 200,
+                  tol: float = 1e-7):
+    """Approximate marginals (K, M+1) [landmarks…, dummy] of one component by loopy belief
+    propagation on the bipartite association graph (Williams & Lau, "Approximate evaluation of
+    marginal association probabilities with belief propagation", IEEE TAES 2014), in log space.
+
+    With the likelihood ratios ``L_kj = exp(loglik_kj − log_dummy_k)`` (0 when gated out) the
+    messages detection k → landmark j and landmark j → detection k are
+
+        μ_kj = L_kj / (1 + Σ_{j'≠j} L_kj' ν_j'k),   ν_jk = 1 / (1 + Σ_{k'≠k} μ_k'j),
+
+    and ``w_kj ∝ L_kj ν_jk``, ``w_k,dummy ∝ 1``. The iteration converges for this graph (ibid.);
+    each sweep costs O(K M), where Murty's k-best costs O(k K) assignment problems of size
+    K × (M + K): the E-step stays bounded for a frame of hundreds of mutually gated detections.
+    Stops when no log-message changes by more than ``tol`` or after ``max_iterations`` sweeps."""
+    ll = loglik - log_dummy[:, None]  # log L, -inf where gated out
+    gated = np.isfinite(ll)
+    lnu = np.zeros_like(ll)
+    for _ in range(max_iterations):
+        lmu = ll - _loo_logsumexp(ll + lnu, axis=1)
+        new = -_loo_logsumexp(lmu, axis=0)
+        change = float(np.max(np.abs(new - lnu)[gated], initial=0.0))
+        lnu = new
+        if change <= tol:
+            break
+    s = ll + lnu
+    with np.errstate(divide="ignore"):  # a row gated to nothing (not in a real component): dummy
+        lse = np.logaddexp(_logsumexp(s, 1), 0.0)
+    out = np.empty((ll.shape[0], ll.shape[1] + 1))
+    out[:, :-1] = np.exp(s - lse[:, None])
+    out[:, -1] = np.exp(-lse)
+    return out / out.sum(1, keepdims=True)
+
+
+# ---------------------------------------------------------------------------------------------
 # Brute force (tests)
 # ---------------------------------------------------------------------------------------------
 def brute_force_weights(loglik, log_birth, log_clutter) -> np.ndarray:
@@ -270,7 +337,8 @@ class AssociationResult:
 
 def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
                         exact_max_size: int = 12, k_best: int = 50,
-                        exact_max_detections: int = 0) -> AssociationResult:
+                        exact_max_detections: int = 0,
+                        kbest_max_detections: int | None = KBEST_MAX_DETECTIONS) -> AssociationResult:
     """Marginal association weights of one frame.
 
     loglik:      (K, M) log L_{kj}; ``-inf`` for gated-out pairs.
@@ -280,6 +348,10 @@ def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
                  else k-best, per component), "exact", "kbest" or "brute".
     exact_max_detections: "auto" solves components of up to this many detections exactly by the
                  subset DP whatever their number of landmarks (0: off, the size rule alone).
+    kbest_max_detections: "auto" and "kbest" hand a component of more detections than this to
+                 belief propagation (:func:`_bp_component`, O(K_c M_c) a sweep) instead of
+                 Murty's k-best (O(k_best K_c) assignment problems: seconds for a hundred mutually
+                 gated detections); None: no limit. ``methods["bp"]`` counts those components.
     """
     loglik = np.asarray(loglik, dtype=float)
     if loglik.ndim != 2:
@@ -296,11 +368,13 @@ def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
         raise ValueError("loglik must not contain NaN or +inf")
     if method not in ("auto", "exact", "kbest", "brute"):
         raise ValueError(f"method must be auto/exact/kbest/brute, got {method!r}")
+    if kbest_max_detections is not None and int(kbest_max_detections) < 1:
+        raise ValueError(f"kbest_max_detections must be >= 1 or None, got {kbest_max_detections}")
 
     w = np.zeros((k, m + 2))
     log_dummy = np.logaddexp(log_birth, log_clutter)
     birth_share = np.exp(log_birth - log_dummy)
-    methods = {"exact": 0, "kbest": 0, "trivial": 0}
+    methods = {"exact": 0, "kbest": 0, "bp": 0, "trivial": 0}
     sizes = []
     if method == "brute":
         w = brute_force_weights(loglik, log_birth, log_clutter)
@@ -331,8 +405,14 @@ def association_weights(loglik, log_birth, log_clutter, *, method: str = "auto",
             # Ryser within the size rule (and always for "exact"), else the subset DP
             small = method == "exact" or len(det) + len(lms) <= exact_max_size
             res = (_exact_component if small else _dp_component)(sub, log_dummy[det])
+            if res is None and small and len(det) <= DP_FALLBACK_MAX_DETECTIONS:
+                # Ryser's alternating sum cancels on dense frames: the subset DP sums positive terms
+                res = _dp_component(sub, log_dummy[det])
         if res is not None:
             methods["exact"] += 1
+        if res is None and kbest_max_detections is not None and len(det) > kbest_max_detections:
+            res = _bp_component(sub, log_dummy[det])
+            methods["bp"] += 1
         if res is None:
             res = _kbest_component(sub, log_dummy[det], k_best)
             methods["kbest"] += 1
@@ -471,7 +551,8 @@ def _closed_form_ok(n_lms: int, method: str, exact_max_size: int, k_best: int,
 def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method: str = "auto",
                                 exact_max_size: int = 12, k_best: int = 50,
                                 dp_max_detections: int = 6, kernels: str = "numpy",
-                                exact_max_detections: int = 0) -> np.ndarray:
+                                exact_max_detections: int = 0,
+                                kbest_max_detections: int | None = KBEST_MAX_DETECTIONS) -> np.ndarray:
     """Weights (N, M+2) of the detections of several frames at once: ``group[n]`` is the frame of
     row n, and the one-detection-per-landmark constraint holds within a frame only. Identical to
     calling :func:`association_weights` per frame. Rows that share none of their gated landmarks
@@ -479,7 +560,8 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
     closed form for all frames in one vectorised pass. The other components that the per-frame
     call would solve exactly (and have at most ``dp_max_detections`` detections) are batched by
     their number of detections through the exact subset DP :func:`_dp_marginals`; the rest
-    (k-best, larger components) go to :func:`association_weights` one component at a time.
+    (k-best / belief propagation, larger components) go to :func:`association_weights` one
+    component at a time, with ``kbest_max_detections``.
 
     ``kernels``: "numpy" (the code below, the reference), "numba" / "auto": the closed forms and
     the subset DP of every component compiled (:func:`._kernels.grouped_weights`; rows of one
@@ -502,7 +584,8 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
             w[rows] = association_weights_grouped(
                 loglik[rows], log_birth[rows], log_clutter[rows], group[rows], method=method,
                 exact_max_size=exact_max_size, k_best=k_best,
-                dp_max_detections=dp_max_detections, exact_max_detections=exact_max_detections)
+                dp_max_detections=dp_max_detections, exact_max_detections=exact_max_detections,
+                kbest_max_detections=kbest_max_detections)
         return w
     if method == "brute":
         single = np.zeros(n, dtype=bool)
@@ -545,17 +628,10 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
     # multi-detection components: exact ones batched by size through the subset DP
     log_dummy = np.logaddexp(log_birth, log_clutter)
     batches: dict[int, list] = {}
-    # components of all remaining rows at once: gate graph restricted to rows of one frame
-    a = adj[rest].astype(np.float64)
-    same = group[rest][:, None] == group[rest][None, :]
-    reach = ((a @ a.T) > 0) & same
-    reach[np.diag_indices(len(rest))] = True
-    while True:
-        nxt = ((reach.astype(np.float64) @ reach) > 0)
-        if np.array_equal(nxt, reach):
-            break
-        reach = nxt
-    label = np.argmax(reach, axis=1)
+    # components of all remaining rows at once: the gate graph of each frame (rows linked through
+    # the landmark nodes (frame, j)), by sparse connected components: O(edges), where a boolean
+    # transitive closure costs O(N³) for N rows (seconds for a window of crowded frames)
+    label = _grouped_component_labels(adj[rest], group[rest])
     for c in np.unique(label):
         det = rest[label == c]
         lms = np.flatnonzero(adj[det].any(axis=0))
@@ -566,7 +642,8 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
             continue
         w[det] = association_weights(loglik[det], log_birth[det], log_clutter[det],
                                      method=method, exact_max_size=exact_max_size,
-                                     k_best=k_best, exact_max_detections=exact_max_detections).weights
+                                     k_best=k_best, exact_max_detections=exact_max_detections,
+                                     kbest_max_detections=kbest_max_detections).weights
     dummy = np.zeros(n)
     done = np.zeros(n, dtype=bool)
     for kc, comps in batches.items():
@@ -584,7 +661,8 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
                 w[det] = association_weights(loglik[det], log_birth[det], log_clutter[det],
                                              method=method, exact_max_size=exact_max_size,
                                              k_best=k_best,
-                                             exact_max_detections=exact_max_detections).weights
+                                             exact_max_detections=exact_max_detections,
+                                             kbest_max_detections=kbest_max_detections).weights
                 continue
             w[np.ix_(det, lms)] = np.clip(wc[i, :, :len(lms)], 0.0, None)
             dummy[det] = np.clip(dc[i], 0.0, None)
@@ -595,6 +673,21 @@ def association_weights_grouped(loglik, log_birth, log_clutter, group, *, method
         w[done, m + 1] = dummy[done] * (1.0 - share)
         w[done] /= w[done].sum(1, keepdims=True)
     return w
+
+
+def _grouped_component_labels(adj: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Component label of every row of ``adj`` (N×M bool), rows of one ``group`` (frame) linked
+    when they share a gated landmark: the smallest row index of its component."""
+    n, m = adj.shape
+    rows, cols = np.nonzero(adj)
+    _, g = np.unique(group, return_inverse=True)
+    graph = coo_matrix((np.ones(len(rows)), (rows, n + g[rows] * m + cols)),
+                       shape=(n + (g.max() + 1) * m, n + (g.max() + 1) * m))
+    _, comp = connected_components(graph, directed=False)
+    comp = comp[:n]
+    first = np.full(comp.max() + 1, n)
+    np.minimum.at(first, comp, np.arange(n))
+    return first[comp]
 
 
 # ---------------------------------------------------------------------------------------------

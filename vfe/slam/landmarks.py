@@ -63,7 +63,19 @@ def _vec(name: str, value, n: int | None = None, allow_none: bool = False) -> np
     return a.copy()
 
 
+#: Bounds of a position covariance's eigenvalues (m²): σ from 1 µm to 1000 km. Outside them the
+#: mappers' closed-form 2×2 inverses, Cholesky factors and information sums under- or overflow
+#: (a covariance of 1e-200·I is positive definite, but its determinant is 0.0 in float64).
+MIN_VARIANCE = 1e-12
+MAX_VARIANCE = 1e12
+#: Largest condition number λ_max / λ_min of a position covariance (float64 keeps ~6 digits).
+MAX_CONDITION = 1e10
+
+
 def _cov(name: str, value) -> np.ndarray:
+    """A validated (2, 2) position covariance: finite, symmetric, positive definite with
+    eigenvalues in [MIN_VARIANCE, MAX_VARIANCE] m² and condition number ≤ MAX_CONDITION; a
+    ValueError naming ``name`` and the offending eigenvalues otherwise."""
     a = np.asarray(value, dtype=float)
     if a.shape != (2, 2):
         raise ValueError(f"{name} must have shape (2, 2), got {a.shape}")
@@ -71,9 +83,17 @@ def _cov(name: str, value) -> np.ndarray:
         raise ValueError(f"{name} must be finite (no NaN/inf)")
     if not np.allclose(a, a.T, atol=1e-9 * max(1.0, np.abs(a).max())):
         raise ValueError(f"{name} must be symmetric, got {a.tolist()}")
-    if np.linalg.eigvalsh(a).min() <= 0:
-        raise ValueError(f"{name} must be positive definite, got {a.tolist()}")
-    return 0.5 * (a + a.T)
+    a = 0.5 * (a + a.T)
+    lo, hi = np.linalg.eigvalsh(a)
+    if lo <= 0:
+        raise ValueError(f"{name} must be positive definite, got {a.tolist()} (eigenvalues {lo:.3g}, {hi:.3g})")
+    if lo < MIN_VARIANCE or hi > MAX_VARIANCE:
+        raise ValueError(f"{name} has eigenvalues {lo:.3g}, {hi:.3g} m²; each must lie in "
+                         f"[{MIN_VARIANCE:g}, {MAX_VARIANCE:g}] m² (σ from 1 µm to 1000 km)")
+    if hi / lo > MAX_CONDITION:
+        raise ValueError(f"{name} is ill-conditioned: eigenvalues {lo:.3g}, {hi:.3g} m² (condition number "
+                         f"{hi / lo:.3g} > {MAX_CONDITION:g})")
+    return a
 
 
 @dataclass

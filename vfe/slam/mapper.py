@@ -114,6 +114,10 @@ class EMConfig:
     # detections gated to many tentative landmarks stay exact, and cheaper than k-best (0: off)
     exact_max_detections: int = 6
     k_best: int = 50
+    # components of more detections than this use belief propagation instead of k-best
+    # (association._bp_component): a frame of 200 mutually gated detections costs milliseconds,
+    # not seconds (None: always k-best, unbounded)
+    kbest_max_detections: int | None = 16
     # EM / window
     em_iterations: int = 1
     reassociate_window: bool = True
@@ -185,6 +189,8 @@ class EMConfig:
             v = np.asarray(getattr(self, name), dtype=float)
             if v.shape != (3,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
                 raise ValueError(f"EMConfig.{name} must be 3 positive numbers, got {v}")
+            if np.any(v < 1e-9) or np.any(v > 1e6):  # 1/σ² must stay far from float64 overflow
+                raise ValueError(f"EMConfig.{name} must lie in [1e-9, 1e6] (metres / radians), got {v}")
         for name in ("gate_chi2", "birth_density", "clutter_density", "semantic_temperature"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EMConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -205,6 +211,9 @@ class EMConfig:
                              f"got {self.solver_step_tol_abs}")
         if not self.solver_tol > 0:
             raise ValueError(f"EMConfig.solver_tol must be > 0, got {self.solver_tol}")
+        if self.kbest_max_detections is not None and not int(self.kbest_max_detections) >= 1:
+            raise ValueError(f"EMConfig.kbest_max_detections must be >= 1 or None, "
+                             f"got {self.kbest_max_detections}")
         if int(self.exact_max_detections) < 0:
             raise ValueError(f"EMConfig.exact_max_detections must be >= 0, got {self.exact_max_detections}")
         for name in ("em_iterations", "window", "exact_max_size", "k_best", "max_nfev"):
@@ -1036,7 +1045,8 @@ class SemanticEMMapper(MapperBase):
         w = association_weights_grouped(loglik, lb, lc, group, method=cfg.association_method,
                                         exact_max_size=cfg.exact_max_size, k_best=cfg.k_best,
                                         kernels=cfg.kernels,
-                                        exact_max_detections=cfg.exact_max_detections)
+                                        exact_max_detections=cfg.exact_max_detections,
+                                        kbest_max_detections=cfg.kbest_max_detections)
         start = 0
         for f, k in zip(frames, nk):
             f.w = w[start:start + k]
@@ -1064,5 +1074,6 @@ class SemanticEMMapper(MapperBase):
             class_log_prior=None if cfg.class_log_prior is None else self._class_log_prior())
         res = association_weights(loglik, lb, lc, method=cfg.association_method,
                                   exact_max_size=cfg.exact_max_size, k_best=cfg.k_best,
-                                  exact_max_detections=cfg.exact_max_detections)
+                                  exact_max_detections=cfg.exact_max_detections,
+                                  kbest_max_detections=cfg.kbest_max_detections)
         return res.weights
