@@ -180,3 +180,54 @@ def test_noise_and_viewpoint_label():
         rel = -(2 * math.pi * v / views + math.pi)
         assert viewpoint_label(rel, views) == v
         assert viewpoint_label(rel + 2 * math.pi, views) == v
+
+
+def _scale_ratio(renderer, mesh, scale: str) -> float:
+    cfg = BuildConfig()
+    body = renderer.add(mesh)
+    try:
+        sizes = []
+        for pose in view_poses(mesh, cfg):
+            depth, seg = renderer.render(cfg.camera, pose)
+            sizes.append(single_view(depth, seg == body, cfg.camera, pose, scale=scale).frame.voxel_size)
+    finally:
+        renderer.remove(body)
+    return max(sizes) / min(sizes)
+
+
+def test_footprint_frame_scale_is_the_same_across_views(renderer):
+    """scale="footprint:1.414" (vfe.voxel): over the 12 views of a procedural object, max / min voxel
+    size averages at most 1.10 for sofas, bathtubs, dressers and monitors (6 objects each), and never
+    more than "extent" does (which reaches 1.18 for sofas and 1.67 for one dresser). Desks, beds and
+    some tables are the exception the module docstring names: where their top is not in view, up to
+    1.8 in either rule (measured with this test's loop over those classes)."""
+    from vfe.data import select_items
+
+    items = [it for it in select_items("procedural", classes=["sofa", "bathtub", "dresser", "monitor"])
+             if it.split == "train"]
+    for name in ("sofa", "bathtub", "dresser", "monitor"):
+        meshes = [it.load() for it in items if it.class_name == name][:6]
+        footprint = np.mean([_scale_ratio(renderer, m, "footprint:1.414") for m in meshes])
+        extent = np.mean([_scale_ratio(renderer, m, "extent") for m in meshes])
+        assert footprint <= 1.10, (name, footprint)
+        assert footprint <= extent + 1e-9, (name, footprint, extent)
+
+
+def test_parse_scale_and_footprint_diameter():
+    from vfe.voxel import footprint_diameter, parse_scale
+
+    assert parse_scale("extent") == ("extent", 1.0)
+    assert parse_scale("footprint") == ("footprint", 1.0)
+    assert parse_scale("footprint:1.5") == ("footprint", 1.5)
+    for bad in ("extent:2", "footprint:0", "footprint:x", "foot", 3):
+        with pytest.raises(ValueError, match="scale"):
+            parse_scale(bad)
+    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]], float)
+    assert footprint_diameter(square) == pytest.approx(math.sqrt(2))
+    assert footprint_diameter(np.array([[0, 0], [1, 1], [2, 2], [3, 3.0]])) == pytest.approx(3 * math.sqrt(2))
+    assert footprint_diameter(np.zeros((4, 2))) == 0.0
+    # the diameter does not depend on the footprint's yaw
+    rng = np.random.default_rng(0)
+    pts = rng.random((300, 2)) * [2.0, 0.7]
+    c, s = math.cos(0.7), math.sin(0.7)
+    assert footprint_diameter(pts @ np.array([[c, -s], [s, c]])) == pytest.approx(footprint_diameter(pts))

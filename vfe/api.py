@@ -100,6 +100,9 @@ class VFEEncoder:
         self.metrics = dict(checkpoint.get("metrics") or {})
         self.cfg = model.cfg
         self.grid = int(self.cfg.grid)
+        #: the grid frame rule of the training data (vfe.voxel); single views made for this encoder
+        #: (encode_depth, the environment) must use it. Checkpoints from before the option: "extent".
+        self.frame_scale = str(self.meta.get("frame_scale") or "extent")
         self.views = int(self.cfg.n_viewpoints)
         self.classes = list(self.meta.get("classes") or [str(i) for i in range(self.cfg.n_classes)])
         self.source = source
@@ -264,7 +267,7 @@ class VFEEncoder:
                              f"dtype {pose.dtype}")
         if not np.all(np.isfinite(pose)):
             raise ValueError("world_from_camera holds NaN or inf; it must be a finite (4, 4) pose matrix")
-        sv = single_view(depth, mask, camera, world_from_camera, grid=self.grid)
+        sv = single_view(depth, mask, camera, world_from_camera, grid=self.grid, scale=self.frame_scale)
         enc = self.encode(sv.grid[None])
         ll = self.class_log_likelihood(enc)
         label = int(ll[0].argmax())

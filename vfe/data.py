@@ -53,10 +53,12 @@ from vfe.meshes import MeshItem
 from vfe.voxel import (
     DEFAULT_GRID,
     DEFAULT_PAD,
+    DEFAULT_SCALE,
     EmptyViewError,
     add_voxel_noise,
     full_shape,
     n_translations,
+    parse_scale,
     sample_surface,
     single_view,
 )
@@ -92,6 +94,7 @@ class BuildConfig:
     noise_spawn: float = 0.05
     surface_samples: int = 100_000
     seed: int = 0
+    frame_scale: str = DEFAULT_SCALE  # the grid frame's voxel size rule (vfe.voxel: extent, footprint[:A])
 
     def __post_init__(self):
         def bad(field: str, expected: str):
@@ -123,6 +126,10 @@ class BuildConfig:
             bad("surface_samples", ">= 1")
         if self.seed < 0:
             bad("seed", ">= 0")
+        try:
+            parse_scale(self.frame_scale)
+        except ValueError as err:
+            raise BuildConfigError("frame_scale", str(err)) from None
 
     @property
     def camera(self) -> Camera:
@@ -170,7 +177,8 @@ def render_model(item: MeshItem, cfg: BuildConfig, renderer) -> dict:
         for v, pose in enumerate(view_poses(mesh, cfg)):
             depth, seg = renderer.render(camera, pose)
             try:
-                view = single_view(depth, seg == body, camera, pose, grid=cfg.grid, pad=cfg.pad)
+                view = single_view(depth, seg == body, camera, pose, grid=cfg.grid, pad=cfg.pad,
+                                   scale=cfg.frame_scale)
             except EmptyViewError as err:
                 log.warning("%s view %d skipped: %s", item.name, v, err)
                 continue
@@ -410,6 +418,7 @@ def build_dataset(items: list[MeshItem], cfg: BuildConfig, workers: int | None =
         "views": cfg.views,
         "translation_max": cfg.translation_max,
         "n_translations": n_translations(cfg.translation_max),
+        "frame_scale": cfg.frame_scale,
         "classes": classes,
         "models": [f"{items[i].class_name}/{items[i].split}/{items[i].name}" for i in kept],
         "instances": [items[i].name for i in train_models],
@@ -484,7 +493,8 @@ def save_picture(items: list[MeshItem], cfg: BuildConfig, out: str | Path, view:
             body = r.add(mesh)
             depth, seg = r.render(cfg.camera, pose)
             r.remove(body)
-            sv = single_view(depth, seg == body, cfg.camera, pose, grid=cfg.grid, pad=cfg.pad)
+            sv = single_view(depth, seg == body, cfg.camera, pose, grid=cfg.grid, pad=cfg.pad,
+                             scale=cfg.frame_scale)
             fs = full_shape(sample_surface(mesh, cfg.surface_samples, seed=0), sv.frame)
             ax = fig.add_subplot(len(items), 3, 3 * row + 1)
             shown = np.where(np.isfinite(depth), depth, np.nan)
@@ -517,14 +527,14 @@ class UsageError(ValueError):
 
 #: The flag of each :class:`BuildConfig` field the CLI sets (for error messages).
 _FLAGS = {"views": "--views", "grid": "--grid", "elevation_deg": "--elevation", "image_size": "--image-size",
-          "translation_max": "--translation-max", "seed": "--seed"}
+          "translation_max": "--translation-max", "seed": "--seed", "frame_scale": "--frame-scale"}
 
 
 def _config_from_args(args) -> BuildConfig:
     try:
         return BuildConfig(views=args.views, grid=args.grid, elevation_deg=args.elevation,
                            image_size=args.image_size, translation_max=args.translation_max,
-                           noisy_copy=not args.no_noisy_copy, seed=args.seed)
+                           noisy_copy=not args.no_noisy_copy, seed=args.seed, frame_scale=args.frame_scale)
     except BuildConfigError as err:
         raise UsageError(f"{_FLAGS.get(err.field, err.field)}: {err}") from None
 
@@ -586,6 +596,9 @@ def _add_common(p: argparse.ArgumentParser):
     p.add_argument("--n-per-class", type=int, default=120, help="procedural: models per class")
     p.add_argument("--test-per-class", type=int, default=20, help="procedural: test models per class")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frame-scale", default=DEFAULT_SCALE, metavar="SCALE",
+                   help="grid frame voxel size rule (vfe.voxel): extent (default, the bundled checkpoints'), "
+                        "footprint or footprint:A")
 
 
 def _parser() -> argparse.ArgumentParser:

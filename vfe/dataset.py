@@ -40,6 +40,11 @@ import numpy as np
 
 from vfe.fileio import atomic_path
 
+try:
+    import fcntl
+except ImportError:  # Windows: stale temporary files are told by age alone
+    fcntl = None
+
 FORMAT_VERSION = 1
 SPLITS = ("train", "test")
 
@@ -83,27 +88,41 @@ def _mean_occupied(packed: np.ndarray, rows: np.ndarray, chunk: int = 4096) -> f
 
 #: Suffix of the temporary file :func:`atomic_save_npz` writes beside its target.
 TEMP_SUFFIX = ".tmp.npz"
-#: A temporary file untouched this long (seconds) is a leftover of a killed writer, not a live one.
-STALE_TEMP_AGE_S = 60.0
+#: A writer holds an advisory lock (``flock``) on its temporary file; one that is unlocked and this
+#: old (seconds) is a leftover of a killed writer. Without ``fcntl`` (Windows) age alone decides.
+STALE_TEMP_AGE_S = 5.0 if fcntl is not None else 60.0
 
 
 class DatasetFileError(ValueError):
     """A dataset file is missing arrays, truncated or corrupt; the message names it and says to rebuild."""
 
 
+def _try_lock(fh, blocking: bool = False) -> bool:
+    if fcntl is None:
+        return True
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+    except OSError:
+        return False
+    return True
+
+
 def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
     """Write ``arrays`` to ``path`` atomically (:func:`vfe.fileio.atomic_path`): an exception,
-    KeyboardInterrupt included, removes the temporary file; a SIGKILL can leave it, which
-    :func:`remove_stale_temps` clears at the next write of the same target."""
+    KeyboardInterrupt included, removes the temporary file; one left by a SIGKILL is removed by
+    :func:`remove_stale_temps` at the next write of the same target. The temporary file is locked
+    while it is written, so that a cleaner never takes a live writer's file for a leftover."""
     with atomic_path(path, suffix=TEMP_SUFFIX) as tmp:
-        np.savez(tmp, **arrays)
+        with open(tmp, "r+b") as fh:
+            _try_lock(fh, blocking=True)
+            np.savez(fh, **arrays)
 
 
 def remove_stale_temps(folder: str | os.PathLike, name: str | None = None,
                        min_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
     """Delete the hidden temporary files ``.NAME.*.tmp.npz`` that an interrupted
-    :func:`atomic_save_npz` of ``folder/NAME`` (any name if ``name`` is None) left behind, if not
-    modified for ``min_age_s`` seconds (a writer still at work keeps its file fresh). Returns them."""
+    :func:`atomic_save_npz` of ``folder/NAME`` (any name if ``name`` is None) left behind: those no
+    writer holds locked and not modified for ``min_age_s`` seconds. Returns them."""
     folder = Path(folder)
     if not folder.is_dir():
         return []
@@ -112,9 +131,13 @@ def remove_stale_temps(folder: str | os.PathLike, name: str | None = None,
     removed = []
     for tmp in folder.glob(pattern):
         try:
-            if tmp.is_file() and not tmp.is_symlink() and now - tmp.stat().st_mtime >= min_age_s:
+            if not tmp.is_file() or tmp.is_symlink() or now - tmp.stat().st_mtime < min_age_s:
+                continue
+            with open(tmp, "rb") as fh:
+                if not _try_lock(fh):
+                    continue  # a live writer has it
                 tmp.unlink()
-                removed.append(tmp)
+            removed.append(tmp)
         except OSError:  # vanished meanwhile (its writer finished) or not ours to delete
             continue
     return removed
@@ -152,6 +175,12 @@ class VoxelDataset:
     @property
     def n_translations(self) -> int:
         return int(self.meta["n_translations"])
+
+    @property
+    def frame_scale(self) -> str:
+        """The grid frame's voxel size rule the file was built with (:mod:`vfe.voxel`; files from before
+        the option are "extent")."""
+        return str(self.meta.get("frame_scale") or "extent")
 
     @property
     def translation_max(self) -> int:

@@ -195,7 +195,7 @@ def model_config_for(cfg: dict, ds: VoxelDataset) -> VFEConfig:
 def dataset_summary(ds: VoxelDataset) -> dict:
     return {"classes": ds.classes, "grid": ds.grid, "views": ds.views, "n_instances": ds.n_instances,
             "n_translations": ds.n_translations, "source": ds.meta.get("source"),
-            "instances": list(ds.meta.get("instances", []))}
+            "frame_scale": ds.frame_scale, "instances": list(ds.meta.get("instances", []))}
 
 
 # -- runtime ----------------------------------------------------------------------------------------

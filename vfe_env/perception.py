@@ -97,6 +97,8 @@ class Perception:
         self.semantic_views = semantic_views
         self.n_classes = n_classes if encoder is None else len(encoder.classes)
         self.grid = 32 if encoder is None else encoder.grid
+        # the encoder's training frame rule (vfe.voxel); the geometry features use the default
+        self.frame_scale = "extent" if encoder is None else getattr(encoder, "frame_scale", "extent")
         self.feature_dim = 0 if encoder is None else encoder.cfg.latent_sizes["class"]
         if encoder is not None and features == "oracle":
             self._prior_means = encoder.prior_means("class")
@@ -116,7 +118,7 @@ class Perception:
             mask = seg == body
             try:
                 sv = single_view(depth, mask, self.camera, cam_pose_robot, grid=self.grid,
-                                 min_points=self.min_pixels)
+                                 min_points=self.min_pixels, scale=self.frame_scale)
             except EmptyViewError:
                 continue  # too few finite depth pixels (e.g. NaN or out of range)
             rows, cols = np.nonzero(mask)
