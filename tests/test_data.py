@@ -320,10 +320,18 @@ def test_stale_temporary_files_are_removed(tmp_path):
     hour_ago = time.time() - 3600
     for f in (old, other):
         os.utime(f, (hour_ago, hour_ago))
-    removed = make_synthetic_dataset().save(out)
-    assert removed == [old] and not old.exists() and fresh.exists() and other.exists()
+    locked = tmp_path / ".ds.npz.l1v3wr.tmp.npz"  # old, but a live writer holds its lock
+    locked.write_bytes(b"\0" * 1000)
+    os.utime(locked, (hour_ago, hour_ago))
+    with open(locked, "r+b") as fh:
+        import fcntl
+
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        removed = make_synthetic_dataset().save(out)
+    assert removed == [old] and not old.exists() and fresh.exists() and other.exists() and locked.exists()
     assert VoxelDataset.load(out).meta["source"] == "synthetic"
-    assert remove_stale_temps(tmp_path) == [other]  # any name: how the cache folder is cleaned
+    # any name (how the cache folder is cleaned); the writer's lock is gone now
+    assert sorted(remove_stale_temps(tmp_path)) == sorted([other, locked])
 
 
 def test_sigterm_during_the_final_save_leaves_no_temporary_file(tmp_path):
@@ -335,8 +343,8 @@ def test_sigterm_during_the_final_save_leaves_no_temporary_file(tmp_path):
         from vfe import data
 
         def slow_savez(file, **arrays):  # the write has begun: part of the file is on disk
-            with open(file, "wb") as fh:
-                fh.write(b"PK" + b"\\0" * 100_000)
+            file.write(b"PK" + b"\\0" * 100_000)
+            file.flush()
             open({str(ready)!r}, "w").close()
             time.sleep(600)
 
@@ -353,6 +361,7 @@ def test_sigterm_during_the_final_save_leaves_no_temporary_file(tmp_path):
             time.sleep(0.05)
         assert ready.exists(), proc.communicate(timeout=60)
         assert list(tmp_path.glob(".ds.npz.*.tmp.npz"))  # the temporary file exists mid-write
+        assert remove_stale_temps(tmp_path, "ds.npz", min_age_s=0) == []  # locked by its live writer
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=120)
     finally:
