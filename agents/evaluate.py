@@ -417,13 +417,12 @@ def record_video(agent, kwargs: dict, seed: int, path: str | os.PathLike, determ
 
 # -- CLI ---------------------------------------------------------------------------------------------
 def parse_env_overrides(items: list[str]) -> dict:
-    out = {}
-    for it in items:
-        if "=" not in it:
-            raise ValueError(f"--env {it!r} must look like key=value")
-        k, v = it.split("=", 1)
-        out[k] = yaml.safe_load(v)
-    return out
+    """``--env KEY=VALUE`` items -> env kwargs, through :mod:`vfe.config` (YAML 1.2 values: ``1e-3`` is a
+    number); a key that is not a ``vfe_env.EnvConfig`` field is a ConfigError naming the valid ones."""
+    from vfe.config import apply_overrides
+    from vfe_env import EnvConfig
+
+    return apply_overrides({}, [f"env.{it}" for it in items], {"env": EnvConfig}).get("env", {})
 
 
 def main(argv=None):
@@ -444,9 +443,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if not args.policy and not args.baseline:
         ap.error("give at least one --policy or --baseline")
+    from vfe.config import ConfigError
+
     try:
         _main(args)
-    except (PolicyFileError, FileNotFoundError) as err:  # expected user errors: one line, no traceback
+    except (PolicyFileError, FileNotFoundError, ConfigError) as err:  # expected user errors: one line
         sys.exit(f"evaluate.py: error: {err}")
 
 

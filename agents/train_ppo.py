@@ -69,60 +69,64 @@ CKPT_RE = re.compile(r"ppo_(\d+)_steps\.zip$")
 
 
 # -- config ------------------------------------------------------------------------------------------
-def _yaml_value(text: str):
-    """A command-line value parsed as YAML; ``5e-4`` (a string to YAML 1.1) becomes a float."""
-    v = yaml.safe_load(text) if text != "" else None
-    if isinstance(v, str):
-        try:
-            return float(v)
-        except ValueError:
-            pass
-    return v
+#: ``PPO`` arguments the script sets itself (not config keys).
+PPO_SET_BY_SCRIPT = ("policy", "env", "seed", "device", "policy_kwargs", "tensorboard_log", "verbose",
+                     "_init_setup_model")
+
+
+def config_schema() -> dict:
+    """What a PPO config may hold (:mod:`vfe.config` schema): the top-level run keys with their types,
+    ``env`` = the fields of ``vfe_env.EnvConfig``, ``ppo`` = the keyword arguments of
+    ``stable_baselines3.PPO`` (less those the script sets), ``policy.extractor`` = the arguments of
+    :class:`agents.extractors.LandmarkSetExtractor`; ``bc`` (and its ``teacher``) is open."""
+    from stable_baselines3 import PPO
+
+    from agents.extractors import LandmarkSetExtractor
+    from vfe.config import Key, signature_schema
+    from vfe_env import EnvConfig
+
+    return {
+        "seed": Key(0, int, "seeds PPO, the envs and the episodes", lo=0),
+        "n_envs": Key(2, int, "parallel envs (SubprocVecEnv when > 1)", lo=1),
+        "total_timesteps": Key(50_000, int, "env steps to train", lo=1),
+        "torch_threads": Key(1, int, "torch threads per process", lo=1),
+        "device": Key("cpu", str, "torch device of the policy"),
+        "progress_bar": Key(True, bool, "SB3's progress bar"),
+        "verbose": Key(0, int, "SB3 verbosity", lo=0, hi=2),
+        "out": Key("runs/ppo/default", str, "output folder"),
+        "command": Key(None, str, "the command line (written by the script into config.yaml)"),
+        "env": EnvConfig,
+        "ppo": signature_schema(PPO, exclude=PPO_SET_BY_SCRIPT),
+        "policy": {"net_arch": None,  # SB3 net_arch of the heads: a list or {pi: [...], vf: [...]}
+                   "activation": Key("Tanh", str, "torch.nn activation class name of the heads"),
+                   "extractor": signature_schema(LandmarkSetExtractor, exclude=("observation_space",))},
+        "bc": None,
+        "eval": {"episodes": Key(20, int, "seeded eval-split episodes per evaluation", lo=1),
+                 "seed": Key(10_000, int, "seed of the first eval episode", lo=0),
+                 "freq": Key(10_000, int, "env steps between evaluations", lo=1),
+                 "deterministic": Key(True, bool, "deterministic actions in evaluation")},
+        "checkpoint": {"freq": Key(10_000, int, "env steps between checkpoints", lo=1)},
+    }
 
 
 def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> dict:
-    """The YAML file, then dotted ``key=value`` overrides (value parsed as YAML) -> config dict.
+    """The YAML file (YAML 1.2 numbers: ``5e-4`` is a float), then dotted ``key=value`` overrides ->
+    config dict, every key checked against :func:`config_schema` (:mod:`vfe.config`): an unknown key
+    is a :class:`vfe.config.ConfigError` naming it and the valid ones, e.g. ``ppo.target_kl=0.02``
+    is accepted (a PPO argument) and ``ppo.not_an_arg=1`` refused."""
+    from vfe.config import ConfigError, apply_overrides, load_yaml, merge
 
-    An override must name a key the file already has, except under ``env`` (any EnvConfig field) and
-    ``policy.extractor`` (any LandmarkSetExtractor argument).
-    """
     path = Path(path or DEFAULT_CONFIG)
     if not path.is_file():
         raise FileNotFoundError(f"PPO config {path} does not exist")
-    cfg = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(cfg, dict):
-        raise ValueError(f"PPO config {path} must hold a mapping, got {type(cfg).__name__}")
-    for ov in overrides:
-        if "=" not in ov:
-            raise ValueError(f"override {ov!r} must look like key=value (e.g. ppo.learning_rate=1e-3)")
-        key, val = ov.split("=", 1)
-        parts = key.split(".")
-        node = cfg
-        for i, part in enumerate(parts[:-1]):
-            if not isinstance(node.get(part), dict):
-                if part in node or parts[0] not in ("env", "policy", "bc"):
-                    raise ValueError(f"override {ov!r}: {'.'.join(parts[:i + 1])} is not a section of {path}")
-                node[part] = {}
-            node = node[part]
-        open_section = parts[0] == "env" or parts[:2] in (["policy", "extractor"], ["bc", "teacher"])
-        if parts[-1] not in node and not open_section:
-            raise ValueError(f"override {ov!r}: unknown key {key!r}; {path} has "
-                             f"{sorted(node) if isinstance(node, dict) else node}")
-        node[parts[-1]] = _yaml_value(val)
-    from vfe_env import EnvConfig
-
-    unknown = set(cfg.get("env", {})) - set(EnvConfig.__dataclass_fields__)
-    if unknown:
-        raise ValueError(f"{path}: env keys {sorted(unknown)} are not VFEObjectSearch-v0 arguments; "
-                         f"valid: {sorted(EnvConfig.__dataclass_fields__)}")
-    if cfg.get("bc") is not None and not isinstance(cfg["bc"], dict):
-        raise ValueError(f"{path}: section 'bc' must be a mapping")
+    schema = config_schema()
+    cfg = merge({}, load_yaml(path), schema, where=f"{path}: ")
+    cfg = apply_overrides(cfg, overrides, schema)
     for section in ("env", "ppo", "policy", "eval", "checkpoint"):
         if not isinstance(cfg.get(section), dict):
-            raise ValueError(f"{path}: section {section!r} missing or not a mapping")
-    for k, v in cfg["ppo"].items():  # `learning_rate: 3e-4` is a string to YAML 1.1
-        if isinstance(v, str):
-            cfg["ppo"][k] = _yaml_value(v)
+            raise ConfigError(f"{path}: section {section!r} missing or not a mapping")
+    if cfg.get("bc") is not None and not isinstance(cfg["bc"], dict):
+        raise ConfigError(f"{path}: section 'bc' must be a mapping")
     return cfg
 
 
@@ -478,7 +482,12 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     ap.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT/checkpoints")
     args = ap.parse_args(argv)
-    cfg = load_config(args.config, args.overrides)
+    from vfe.config import ConfigError
+
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except (ConfigError, FileNotFoundError) as err:
+        ap.error(str(err))
     if args.n_envs is not None:
         cfg["n_envs"] = args.n_envs
     if args.seed is not None:

@@ -103,9 +103,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     overrides = {}
     if args.model:
-        import yaml
+        from vfe.config import ConfigError, parse_value
 
-        overrides = yaml.safe_load(args.model)
+        try:
+            overrides = parse_value(args.model)
+        except ConfigError as err:
+            ap.error(f"--model: {err}")
         if not isinstance(overrides, dict):
             ap.error(f"--model must be a YAML/JSON dict of VFEConfig fields, got {args.model!r}")
         if args.checkpoint:

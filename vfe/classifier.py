@@ -219,9 +219,17 @@ def main(argv=None) -> int:
     ap.add_argument("--val-seed", type=int, default=VAL_SEED)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    import yaml
+    from vfe.config import ConfigError, check_values, parse_value
 
-    overrides = yaml.safe_load(args.model) if args.model else None
+    overrides = None
+    if args.model:
+        try:
+            overrides = parse_value(args.model)
+            if not isinstance(overrides, dict):
+                raise ConfigError(f"must be a YAML/JSON mapping of VFEConfig fields, got {args.model!r}")
+            overrides = check_values({"model": overrides}, {"model": VFEConfig})["model"]
+        except ConfigError as err:
+            ap.error(f"--model: {err}")
     m = train_classifier(args.data, args.input, args.out, args.epochs, args.batch_size, args.lr, args.seed,
                          overrides, args.time_budget_s, progress=not args.no_progress, arch=args.arch,
                          val_fraction=args.val_fraction, val_seed=args.val_seed)

@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vfe.camera import Camera, look_at
+from vfe.camera import Camera, backproject, look_at
 from vfe.catalogue import MODELNET10_CLASSES
 from vfe.dataset import VoxelDataset, atomic_save_npz, pack_grids, remove_stale_temps
 from vfe.meshes import MeshItem
@@ -55,9 +55,13 @@ from vfe.voxel import (
     DEFAULT_PAD,
     DEFAULT_SCALE,
     EmptyViewError,
+    SingleView,
     add_voxel_noise,
+    canonical_frame,
+    footprint_diameter,
     full_shape,
     n_translations,
+    occupancy,
     parse_scale,
     sample_surface,
     single_view,
@@ -94,7 +98,10 @@ class BuildConfig:
     noise_spawn: float = 0.05
     surface_samples: int = 100_000
     seed: int = 0
-    frame_scale: str = DEFAULT_SCALE  # the grid frame's voxel size rule (vfe.voxel: extent, footprint[:A])
+    # the grid frame's voxel size rule (vfe.voxel: extent, footprint[:A]); "canonical" places s° and s^f
+    # in the whole object's frame (vfe.voxel.canonical_frame): a privileged frame for the
+    # representation study only (a single view does not give it; the env cannot use it)
+    frame_scale: str = DEFAULT_SCALE
 
     def __post_init__(self):
         def bad(field: str, expected: str):
@@ -127,7 +134,8 @@ class BuildConfig:
         if self.seed < 0:
             bad("seed", ">= 0")
         try:
-            parse_scale(self.frame_scale)
+            if self.frame_scale != "canonical":
+                parse_scale(self.frame_scale)
         except ValueError as err:
             raise BuildConfigError("frame_scale", str(err)) from None
 
@@ -171,17 +179,25 @@ def render_model(item: MeshItem, cfg: BuildConfig, renderer) -> dict:
     mesh = item.load()
     surface = sample_surface(mesh, cfg.surface_samples, seed=int(rng.integers(2**31)))
     camera = cfg.camera
+    canonical = cfg.frame_scale == "canonical"
+    if canonical:  # E of the canonical frame: the same in every view
+        extent = max(float(np.ptp(surface[:, 2])), footprint_diameter(surface[:, :2]))
+    scale = DEFAULT_SCALE if canonical else cfg.frame_scale
     body = renderer.add(mesh)
     sv, fs, vp, noisy, full_row = [], [], [], [], []
     try:
         for v, pose in enumerate(view_poses(mesh, cfg)):
             depth, seg = renderer.render(camera, pose)
             try:
-                view = single_view(depth, seg == body, camera, pose, grid=cfg.grid, pad=cfg.pad,
-                                   scale=cfg.frame_scale)
+                view = single_view(depth, seg == body, camera, pose, grid=cfg.grid, pad=cfg.pad, scale=scale)
             except EmptyViewError as err:
                 log.warning("%s view %d skipped: %s", item.name, v, err)
                 continue
+            if canonical:  # the study's privileged frame: s° and s^f placed in the whole object's frame
+                frame = canonical_frame(surface, pose[:3, 3], grid=cfg.grid, pad=cfg.pad, extent=extent)
+                pts = backproject(depth, camera, pose, seg == body)
+                view = SingleView(grid=occupancy(frame.world_to_grid(pts), cfg.grid), frame=frame,
+                                  n_points=view.n_points, centroid=view.centroid)
             fs.append(full_shape(surface, view.frame))
             copies = [(view.grid, False)]
             if cfg.noisy_copy:
@@ -598,7 +614,8 @@ def _add_common(p: argparse.ArgumentParser):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--frame-scale", default=DEFAULT_SCALE, metavar="SCALE",
                    help="grid frame voxel size rule (vfe.voxel): extent (default, the bundled checkpoints'), "
-                        "footprint or footprint:A")
+                        "footprint or footprint:A; canonical: the whole object's frame (a study of what the "
+                        "single-view frame costs; no environment can use it)")
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -99,9 +99,20 @@ class GridFrame:
         return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
     def world_to_grid(self, points: np.ndarray) -> np.ndarray:
-        """(n, 3) world points -> (n, 3) continuous voxel coordinates (voxel i spans [i, i+1))."""
-        local = (np.asarray(points, dtype=np.float64) - np.asarray(self.center)) @ self.rotation
-        return local / self.voxel_size + 0.5 * self.grid
+        """(n, 3) world points -> (n, 3) continuous voxel coordinates (voxel i spans [i, i+1)).
+
+        The yaw rotation is written out elementwise rather than as ``d @ rotation``: a (n, 3) @ (3, 3)
+        product goes to the threaded BLAS, which on busy cores took ~50× longer for the 100k surface
+        samples of a full shape than these few vector operations."""
+        d = np.asarray(points, dtype=np.float64) - np.asarray(self.center)
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        out = np.empty_like(d)
+        out[:, 0] = c * d[:, 0] + s * d[:, 1]
+        out[:, 1] = c * d[:, 1] - s * d[:, 0]
+        out[:, 2] = d[:, 2]
+        out *= 1.0 / self.voxel_size
+        out += 0.5 * self.grid
+        return out
 
     def grid_to_world(self, coords: np.ndarray) -> np.ndarray:
         """(n, 3) continuous voxel coordinates -> (n, 3) world points (inverse of world_to_grid)."""
@@ -182,6 +193,35 @@ def frame_from_points(points: np.ndarray, camera_position, grid: int = DEFAULT_G
     half = 0.5 * grid * voxel
     centre_local = np.array([lo[0] - pad * voxel + half, 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])])
     centre = centroid + rot @ centre_local
+    return GridFrame(center=tuple(float(v) for v in centre), yaw=yaw, voxel_size=voxel, grid=grid)
+
+
+def canonical_frame(surface_points: np.ndarray, camera_position, grid: int = DEFAULT_GRID,
+                    pad: int = DEFAULT_PAD, extent: float | None = None) -> GridFrame:
+    """The *canonical* frame of a whole object (as standard ModelNet voxelizations): yaw the bearing
+    from ``camera_position`` to the object's centroid (as for a single view), the object's bounding
+    box centred in the grid, and a scale that does not change with the yaw: E = max(height, diameter
+    of the horizontal footprint) fills G − 2·pad voxels, so the object fits at every azimuth. It
+    needs the complete shape, which a robot does not have: it exists for the representation study
+    (what the single-view frame costs against it), never for the environment. ``extent`` (E, the
+    same for every view of the object) may be given to skip its computation."""
+    pts = np.asarray(surface_points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
+        raise ValueError(f"surface_points must be a finite, non-empty (n, 3) array, got shape {pts.shape}")
+    centroid = pts.mean(axis=0)
+    d = centroid[:2] - np.asarray(camera_position, dtype=np.float64)[:2]
+    if np.hypot(*d) < 1e-9:
+        raise ValueError("the camera stands on the object's centroid: no bearing to define the grid yaw")
+    yaw = math.atan2(d[1], d[0])
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    d = pts - centroid
+    local = np.stack([c * d[:, 0] + s * d[:, 1], c * d[:, 1] - s * d[:, 0], d[:, 2]], axis=1)  # no BLAS
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    if extent is None:
+        extent = max(float(hi[2] - lo[2]), footprint_diameter(pts[:, :2]))
+    voxel = max(float(extent), 1e-3) / (grid - 2 * pad)
+    centre = centroid + rot @ (0.5 * (lo + hi))
     return GridFrame(center=tuple(float(v) for v in centre), yaw=yaw, voxel_size=voxel, grid=grid)
 
 
