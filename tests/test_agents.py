@@ -287,3 +287,32 @@ def test_evaluate_refuses_bad_policy_files_naming_them(tmp_path, capsys):
     fails(tmp_path / "cut.zip", "truncated")
     (tmp_path / "empty.zip").write_bytes(b"")
     fails(tmp_path / "empty.zip", "not a readable zip")
+
+
+def test_ppo_config_overrides_checked_against_ppo_and_env():
+    """agents/train_ppo.py parses through vfe.config: YAML 1.2 numbers, ppo.* checked against
+    stable_baselines3.PPO's signature, env.* against vfe_env.EnvConfig, typed run keys."""
+    from agents.evaluate import parse_env_overrides
+    from agents.train_ppo import load_config
+    from vfe.config import ConfigError
+
+    repo = Path(__file__).resolve().parents[1]
+    cfg = load_config(repo / "configs/ppo/default.yaml",
+                      ["ppo.target_kl=0.02", "ppo.learning_rate=2e-3", "env.step_penalty=5e-4",
+                       "policy.net_arch.pi=[32]"])
+    assert cfg["ppo"]["target_kl"] == 0.02 and cfg["ppo"]["learning_rate"] == 0.002
+    assert cfg["env"]["step_penalty"] == 0.0005 and cfg["policy"]["net_arch"] == {"pi": [32], "vf": [64]}
+    with pytest.raises(ConfigError, match=r"unknown config key ppo.not_an_arg; valid keys in ppo: .*target_kl"):
+        load_config(repo / "configs/ppo/default.yaml", ["ppo.not_an_arg=1"])
+    with pytest.raises(ConfigError, match="unknown config key ppo.env"):  # set by the script, not a config key
+        load_config(repo / "configs/ppo/default.yaml", ["ppo.env=1"])
+    with pytest.raises(ConfigError, match="env.room_sise; valid keys in env: .*room_size"):
+        load_config(repo / "configs/ppo/default.yaml", ["env.room_sise=4"])
+    with pytest.raises(ConfigError, match="total_timesteps must be an integer >= 1"):
+        load_config(repo / "configs/ppo/default.yaml", ["total_timesteps=0"])
+    assert parse_env_overrides(["step_penalty=1e-3"]) == {"step_penalty": 0.001}
+    with pytest.raises(ConfigError, match="env.nope"):
+        parse_env_overrides(["nope=1"])
+    # every shipped policy's recorded config still loads
+    for path in sorted((repo / "agents" / "policies").glob("*/config.yaml")):
+        load_config(path)
