@@ -4,16 +4,7 @@
 model:
   dropout: 0.2
 loss:
-  # The paper's weights are all 1, but its L^rc is a sum over 32³ voxels (~1e5 here) and drowns the
-  # KL term: the encoded μ^{sc} then stay far from the class priors and MLE accuracy stays near chance.
-  # `python scripts/loss_weight_sweep.py --rc-weight W` (procedural data, 450 steps of batch 32, MLE
-  # accuracy on 800 random test views): W = 1 -> 0.21, 0.1 -> 0.45, 0.03 -> 0.52, 0.01 -> 0.71,
-  # 0.002 -> 0.85. With Adam the decoder's updates do not depend on this weight (it is its only loss); only the
-  # encoder's balance between KL and L^rc does. (Another measurement, `python -m vfe.train --config configs/vae/procedural.yaml
-  # loss.kl_weight=K loss.rc_weight=1 train.epochs=8 data.train_max_samples=8000 data.val_max_samples=800`:
-  # K = 1 -> 0.29, K = 30 -> 0.70.) Early accuracy alone favours a small W, but reconstruction IoU falls
-  # with it (see the ModelNet10 runs in configs/vae/modelnet10.yaml). The bundled checkpoints were trained
-  # with these values.
+  # rc_weight: the balance of KL and the 32³-voxel sum L^rc; what each value gave: docs/results/model.md
   kl_weight: 1.0
   rc_weight: 0.01
   rg_weight: 1.0
