@@ -3,6 +3,9 @@
     python agents/train_ppo.py [--config configs/ppo/default.yaml] [key=value ...] [--n-envs N]
                                [--seed S] [--out DIR] [--resume]
 
+(``vfe-train-ppo`` is the same command; both need the package installed, ``pip install -e .``, which
+makes ``agents`` importable from any directory.)
+
 Every hyper-parameter lives in the YAML config; ``key=value`` overrides use dotted keys into it (the value
 is parsed as YAML), e.g. ``total_timesteps=2000 env.features=geometry ppo.learning_rate=1e-3``. Keys under
 ``env`` are ``VFEObjectSearch-v0`` arguments (any field of ``vfe_env.EnvConfig``).
@@ -16,7 +19,8 @@ The script reads top to bottom: config -> vector envs -> PPO -> callbacks -> lea
     tb/                   TensorBoard: SB3's rollout/train scalars, train_episodes/{success_rate,spl,soft_spl}
                           over the last 100 training episodes, eval/{success_rate,spl,soft_spl,...}
     train_episodes.csv    timestep, success, spl, soft_spl, length, return of every training episode
-    evals.json            every evaluation (timestep, mean and 95% t-interval of each metric) + the random agent
+    evals.json            every evaluation (timestep, mean and 95% interval of each metric: Wilson for
+                          success, Student-t for the others, see agents.stats) + the random agent
     learning_curve.png    success rate and SPL vs timesteps: training episodes (rolling mean), eval points
 
 Evaluations run on the **eval split** (``split="eval"``: object instances unseen in training) on the
@@ -37,34 +41,29 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
-import io
 import json
 import math
 import os
 import re
 import sys
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-if __package__ in (None, ""):  # `python agents/train_ppo.py`: make `agents` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from agents.evaluate import (  # noqa: E402
-    _atomic_write,
-    env_kwargs,
-    episode_seeds,
-    evaluate_agent,
-    make_env,
-    summarise,
+from agents.callbacks import (
+    AtomicCheckpointCallback,
+    CriticWarmupCallback,
+    EpisodeStatsCallback,
+    SearchEvalCallback,
 )
+from agents.rollout import ENV_ENTRY, env_kwargs, episode_seeds, evaluate_agent, make_env
+from agents.stats import summarise
+from vfe.fileio import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "ppo" / "default.yaml"
-ENV_ENTRY = "vfe_env:VFEObjectSearch-v0"  # "module:id": each worker imports vfe_env first
 CKPT_RE = re.compile(r"ppo_(\d+)_steps\.zip$")
 
 
@@ -130,140 +129,6 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
     return cfg
 
 
-# -- callbacks ---------------------------------------------------------------------------------------
-def _callbacks():
-    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
-
-    class EpisodeStatsCallback(BaseCallback):
-        """Success / SPL / SoftSPL of training episodes from ``info`` at episode ends -> TensorBoard + CSV."""
-
-        def __init__(self, csv_path: Path, history: list[dict], window: int = 100):
-            super().__init__()
-            self.csv_path, self.history = csv_path, history
-            self.recent = deque(history[-window:], maxlen=window)
-
-        def _on_step(self) -> bool:
-            for done, info in zip(self.locals["dones"], self.locals["infos"]):
-                if not done:
-                    continue
-                ep = info.get("episode", {})
-                row = {"timestep": int(self.num_timesteps), "success": float(info.get("is_success", False)),
-                       "spl": float(info.get("spl", 0.0)), "soft_spl": float(info.get("soft_spl", 0.0)),
-                       "length": int(ep.get("l", info.get("steps", 0))), "return": float(ep.get("r", 0.0))}
-                self.history.append(row)
-                self.recent.append(row)
-            return True
-
-        def _on_rollout_end(self) -> None:
-            if self.recent:
-                for k in ("success", "spl", "soft_spl"):
-                    name = "success_rate" if k == "success" else k
-                    self.logger.record(f"train_episodes/{name}", float(np.mean([r[k] for r in self.recent])))
-                self.logger.record("train_episodes/count", len(self.history))
-            self.flush()
-
-        def flush(self):
-            buf = io.StringIO()
-            w = csv.DictWriter(buf, ["timestep", "success", "spl", "soft_spl", "length", "return"])
-            w.writeheader()
-            w.writerows(self.history)
-            _atomic_write(self.csv_path, buf.getvalue())
-
-        def _on_training_end(self) -> None:
-            self.flush()
-
-    class SearchEvalCallback(BaseCallback):
-        """EvalCallback-like: the same seeded eval-split episodes every ``freq`` env steps."""
-
-        def __init__(self, eval_env, seeds: list[int], freq: int, path: Path, evals: list[dict],
-                     deterministic: bool = True):
-            super().__init__()
-            self.eval_env, self.seeds, self.freq = eval_env, seeds, int(freq)
-            self.path, self.evals, self.deterministic = path, evals, deterministic
-            last = max((e["timestep"] for e in evals if e["agent"] == "ppo"), default=-1)
-            self.next_eval = 0 if last < 0 else last + self.freq
-
-        def evaluate(self):
-            t0 = time.perf_counter()
-            s = summarise(evaluate_agent(self.model, self.eval_env, self.seeds, self.deterministic))
-            self.evals.append({"agent": "ppo", "timestep": int(self.num_timesteps), **s})
-            for k in ("success", "spl", "soft_spl", "distance_to_goal", "episode_length", "return"):
-                name = "success_rate" if k == "success" else k
-                self.logger.record(f"eval/{name}", s[k]["mean"])
-            self.logger.record("eval/wall_s", time.perf_counter() - t0)
-            self.logger.dump(self.num_timesteps)
-            _atomic_write(self.path, json.dumps(self.evals, indent=2))
-            print(f"[eval] step {self.num_timesteps}: success {s['success']['mean']:.2f} "
-                  f"spl {s['spl']['mean']:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True)
-            self.next_eval = self.num_timesteps + self.freq
-
-        def _on_training_start(self) -> None:
-            if self.num_timesteps >= self.next_eval:
-                self.evaluate()
-
-        def _on_step(self) -> bool:
-            if self.num_timesteps >= self.next_eval:
-                self.evaluate()
-            return True
-
-        def _on_training_end(self) -> None:
-            if not any(e["agent"] == "ppo" and e["timestep"] == self.num_timesteps for e in self.evals):
-                self.evaluate()
-
-    class AtomicCheckpointCallback(CheckpointCallback):
-        """SB3's CheckpointCallback, saving to a temp name and renaming (no half-written zips)."""
-
-        def _on_step(self) -> bool:
-            if self.n_calls % self.save_freq == 0:
-                final = Path(self._checkpoint_path(extension="zip"))
-                tmp = final.with_name(f".partial_{final.name}")
-                self.model.save(tmp)
-                os.replace(tmp, final)
-                if self.verbose:
-                    print(f"Saving model checkpoint to {final}")
-            return True
-
-    class CriticWarmupCallback(BaseCallback):
-        """Freeze the actor (shared features extractor, policy MLP, action head) for the first
-        ``steps`` env steps so PPO's first updates fit only the value head to the student's own
-        returns; then train everything (PIRLNav's critic warm-up after behaviour cloning)."""
-
-        def __init__(self, steps: int):
-            super().__init__()
-            self.steps, self.frozen = int(steps), False
-
-        def _actor_params(self):
-            pol = self.model.policy
-            mods = [pol.features_extractor, pol.mlp_extractor.policy_net, pol.action_net]
-            if not pol.share_features_extractor:
-                mods = [pol.pi_features_extractor, pol.mlp_extractor.policy_net, pol.action_net]
-            return [p for m in mods for p in m.parameters()]
-
-        def _set(self, frozen: bool) -> None:
-            for p in self._actor_params():
-                p.requires_grad_(not frozen)
-            self.frozen = frozen
-
-        def _on_training_start(self) -> None:
-            if self.num_timesteps < self.steps:
-                self._set(True)
-                print(f"[bc] critic warm-up: actor frozen until {self.steps} steps", flush=True)
-
-        def _on_step(self) -> bool:
-            return True
-
-        def _on_rollout_end(self) -> None:
-            if self.frozen and self.num_timesteps >= self.steps:
-                self._set(False)
-                print(f"[bc] critic warm-up over at {self.num_timesteps} steps: training the actor", flush=True)
-
-        def _on_training_end(self) -> None:
-            if self.frozen:
-                self._set(False)
-
-    return EpisodeStatsCallback, SearchEvalCallback, AtomicCheckpointCallback, CriticWarmupCallback
-
-
 # -- learning curve ----------------------------------------------------------------------------------
 def plot_learning_curve(history: list[dict], evals: list[dict], path: Path, window: int = 50) -> None:
     import matplotlib
@@ -285,7 +150,7 @@ def plot_learning_curve(history: list[dict], evals: list[dict], path: Path, wind
             m = np.array([e[key]["mean"] for e in ppo])
             err = np.array([[e[key]["mean"] - e[key]["ci_low"] for e in ppo],
                             [e[key]["ci_high"] - e[key]["mean"] for e in ppo]])
-            ax.errorbar(t, m, yerr=err, fmt="o-", color="C1", capsize=3, label="eval split (95% t-CI)")
+            ax.errorbar(t, m, yerr=err, fmt="o-", color="C1", capsize=3, label="eval split (95% CI)")
         for e in evals:
             if e["agent"] in ("random", "heuristic"):
                 ax.axhline(e[key]["mean"], color="grey" if e["agent"] == "random" else "C2", ls="--",
@@ -341,7 +206,7 @@ def bc_warm_start(model, cfg: dict, train_kw: dict, out: Path) -> dict:
               "teacher_success": float(np.mean([e["success"] for e in eps])),
               "teacher_spl": float(np.mean([e["spl"] for e in eps])),
               "collect_s": round(t_collect, 1), "epochs": hist, "wall_s": round(time.perf_counter() - t0, 1)}
-    _atomic_write(out / "bc.json", json.dumps(report, indent=2))
+    atomic_write_text(out / "bc.json", json.dumps(report, indent=2))
     return report
 
 
@@ -363,7 +228,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     seed, n_envs, total = int(cfg["seed"]), int(cfg["n_envs"]), int(cfg["total_timesteps"])
     cfg = copy.deepcopy(cfg)
     cfg["command"] = command
-    _atomic_write(out / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
+    atomic_write_text(out / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
 
     # envs: training split for learning, eval split (unseen instances) for evaluation. make_vec_env wraps
     # each env in Monitor (info["episode"] at episode ends), so no VecMonitor on top (it would only
@@ -416,14 +281,14 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
             s = summarise(evaluate_agent(ref(), eval_env, seeds))
             evals.append({"agent": name, "timestep": 0, **s})
 
-    Stats, Eval, Checkpoint, CriticWarmup = _callbacks()
-    stats = Stats(out / "train_episodes.csv", history)
+    stats = EpisodeStatsCallback(out / "train_episodes.csv", history)
     callbacks = [stats,
-                 Eval(eval_env, seeds, cfg["eval"]["freq"], out / "evals.json", evals,
-                      bool(cfg["eval"].get("deterministic", True))),
-                 Checkpoint(max(int(cfg["checkpoint"]["freq"]) // n_envs, 1), str(ckpt_dir), name_prefix="ppo")]
+                 SearchEvalCallback(eval_env, seeds, cfg["eval"]["freq"], out / "evals.json", evals,
+                                    bool(cfg["eval"].get("deterministic", True))),
+                 AtomicCheckpointCallback(max(int(cfg["checkpoint"]["freq"]) // n_envs, 1), str(ckpt_dir),
+                                          name_prefix="ppo")]
     if int(bc_cfg.get("episodes", 0)) > 0 and int(bc_cfg.get("critic_warmup_steps", 0)) > 0:
-        callbacks.append(CriticWarmup(int(bc_cfg["critic_warmup_steps"])))
+        callbacks.append(CriticWarmupCallback(int(bc_cfg["critic_warmup_steps"])))
     progress = bool(cfg.get("progress_bar", True))
     if progress:
         try:
@@ -452,7 +317,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     tmp = out / ".partial_model.zip"
     model.save(tmp)
     os.replace(tmp, out / "model.zip")
-    _atomic_write(out / "evals.json", json.dumps(evals, indent=2))
+    atomic_write_text(out / "evals.json", json.dumps(evals, indent=2))
     plot_learning_curve(history, evals, out / "learning_curve.png")
     summary = {"timesteps": int(model.num_timesteps), "wall_s": round(wall, 1),
                "steps_per_s": round(steps_run / wall, 1) if wall > 0 and steps_run > 0 else None,
@@ -460,7 +325,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
                "final_eval": next((e for e in reversed(evals) if e["agent"] == "ppo"), None),
                "random_eval": next((e for e in evals if e["agent"] == "random"), None),
                "heuristic_eval": next((e for e in evals if e["agent"] == "heuristic"), None)}
-    _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     try:
         venv.close()
     except (EOFError, BrokenPipeError, ConnectionResetError):  # workers already gone after Ctrl-C
@@ -473,7 +338,8 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     return {"model": out / "model.zip", "out": out, "evals": evals, "summary": summary}
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
+    """The ``agents/train_ppo.py`` / ``vfe-train-ppo`` command line; 0 when training finished."""
     ap = argparse.ArgumentParser(description="Train PPO on VFEObjectSearch-v0 (see the module docstring).")
     ap.add_argument("--config", default=str(DEFAULT_CONFIG))
     ap.add_argument("overrides", nargs="*", help="dotted key=value, value parsed as YAML")
@@ -495,7 +361,8 @@ def main(argv=None):
     out = args.out or cfg.get("out") or "runs/ppo/default"
     cfg["out"] = str(out)
     train(cfg, out, resume=args.resume, command=" ".join([Path(sys.argv[0]).name, *sys.argv[1:]]))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -7,16 +7,16 @@
 
 For every (features, seed) it trains ``agents/train_ppo.py``'s :func:`train` with the config plus
 ``env.features=<f> total_timesteps=<T> seed=<s>`` into ``OUT/<f>/seed<s>/``, then evaluates the final
-policy with ``agents/evaluate.py``'s functions on the **eval split**, on the same ``--episodes`` seeded
+policy with :mod:`agents.rollout`'s functions on the **eval split**, on the same ``--episodes`` seeded
 episodes for every run (sampled or argmax actions as the config's ``eval.deterministic``). Per
-features mode it reports the pooled episodes (mean and 95 % Student-t interval, as evaluate.py)
-and the per-seed success rates with their across-seed t-interval. ``--baselines`` adds the random
-and heuristic agents under each features mode (the heuristic reads ``landmark_target``, so it can
-only explore with ``geometry``). Because every run plays the same episodes, it also reports the paired
-differences ``ppo (vfe)`` − every other row (``agents.evaluate.paired_differences``) and the fraction
-of the oracle − geometry gap in success and SPL that vfe closes. Writes ``OUT/ablations.json`` and
-``OUT/ablations.md``. Slow
-(minutes per run): not run in CI.
+features mode it reports the pooled episodes (mean and 95 % interval, as evaluate.py: Wilson for
+success, Student-t for the others) and the per-seed success rates with their across-seed t-interval.
+``--baselines`` adds the random and heuristic agents under each features mode (the heuristic reads
+``landmark_target``, so it can only explore with ``geometry``). Because every run plays the same
+episodes, it also reports the paired differences ``ppo (vfe)`` − every other row
+(``agents.stats.paired_differences``) and the fraction of the oracle − geometry gap in success and
+SPL that vfe closes. Writes ``OUT/ablations.json`` and ``OUT/ablations.md``. Slow (minutes per run):
+not run in CI.
 """
 
 from __future__ import annotations
@@ -27,21 +27,11 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from agents.evaluate import (  # noqa: E402
-    _atomic_write,
-    confidence_interval,
-    env_kwargs,
-    evaluate_agents,
-    load_policy,
-    make_agent,
-    markdown_table,
-    paired_differences,
-    paired_table,
-    summarise,
-)
-from agents.train_ppo import DEFAULT_CONFIG, load_config, train  # noqa: E402
+from agents.report import markdown_table, paired_table
+from agents.rollout import env_kwargs, evaluate_agents, load_policy, make_agent
+from agents.stats import CI_DESCRIPTION, confidence_interval, paired_differences, summarise
+from agents.train_ppo import DEFAULT_CONFIG, load_config, train
+from vfe.fileio import atomic_write_text
 
 _SAME = ("env", "ppo", "policy", "bc", "seed", "total_timesteps", "n_envs")
 
@@ -148,7 +138,8 @@ def main(argv=None):
     meta = {"config": args.config, "timesteps": args.timesteps, "seeds": args.seeds, "episodes": args.episodes,
             "eval_seed": args.eval_seed, "split": "eval", "overrides": args.overrides,
             "features_overrides": per_feature,
-            "ci": "95% Student-t interval (scipy.stats.t.interval): over pooled episodes, and over seeds",
+            "ci": f"over pooled episodes: {CI_DESCRIPTION}; across seeds: 95% Student-t interval of the "
+                  "per-seed success rates",
             "wall_s": round(time.perf_counter() - t_start, 1)}
     paired, gap = {}, {}
     if "ppo (vfe)" in rows and len(rows) > 1:
@@ -162,13 +153,14 @@ def main(argv=None):
                           "fraction_closed_by_vfe": paired[geo][m]["mean"] / span if span > 0 else None}
     payload = {"meta": meta, "runs": runs, "paired": paired, "gap_closed": gap,
                "results": {k: {kk: vv for kk, vv in v.items() if kk != "episodes"} for k, v in rows.items()}}
-    _atomic_write(out / "ablations.json", json.dumps(payload, indent=2))
+    atomic_write_text(out / "ablations.json", json.dumps(payload, indent=2))
     seeds_md = "\n".join(f"- {k}: success per seed {v['success_across_seeds']['per_seed']} -> "
                          f"{v['success_across_seeds']['mean']:.3f} [{v['success_across_seeds']['ci_low']:.3f}, "
                          f"{v['success_across_seeds']['ci_high']:.3f}]"
                          for k, v in rows.items() if "success_across_seeds" in v)
     md = (f"# Feature ablation (eval split, {args.episodes} episodes x {len(args.seeds)} seeds, "
-          f"budget {args.timesteps or 'config'} steps)\n\nmean [95% t-interval over pooled episodes]\n\n"
+          f"budget {args.timesteps or 'config'} steps)\n\nmean [95% interval over pooled episodes: Wilson for "
+          "Success, Student-t for the others]\n\n"
           + markdown_table(rows) + "\nAcross seeds (95% t-interval):\n\n" + seeds_md + "\n")
     if paired:
         md += ("\nPaired differences on the same episodes (mean [95% t-interval], paired t-test p):\n\n"
@@ -177,7 +169,7 @@ def main(argv=None):
         frac = g["fraction_closed_by_vfe"]
         md += (f"\n{m}: oracle − geometry = {g['oracle_minus_geometry']:+.3f}; fraction of it closed by vfe: "
                + ("n/a (oracle not above geometry)" if frac is None else f"{frac:.2f}") + "\n")
-    _atomic_write(out / "ablations.md", md)
+    atomic_write_text(out / "ablations.md", md)
     print(json.dumps(payload["results"], indent=2))
 
 

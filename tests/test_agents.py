@@ -316,3 +316,127 @@ def test_ppo_config_overrides_checked_against_ppo_and_env():
     # every shipped policy's recorded config still loads
     for path in sorted((repo / "agents" / "policies").glob("*/config.yaml")):
         load_config(path)
+
+
+# -- package layout ----------------------------------------------------------------------------------
+def _env_without_pythonpath() -> dict:
+    import os
+
+    return {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # only the installed package counts
+
+
+def test_shipped_policy_loads_and_clis_run_outside_the_repo(tmp_path):
+    """After ``pip install -e .`` the pickled ``agents.extractors.LandmarkSetExtractor`` imports from
+    any directory (it was ``ModuleNotFoundError: No module named 'agents'``), and the two CLIs run by
+    path from there without a ``sys.path`` hack."""
+    model = REPO / "agents" / "policies" / "search" / "model.zip"
+    code = ("from stable_baselines3 import PPO; "
+            f"m = PPO.load({str(model)!r}, device='cpu'); "
+            "print(type(m.policy.features_extractor).__module__)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=_env_without_pythonpath(),
+                          capture_output=True, text=True, timeout=HANG_GUARD_S)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip().splitlines()[-1] == "agents.extractors"
+    for script, usage in (("train_ppo.py", "usage: train_ppo.py"), ("evaluate.py", "usage: evaluate.py")):
+        proc = subprocess.run([sys.executable, str(REPO / "agents" / script), "--help"], cwd=tmp_path,
+                              env=_env_without_pythonpath(), capture_output=True, text=True, timeout=HANG_GUARD_S)
+        assert proc.returncode == 0 and usage in proc.stdout, proc.stderr[-3000:]
+
+
+CONSOLE_SCRIPTS = {"vfe-data": "vfe.data:main", "vfe-train": "vfe.train:main", "vfe-evaluate": "vfe.evaluate:main",
+                   "vfe-classifier": "vfe.classifier:main", "vfe-train-ppo": "agents.train_ppo:main",
+                   "vfe-evaluate-agents": "agents.evaluate:main"}
+
+
+def test_console_scripts_installed_and_answer_help(tmp_path, capsys):
+    """Every console script is declared in the installed metadata, its ``main`` takes argv and prints
+    its usage for ``--help``; one runs as an executable from outside the repo."""
+    import sysconfig
+    from importlib.metadata import entry_points
+
+    eps = {ep.name: ep for ep in entry_points(group="console_scripts") if ep.name.startswith("vfe-")}
+    assert {n: eps[n].value for n in CONSOLE_SCRIPTS if n in eps} == CONSOLE_SCRIPTS, \
+        "reinstall the package (pip install -e .) after changing pyproject.toml"
+    for name in CONSOLE_SCRIPTS:
+        with pytest.raises(SystemExit) as err:
+            eps[name].load()(["--help"])
+        assert err.value.code == 0, name
+        assert "usage:" in capsys.readouterr().out, name
+    exe = Path(sysconfig.get_path("scripts")) / "vfe-evaluate-agents"
+    assert exe.is_file(), f"{exe} not installed"
+    proc = subprocess.run([str(exe), "--help"], cwd=tmp_path, env=_env_without_pythonpath(), capture_output=True,
+                          text=True, timeout=HANG_GUARD_S)
+    assert proc.returncode == 0 and "--baseline" in proc.stdout, proc.stderr[-3000:]
+
+
+def test_library_modules_and_old_import_paths():
+    """Rollouts, statistics, reports and callbacks are modules of their own; ``agents.evaluate`` still
+    re-exports the names that benchmarks and older code import from it."""
+    from agents import callbacks, evaluate, report, rollout
+    from agents import stats as agent_stats
+
+    assert evaluate.summarise is agent_stats.summarise and evaluate.run_episode is rollout.run_episode
+    assert evaluate.paired_differences is agent_stats.paired_differences
+    assert evaluate.markdown_table is report.markdown_table and evaluate.load_policy is rollout.load_policy
+    for name in evaluate.__all__:
+        assert hasattr(evaluate, name), name
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    for name in callbacks.__all__:
+        cls = getattr(callbacks, name)
+        assert issubclass(cls, BaseCallback) and cls.__module__ == "agents.callbacks" and "<locals>" not in \
+            cls.__qualname__
+
+
+# -- statistics --------------------------------------------------------------------------------------
+def _wilson(k: int, n: int, z: float) -> tuple[float, float]:
+    """The Wilson score interval written out: (p + z²/2n ± z √(p(1−p)/n + z²/4n²)) / (1 + z²/n)."""
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return centre - half, centre + half
+
+
+@pytest.mark.parametrize("k", [0, 37, 200])
+def test_success_interval_is_wilson_valid_at_0_and_1(k, tmp_path):
+    """Success rates get the Wilson interval (0/200 was [0.000, 0.000] with the t-interval on 0/1
+    data); the continuous metrics keep the Student-t interval; results' meta says which is which."""
+    from agents.report import write_report
+    from agents.stats import proportion_interval, summarise
+
+    n = 200
+    outcomes = [1.0] * k + [0.0] * (n - k)
+    rate, lo, hi = proportion_interval(outcomes)
+    ref = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    by_hand = _wilson(k, n, stats.norm.ppf(0.975))
+    assert rate == k / n
+    assert lo == pytest.approx(ref.low, abs=1e-12) and hi == pytest.approx(ref.high, abs=1e-12)
+    assert lo == pytest.approx(max(by_hand[0], 0.0), abs=1e-9) and hi == pytest.approx(min(by_hand[1], 1.0), abs=1e-9)
+    assert lo < hi and 0.0 <= lo <= rate <= hi <= 1.0
+    if k == 0:
+        assert lo == 0.0 and hi == pytest.approx(0.018845, abs=1e-6)
+    if k == n:
+        assert hi == 1.0 and lo == pytest.approx(1 - 0.018845, abs=1e-6)
+
+    rng = np.random.default_rng(k)
+    spl = rng.uniform(0, 1, n) * np.array(outcomes)
+    episodes = [{"seed": i, "success": s, "spl": float(v), "soft_spl": float(v), "distance_to_goal": 1.0 - float(v),
+                 "episode_length": 10.0 + i % 7, "return": float(r)}
+                for i, (s, v, r) in enumerate(zip(outcomes, spl, rng.normal(0, 1, n)))]
+    summary = summarise(episodes)
+    assert (summary["success"]["ci_low"], summary["success"]["ci_high"]) == (lo, hi)
+    ret = np.array([e["return"] for e in episodes])
+    t_lo, t_hi = stats.t.interval(0.95, n - 1, loc=ret.mean(), scale=ret.std(ddof=1) / np.sqrt(n))
+    assert summary["return"]["ci_low"] == pytest.approx(t_lo) and summary["return"]["ci_high"] == pytest.approx(t_hi)
+    jpath, mpath = write_report({"agent": {"summary": summary, "episodes": episodes}}, tmp_path, {"seed": 0})
+    ci = json.loads(jpath.read_text())["meta"]["ci"]
+    assert "Wilson" in ci and "success" in ci and "Student-t" in ci
+    assert f"{rate:.3f} [{lo:.3f}, {hi:.3f}]" in mpath.read_text()
+
+
+def test_proportion_interval_refuses_non_binary_values():
+    from agents.stats import proportion_interval
+
+    with pytest.raises(ValueError, match=r"values must be 0 or 1 .*0\.5"):
+        proportion_interval([1.0, 0.5, 0.0])
+    assert all(np.isnan(proportion_interval([])))
