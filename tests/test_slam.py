@@ -729,3 +729,51 @@ def test_exact_method_stays_exact_where_ryser_cancels():
         res = association_weights(ll, lb, lc, method="exact", exact_max_size=99)
         assert res.methods == {"exact": 1, "kbest": 0, "bp": 0, "trivial": 0}
         np.testing.assert_allclose(res.weights, dp, atol=1e-6)  # where Ryser passes its checks: ~1e-8
+
+
+def test_em_config_groups_cover_every_field_once():
+    from vfe.slam.config import GROUPS, field_names
+
+    grouped = [n for names in GROUPS.values() for n in names]
+    assert sorted(grouped) == sorted(field_names())
+    assert len(grouped) == len(set(grouped))
+
+
+def test_em_config_from_dict_takes_flat_and_grouped_keys():
+    flat = {"gate_chi2": 9.21, "window": 7, "odometry_sigma": (0.01, 0.01, 0.005), "kernels": "numpy",
+            "merge_chi2": None, "birth_rule": "birth"}
+    cfg = EMConfig.from_dict(flat)
+    assert cfg == EMConfig(**flat)
+    assert EMConfig.from_dict({"association": {"gate_chi2": 9.21}, "em": {"window": 7},
+                               "noise": {"odometry_sigma": (0.01, 0.01, 0.005)}, "kernels": "numpy",
+                               "lifecycle": {"merge_chi2": None, "birth_rule": "birth"}}) == cfg
+    assert EMConfig.from_dict(cfg.to_dict()) == cfg
+    assert EMConfig.from_dict(cfg.grouped()) == cfg
+    assert cfg.grouped()["association"]["gate_chi2"] == 9.21
+    with pytest.raises(ValueError, match=r"EMConfig.window must be >= 1, got 0"):
+        EMConfig.from_dict({"em": {"window": 0}})  # values are still validated
+
+
+def test_em_config_from_dict_refuses_unknown_keys_naming_the_valid_ones():
+    with pytest.raises(ValueError, match=r"unknown key 'gate_chi'; valid keys: .*gate_chi2"):
+        EMConfig.from_dict({"gate_chi": 9.0})
+    with pytest.raises(ValueError, match=r"unknown key association\.window; valid keys in association: "
+                                         r"gate_chi2, .*kbest_max_detections"):
+        EMConfig.from_dict({"association": {"window": 5}})
+    with pytest.raises(ValueError, match=r"key 'window' given twice \(flat and in its group em\)"):
+        EMConfig.from_dict({"window": 5, "em": {"window": 6}})
+    with pytest.raises(ValueError, match=r"expects a mapping, got list"):
+        EMConfig.from_dict([("window", 5)])
+
+
+def test_names_of_the_unsplit_mapper_module_still_import():
+    """vfe.slam.mapper was split into stage modules; what it defined stays importable from it."""
+    from vfe.slam import config, covariance, mapper, state
+
+    assert mapper.EMConfig is config.EMConfig
+    assert mapper._Track is state.Track and mapper._Frame is state.Frame
+    assert mapper._rotate_cov is covariance.rotate_cov and mapper._inv2 is covariance.inv2
+    assert mapper._sqrt_info2 is covariance.sqrt_info2
+    assert mapper._prior_sqrt_info is covariance.prior_sqrt_info
+    with pytest.raises(ValueError, match="pose0 must have shape"):
+        mapper._validate_pose("pose0", [0.0, 1.0])

@@ -11,10 +11,15 @@ the single view, inside the EM data association of Bowman et al. (ICRA 2017):
 This package consumes arrays (positions, covariances, class log-likelihoods, features); it does
 not depend on the encoder.
 
-Modules: :mod:`.landmarks` (Detection, Landmark, gaussian_class_loglik), :mod:`.association`
-(E-step: permanents, Murty k-best, brute force), :mod:`.optimise` (M-step: sliding-window least
-squares), :mod:`.mapper` (SemanticEMMapper, EMConfig), :mod:`.baselines` (nearest neighbour,
-Hungarian, geometry-only EM), :mod:`.simulate` (seeded synthetic sequences).
+Modules: :mod:`.landmarks` (Detection, Landmark, gaussian_class_loglik), :mod:`.config`
+(EMConfig), :mod:`.mapper` (SemanticEMMapper, MapperBase: the EM loop) and its stages over
+:mod:`.state` (tracks, window, poses): :mod:`.estep` (which frames to associate, their weights),
+:mod:`.association` (E-step weights: permanents, subset DP, Murty k-best, belief propagation,
+brute force), :mod:`.evidence` (class evidence, cavity beliefs, feature means),
+:mod:`.lifecycle` (birth, merging, pruning of landmarks), :mod:`.mstep` and :mod:`.optimise`
+(M-step: sliding-window least squares, marginalisation); helpers :mod:`.geometry` (SE(2)) and
+:mod:`.covariance` (2×2 algebra); :mod:`.baselines` (nearest neighbour, Hungarian, geometry-only
+EM), :mod:`.simulate` (seeded synthetic sequences).
 """
 
 from .association import (
@@ -26,8 +31,9 @@ from .association import (
     ryser_permanent,
 )
 from .baselines import GeometricEMMapper, HungarianMapper, NearestNeighbourMapper
+from .config import EMConfig
 from .landmarks import Detection, Landmark, gaussian_class_loglik
-from .mapper import EMConfig, MapperBase, SemanticEMMapper
+from .mapper import MapperBase, SemanticEMMapper
 from .optimise import WindowProblem, solve_window
 from .simulate import Sequence, SimConfig, SyntheticFeatureProvider, simulate_sequence
 

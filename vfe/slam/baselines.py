@@ -21,13 +21,14 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from .association import innovation_mahalanobis
-from .mapper import EMConfig, MapperBase, SemanticEMMapper
+from .config import EMConfig
+from .mapper import MapperBase, SemanticEMMapper
 
 
 def _mahalanobis2(mapper: MapperBase, frame, ids) -> np.ndarray:
     """d²_{kj} (K, M) of the frame's detections against the tracks ``ids``."""
     pos, cov = mapper._track_arrays(ids, frame)
-    d2, _ = innovation_mahalanobis(mapper._poses[frame.t], frame.z, frame.cov, pos, cov)
+    d2, _ = innovation_mahalanobis(mapper.state.poses[frame.t], frame.z, frame.cov, pos, cov)
     return d2
 
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _kernels
+
 
 def wrap_angle(a):
     """Wrap angles to [-π, π)."""
@@ -48,6 +50,17 @@ def world_to_robot(pose, points) -> np.ndarray:
     c, s = np.cos(pose[2]), np.sin(pose[2])
     d = pts - np.asarray(pose[:2], dtype=float)
     return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+
+
+def world_to_robot_rows(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """h(x_n, l_n) row by row: poses (n, 3) and world points (n, 2) -> robot frame (n, 2), one
+    pose per point (the compiled kernel when Numba is available, same result)."""
+    if _kernels.HAVE_NUMBA:
+        return _kernels.to_robot(np.ascontiguousarray(poses, dtype=float),
+                                 np.ascontiguousarray(points, dtype=float))
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    dx, dy = points[:, 0] - poses[:, 0], points[:, 1] - poses[:, 1]
+    return np.stack([c * dx + s * dy, c * dy - s * dx], axis=1)
 
 
 def robot_to_world(pose, points) -> np.ndarray:
