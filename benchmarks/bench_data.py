@@ -76,14 +76,16 @@ def _large_mesh_model_s(cfg, renderer, sections=(300, 220)) -> tuple[float, int]
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--source", default="modelnet", choices=["procedural", "modelnet"])
-    ap.add_argument("--root", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data",
-                                                   "modelnet10-dev"))
+    ap.add_argument("--root", default=os.environ.get("VFE_MODELNET_ROOT"),
+                    help="ModelNet root in the official layout (default: $VFE_MODELNET_ROOT)")
     ap.add_argument("--n", type=int, default=30, help="models to time")
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--large-faces", type=int, default=150_000,
                     help="assumed mean face count of the 63 train files of >= 4 MiB the MANIFEST lacks")
     args = ap.parse_args()
     select = {"subset": "dev"} if args.source == "modelnet" else None
+    if args.source == "modelnet" and not args.root:
+        ap.error("--source modelnet needs --root (or $VFE_MODELNET_ROOT)")
     items = select_items(args.source, args.root, select=select)
     rng = np.random.default_rng(0)
     items = [items[i] for i in rng.choice(len(items), size=min(args.n, len(items)), replace=False)]

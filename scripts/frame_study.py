@@ -1,6 +1,6 @@
 """How the grid frame's scale behaves across the views of one object, per frame variant; prints JSON.
 
-    python scripts/frame_study.py --root ../shared/data/modelnet10-dev --per-class 20 \
+    python scripts/frame_study.py --root data/ModelNet10 --per-class 20 \
         --scales extent footprint footprint:1.4 --out docs/results/frame_study.json
 
 For train models (a seeded sample per class; never the test split), each of the V views is rendered as

@@ -33,19 +33,10 @@ PACKAGES = ("vfe", "vfe_env")
 #: Top-level packages the library layer must never import (at any level).
 FORBIDDEN = ("gymnasium", "gym", "stable_baselines3", "vfe_env", "agents")
 
-#: Edges (importer, imported) of known circles that run through files whose owners have yet to fix
-#: them; left out of the cycle search so that any *new* circle still fails. Each entry names the fix.
-#: An entry whose edge no longer exists fails :func:`test_cycle_allowlist_is_current`: delete it then.
-ALLOWED_CYCLE_EDGES: dict[tuple[str, str], str] = {
-    # vfe/meshes/: MeshItem (in vfe/meshes/__init__.py) imports vfe.meshes.modelnet / .procedural inside
-    # load() and cache_key(), and both sources import MeshItem back from the package __init__. To fix
-    # in vfe/meshes/*: move MeshItem to its own module (e.g. vfe/meshes/item.py, re-exported by
-    # __init__), its load() dispatching through a {source: loader} table that modelnet.py and
-    # procedural.py fill on import (or through free functions in __init__), so that the sources import
-    # vfe.meshes.item and nothing imports them back.
-    ("vfe.meshes.modelnet", "vfe.meshes"): "vfe/meshes/modelnet.py: `from vfe.meshes import MeshItem`",
-    ("vfe.meshes.procedural", "vfe.meshes"): "vfe/meshes/procedural.py: `from vfe.meshes import MeshItem`",
-}
+#: Edges (importer, imported) of known circles left out of the cycle search (each entry names the fix),
+#: so that any *new* circle still fails; empty now. An entry whose edge no longer exists fails
+#: :func:`test_cycle_allowlist_is_current`.
+ALLOWED_CYCLE_EDGES: dict[tuple[str, str], str] = {}
 
 
 @dataclass(frozen=True)

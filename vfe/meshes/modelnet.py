@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 
 from vfe.catalogue import to_object_frame
-from vfe.meshes import MeshItem
+from vfe.meshes.item import MeshItem, register_source
 
 log = logging.getLogger(__name__)
 
@@ -189,3 +189,6 @@ def modelnet_items(root: str | Path, classes: list[str] | None = None, splits=SP
     if not items:
         raise FileNotFoundError(f"no ModelNet models selected under {root} (select={select})")
     return items
+
+
+register_source("modelnet", load_item)

@@ -48,7 +48,7 @@ import numpy as np
 import trimesh
 
 from vfe.catalogue import MODELNET10_CLASSES, SIZE_RANGES, class_index
-from vfe.meshes import MeshItem
+from vfe.meshes.item import MeshItem, register_source
 
 #: Bump whenever the meshes produced for a given (class, seed) change.
 GENERATOR_VERSION: int = 1
@@ -1705,3 +1705,7 @@ def load_item(item: MeshItem) -> trimesh.Trimesh:
 
 
 __all__ = ["GENERATOR_VERSION", "generate", "items", "load_item"]
+
+
+register_source("procedural", load_item,
+                lambda it: f"procedural:v{GENERATOR_VERSION}:{it.class_name}:{it.name}:{it.seed}")
