@@ -14,12 +14,7 @@ what a bundled checkpoint needs).
 Each number is the best of ``--repeats`` timed runs: on a shared machine the best is the
 least disturbed one. Compare variants within one run.
 
-Architecture search on a 2-core Xeon (AMX / AVX-512 bf16), bf16, batch 32, training samples/s, same
-run each: 9+9 conv layers with strides 2 at encoder layers 1, 3, 6, 9 and BatchNorm everywhere 319;
-BatchNorm only at ≤ 8³ 405; strides at encoder layers 1, 2, 5, 8 (no 16³ conv beyond the first)
-with BatchNorm at ≤ 8³ 449 (the default); a decoder whose last layer runs at 32³ with 8 channels
-0.7× the default. Replacing the l^rc expression by the fused form (2 − 3t)·x − log σ(x) took the
-loss from ~25 % of a step to ~10 %.
+What earlier runs of it measured (the architecture choice, bf16 against fp32): docs/results/model.md.
 """
 
 from __future__ import annotations

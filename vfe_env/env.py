@@ -123,8 +123,8 @@ class EnvConfig:
     features: str = "vfe"  # "vfe" | "oracle" | "geometry"
     checkpoint: str | None = None  # encoder checkpoint (None = bundled default for the source)
     device: str = "cpu"
-    torch_threads: int | None = 1  # torch.set_num_threads in this process (None: leave it); small batches
-    # run fastest on one thread, and two threads on a busy 2-core machine were measured 20-60x slower
+    torch_threads: int | None = 1  # torch.set_num_threads in this process (None: leave it); the env's
+    # small encoder batches run fastest on one thread (docs/results/environment.md)
     n_slots: int = 8
     max_steps: int = 500
     success_distance: float = 1.0
@@ -256,9 +256,8 @@ class VFEObjectSearchEnv(gym.Env):
 
     By default (``semantic_views="complete"``) only views of a whole object — not cut by the image
     border, not hidden behind a nearer object — carry class evidence, because the VAE was trained on
-    whole-object views (measured: 87 % MLE accuracy on complete env views of unseen objects against
-    88 % on the dataset's test views, 57 % over all views; ``benchmarks/bench_env_consistency.py``);
-    partial views still update landmark positions.
+    whole-object views (``benchmarks/bench_env_consistency.py`` compares the two; numbers in
+    docs/results/environment.md); partial views still update landmark positions.
 
     ``features="oracle"`` replaces the encoded evidence by the true class of each detection
     (log-likelihood 0 for it, −20 for the others; feature = that class's prior mean), and

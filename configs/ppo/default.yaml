@@ -3,7 +3,7 @@
 # Every hyper-parameter of agents/train_ppo.py is here; dotted key=value overrides any of them.
 seed: 0
 n_envs: 2                 # SubprocVecEnv (spawn) when > 1, DummyVecEnv when 1
-total_timesteps: 50000    # measured 91-101 env steps/s with 2 envs on the (shared) 2-core machine: 8-9 min
+total_timesteps: 50000    # about 10 min on 2 cores (docs/results/agents.md)
 torch_threads: 1          # per process (main + each worker): the machine has 2 cores
 device: cpu
 progress_bar: true        # SB3's (needs tqdm + rich; switched off with a note if missing)
@@ -12,10 +12,8 @@ out: runs/ppo/default
 
 # VFEObjectSearch-v0 arguments (vfe_env.EnvConfig); split is set by the script (train / eval).
 # The env defaults (6x6 m, 5 objects, 500 steps) are too hard for a 10-minute budget: a 3.5 m room
-# with 3 objects keeps the target within a few metres (mean geodesic start distance ~1.2 m beyond the
-# 1 m success radius), and 100 steps is ~4x what a direct path needs. In so small a room approaching
-# any object often succeeds: features=geometry learnt about as well as oracle here (0.45 vs 0.40 eval
-# success at 50k steps), so compare features with more objects / a larger room and a larger budget.
+# with 3 objects keeps the target within a few metres and 100 steps is ~4x what a direct path needs
+# (what it gives, and why features are compared in larger rooms: docs/results/agents.md).
 env:
   features: vfe           # "vfe" | "oracle" | "geometry"
   checkpoint: null        # null: the bundled encoder (vfe/checkpoints/procedural/model.pt)
