@@ -506,3 +506,37 @@ def test_translation_augmentation_and_validation_split_in_a_run(data_path, tmp_p
     assert s["step"] == 3  # 24 samples, batch 8
     rows = [r for r in csv.DictReader(open(tmp_path / "v" / "metrics.csv")) if r["kind"] == "val"]
     assert rows and int(rows[-1]["val_samples"]) == 12
+
+
+def test_device_key_validates_and_checkpoints_load_on_cpu(data_path, tmp_path, monkeypatch):
+    """train.device: cpu | cuda | auto. cuda without a CUDA device is a clear error naming the key;
+    auto falls back to the CPU. Checkpoints are written with CPU tensors and read with
+    map_location="cpu", so one saved on a GPU loads on a CPU-only machine (the GPU side of that round
+    trip needs a GPU and is not run here)."""
+    import vfe.checkpoint as ck
+
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="train.device=cuda, but torch .* sees no CUDA device"):
+            train(_cfg(data_path, tmp_path / "cuda", "train.device=cuda", "train.max_steps=1"))
+        assert not (tmp_path / "cuda").exists()
+        s = train(_cfg(data_path, tmp_path / "auto", "train.device=auto", "train.max_steps=1"))
+        assert s["step"] == 1
+    with pytest.raises(ConfigError, match="train.device must be 'cpu' or 'cuda' or 'auto'"):
+        load_config(TINY, ["train.device=gpu"])
+    # to_cpu: nested state, tensors moved (CPU tensors kept as they are), other values untouched
+    t = torch.ones(2)
+    state = {"model": {"w": t}, "optimizer": {"state": {0: {"exp_avg": t}}, "param_groups": [{"lr": 0.1}]},
+             "rng": {"torch": [torch.zeros(3, dtype=torch.uint8)]}, "epoch": 3}
+    out = ck.to_cpu(state)
+    assert out["model"]["w"] is t and out["optimizer"]["param_groups"][0]["lr"] == 0.1 and out["epoch"] == 3
+    seen = {}
+    real_load = torch.load
+
+    def spy(*args, **kwargs):
+        seen.update(kwargs)
+        return real_load(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "load", spy)
+    ck.save_checkpoint(tmp_path / "c.pt", {"model": {"w": t}, "model_config": {}})
+    ck.load_checkpoint(tmp_path / "c.pt")
+    assert seen.get("map_location") == "cpu" and seen.get("weights_only") is True

@@ -62,10 +62,22 @@ def weights_digest(weights: dict) -> str:
     return h.hexdigest()
 
 
+def to_cpu(obj):
+    """``obj`` with every tensor inside dicts / lists / tuples moved to the CPU (others unchanged)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu() if obj.device.type != "cpu" else obj
+    if isinstance(obj, dict):
+        return {k: to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_cpu(v) for v in obj)
+    return obj
+
+
 def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
     """Write ``state`` (a dict as in the module docstring; ``format`` and a fresh ``model_sha256`` are
     added) to ``path`` atomically: a temporary file in the same folder, then ``os.replace``."""
     path = Path(path)
+    state = to_cpu(state)  # a checkpoint saved on a GPU loads on any machine
     extra = {"model_sha256": weights_digest(state["model"])} if isinstance(state.get("model"), dict) else {}
     with atomic_path(path) as tmp:
         torch.save({"format": CHECKPOINT_FORMAT, **state, **extra}, tmp)

@@ -82,3 +82,35 @@ def resolve_bool(value, auto: bool, name: str) -> bool:
     if isinstance(value, bool):
         return value
     raise ValueError(f"{name} must be true, false or 'auto', got {value!r}")
+
+
+def resolve_device(value: str | None, local_rank: int = 0):
+    """``train.device`` -> a ``torch.device``: "cpu"; "cuda" (``cuda:LOCAL_RANK`` under torchrun),
+    refused with a ValueError when this torch sees no CUDA device; "auto": cuda where available."""
+    import torch
+
+    value = "cpu" if value is None else str(value)
+    if value not in ("cpu", "cuda", "auto"):
+        raise ValueError(f"train.device must be 'cpu', 'cuda' or 'auto', got {value!r}")
+    if value == "auto":
+        value = "cuda" if torch.cuda.is_available() else "cpu"
+    if value == "cpu":
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        build = "a CPU-only build" if torch.version.cuda is None else f"built for CUDA {torch.version.cuda}"
+        raise ValueError(f"train.device=cuda, but torch {torch.__version__} ({build}) sees no CUDA device; "
+                         f"use train.device=cpu or auto")
+    n = torch.cuda.device_count()
+    if local_rank >= n:
+        raise ValueError(f"train.device=cuda: local rank {local_rank} has no GPU ({n} visible)")
+    return torch.device("cuda", local_rank)
+
+
+def bf16_supported_on(device) -> bool:
+    """bf16 autocast for "auto" on ``device``: :func:`bf16_supported` on CPU, the GPU's own bf16
+    support on CUDA (``torch.cuda.is_bf16_supported``: Ampere and newer)."""
+    import torch
+
+    if getattr(device, "type", str(device)) == "cuda":
+        return os.environ.get("VFE_FORCE_FP32", "").strip() in ("", "0") and torch.cuda.is_bf16_supported()
+    return bf16_supported()

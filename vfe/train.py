@@ -64,7 +64,7 @@ from vfe.fileio import atomic_write_text
 from vfe.losses import LossConfig, gaussian_class_loglik, vfe_loss, voxel_iou
 from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
 from vfe.protocol import centre_translation
-from vfe.runtime import bf16_supported, resolve_bool
+from vfe.runtime import bf16_supported, bf16_supported_on, resolve_bool, resolve_device
 from vfe.splits import VAL_FRACTION, VAL_SEED
 from vfe.splits import split_indices as split_samples
 
@@ -90,8 +90,10 @@ TRAIN_KEYS: dict[str, Key] = {
     "time_budget_s": Key(None, float, "wall clock of this process; stop after the step that exceeds it, "
                          "saving a checkpoint (continue with --resume)", lo=0),
     "max_steps": Key(None, int, "stop after this many global steps (tests, smoke runs)", lo=1),
-    "bf16": Key("auto", bool, "bf16 autocast; 'auto': on where the CPU has native bf16", also=_AUTO,
-                optional=True),
+    "device": Key("cpu", str, "cpu | cuda | auto (cuda where available); under torchrun each rank uses "
+                  "cuda:LOCAL_RANK and nccl", choices=("cpu", "cuda", "auto")),
+    "bf16": Key("auto", bool, "bf16 autocast; 'auto': on where the CPU has native bf16 (on CUDA: where the "
+                "GPU supports bf16)", also=_AUTO, optional=True),
     "channels_last": Key("auto", bool, "channels_last_3d memory format; 'auto': on (CPU)", also=_AUTO,
                          optional=True),
     "num_threads": Key(None, int, "torch threads; null: $VFE_NUM_THREADS, else cores / local ranks", lo=1),
@@ -200,13 +202,22 @@ def dataset_summary(ds: VoxelDataset) -> dict:
 
 # -- runtime ----------------------------------------------------------------------------------------
 class _Dist:
-    def __init__(self):
+    """The process group: gloo on CPU, nccl when the ranks train on CUDA (one GPU each)."""
+
+    def __init__(self, device_key: str | None = "cpu"):
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         self.local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(self.world)))
         self.enabled = self.world > 1
+        self.device = resolve_device(device_key, self.local_rank)
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
         if self.enabled and not dist.is_initialized():
-            dist.init_process_group("gloo")
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+
+    def _collective(self, t: torch.Tensor) -> torch.Tensor:
+        return t.to(self.device) if self.device.type == "cuda" else t
 
     @property
     def main(self) -> bool:
@@ -214,23 +225,31 @@ class _Dist:
 
     def all_sum(self, t: torch.Tensor) -> torch.Tensor:
         if self.enabled:
-            dist.all_reduce(t, op=dist.ReduceOp.SUM)
+            d = self._collective(t)
+            dist.all_reduce(d, op=dist.ReduceOp.SUM)
+            t.copy_(d)
         return t
 
     def any(self, flag: bool) -> bool:
         if not self.enabled:
             return flag
-        t = torch.tensor([1.0 if flag else 0.0])
+        t = self._collective(torch.tensor([1.0 if flag else 0.0]))
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
         return bool(t.item() > 0)
 
-    def gather_rng(self) -> list[torch.Tensor]:
-        state = torch.get_rng_state()
+    def _gather(self, obj) -> list:
         if not self.enabled:
-            return [state]
+            return [obj]
         out: list = [None] * self.world
-        dist.all_gather_object(out, state)
+        dist.all_gather_object(out, obj)
         return out
+
+    def gather_rng(self) -> dict[str, list[torch.Tensor]]:
+        """Every rank's torch RNG state (and its CUDA generator's, on CUDA), for an exact --resume."""
+        rng = {"torch": self._gather(torch.get_rng_state())}
+        if self.device.type == "cuda":
+            rng["cuda"] = self._gather(torch.cuda.get_rng_state(self.device).cpu())
+        return rng
 
     def close(self, barrier: bool = True):
         if self.enabled and dist.is_initialized():
@@ -252,7 +271,7 @@ class TrainModule(nn.Module):
 
     def forward(self, x, target, labels):
         out = self.model(x)                                  # (N, 1, G, G, G) -> mu/sigma/z/logits
-        with torch.autocast("cpu", enabled=False):           # prior means in fp32
+        with torch.autocast(x.device.type, enabled=False):    # prior means in fp32
             out["prior_mu"] = {f: self.model.priors(f, labels[f]) for f in FACTORS}
             tables = {}
             for f in FACTORS:
@@ -294,14 +313,15 @@ def mirror_samples(views: np.ndarray, shapes: np.ndarray, labels: dict, flip: np
 
 
 def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: float = 0.0,
-             rng_key=None, translate: bool = False, translation=None):
+             rng_key=None, translate: bool = False, translation=None, device=None):
     """Tensors of samples ``idx``.
 
     With ``translate``, each sample gets a fresh translation label l^t drawn uniformly from
     ``default_rng(rng_key)`` (seed, epoch, batch, rank: the same on --resume), and s° and s^f are
     shifted by its offset (the stored grids are untranslated); ``translation`` (n,) gives the labels
     instead (validation: the centre). With ``mirror`` > 0 each sample is then mirrored
-    (:func:`mirror_samples`) with that probability, drawn from the same generator."""
+    (:func:`mirror_samples`) with that probability, drawn from the same generator. ``device``: a
+    CUDA device gets the tensors through pinned memory, asynchronously."""
     idx = np.sort(idx)  # contiguous reads; the set, not the order, matters within a batch
     rng = np.random.default_rng(rng_key)
     if translate and translation is None:
@@ -320,6 +340,9 @@ def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: flo
     if channels_last:
         x = x.contiguous(memory_format=torch.channels_last_3d)
     labels = {k: torch.from_numpy(v) for k, v in labels.items()}
+    if device is not None and torch.device(device).type != "cpu":  # pinned, copied while the GPU works
+        x, target = x.pin_memory().to(device, non_blocking=True), target.pin_memory().to(device, non_blocking=True)
+        labels = {k: v.to(device, non_blocking=True) for k, v in labels.items()}
     return x, target, labels
 
 
@@ -370,11 +393,11 @@ def validate(model: VFE, ds: VoxelDataset, val_idx: np.ndarray, batch: int, bf16
     model.eval()
     mine = val_idx[dd.rank::dd.world]
     sums = torch.zeros(4, dtype=torch.float64)  # correct, bce·n, iou·n, n
-    prior_c = model.prior_means("class").float()
+    prior_c = model.prior_means("class").float()  # on the model's device
     centre = centre_translation(ds) if ds.translation_max > 0 else None  # untranslated, as vfe.evaluate
     for s in range(0, len(mine), batch):
-        x, target, labels = to_batch(ds, mine[s:s + batch], cl, translation=centre)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        x, target, labels = to_batch(ds, mine[s:s + batch], cl, translation=centre, device=dd.device)
+        with torch.autocast(dd.device.type, dtype=torch.bfloat16, enabled=bf16):
             out = model(x, sample=False)
         pred = gaussian_class_loglik(out["mu"]["class"], prior_c).argmax(1)
         n = len(x)
@@ -491,7 +514,7 @@ def train(cfg: dict, resume: str | os.PathLike | bool | None = None, overwrite: 
         raise ConfigError("resume and overwrite exclude each other: continue the run in train.out_dir, "
                           "or replace it")
     cfg = validate_config(cfg)
-    dd = _Dist()
+    dd = _Dist(cfg["train"].get("device", "cpu"))
     try:
         result = _Trainer(cfg, resume, overwrite, dd).run()
     except BaseException:
@@ -543,6 +566,10 @@ class _Trainer:
         self.loss_cfg = LossConfig.from_dict(self.cfg["loss"])
 
     def _choose_precision(self) -> None:
+        if self.dd.device.type == "cuda":  # mixed precision on the GPU: bf16 autocast where it has bf16
+            self.bf16 = resolve_bool(self.tc["bf16"], bf16_supported_on(self.dd.device), "train.bf16")
+            self.cl = resolve_bool(self.tc["channels_last"], True, "train.channels_last")
+            return
         bf16 = resolve_bool(self.tc["bf16"], bf16_supported(), "train.bf16")
         if bf16 and not bf16_supported():
             print("vfe.train: bf16 requested but this CPU has no native bf16 (amx_bf16 / avx512_bf16); "
@@ -552,7 +579,7 @@ class _Trainer:
         self.cl = resolve_bool(self.tc["channels_last"], True, "train.channels_last")
 
     def _build_model(self) -> None:
-        self.model = VFE(self.mcfg)
+        self.model = VFE(self.mcfg).to(self.dd.device)
         if self.cl:
             self.model = self.model.to(memory_format=torch.channels_last_3d)
         wd = float(self.tc["weight_decay"])
@@ -578,6 +605,9 @@ class _Trainer:
             self.step = int(state["step"])
             self.best_acc = float(state.get("best_val_acc", -1.0))
             rngs = state.get("rng", {}).get("torch", [])
+            cuda_rngs = state.get("rng", {}).get("cuda", [])
+            if dd.device.type == "cuda" and len(cuda_rngs) == dd.world:
+                torch.cuda.set_rng_state(cuda_rngs[dd.rank], dd.device)
             if len(rngs) == dd.world:
                 torch.set_rng_state(rngs[dd.rank])
             elif dd.main:
@@ -607,7 +637,8 @@ class _Trainer:
         self.lr_at = lr_schedule(tc, int(tc["epochs"]) * self.steps_per_epoch)
         self.net: nn.Module = TrainModule(self.model, self.loss_cfg)
         if dd.enabled:
-            self.net = nn.parallel.DistributedDataParallel(self.net)
+            ids = [dd.device.index] if dd.device.type == "cuda" else None
+            self.net = nn.parallel.DistributedDataParallel(self.net, device_ids=ids)
 
     def _open_run_dir(self) -> _RunLog:
         """The first writes (rank 0): the old run removed (``--overwrite``), ``config.yaml``, the
@@ -661,11 +692,7 @@ class _Trainer:
         budget, max_steps = tc.get("time_budget_s"), tc.get("max_steps")
         try:
             for b in range(self.batch_done, self.steps_per_epoch):
-                lo = b * self.total_batch + dd.rank * self.per_rank
-                x, target, labels = to_batch(self.ds, perm[lo:lo + self.per_rank], self.cl,
-                                             float(tc.get("augment_mirror") or 0.0),
-                                             [self.seed, self.epoch, b, dd.rank, 17],
-                                             translate=bool(tc.get("augment_translation")))
+                x, target, labels = self._batch(perm, b)
                 values = self._step(x, target, labels)
                 if bar is not None:
                     bar.update(1)
@@ -686,10 +713,34 @@ class _Trainer:
         self.batch_done = 0
         return None
 
+    def _batch(self, perm: np.ndarray, b: int):
+        """Batch ``b`` of this epoch's permutation for this rank. On CUDA the next batch is built in a
+        background thread while the GPU runs this one (NumPy unpacking releases the GIL), so the data
+        path does not stall the device; on CPU it is built in place (the cores are busy computing)."""
+        def build(k):
+            lo = k * self.total_batch + self.dd.rank * self.per_rank
+            return to_batch(self.ds, perm[lo:lo + self.per_rank], self.cl, float(self.tc.get("augment_mirror") or 0.0),
+                            [self.seed, self.epoch, k, self.dd.rank, 17],
+                            translate=bool(self.tc.get("augment_translation")), device=self.dd.device)
+
+        if self.dd.device.type != "cuda":
+            return build(b)
+        pending = getattr(self, "_prefetch", None)
+        out = pending[1].result() if pending is not None and pending[0] == (self.epoch, b) else build(b)
+        if b + 1 < self.steps_per_epoch:
+            if not hasattr(self, "_pool"):
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(max_workers=1)
+            self._prefetch = ((self.epoch, b + 1), self._pool.submit(build, b + 1))
+        else:
+            self._prefetch = None
+        return out
+
     def _step(self, x: torch.Tensor, target: torch.Tensor, labels: dict) -> list[float]:
         """One optimizer step; refuses (:class:`NonFiniteError`) to apply non-finite loss terms or
         gradients. Returns the step's term values (TERMS, then IoU)."""
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             terms = self.net(x, target, labels)
         values = [float(terms[k].detach()) for k in TERMS] + [float(terms["iou"])]
         self.opt.zero_grad(set_to_none=True)
@@ -758,7 +809,7 @@ class _Trainer:
         """``last.pt`` (and ``best.pt``) of rank 0; refused with :class:`NonFiniteError` when a weight
         is not finite (the files keep the last finite state)."""
         rngs = self.dd.gather_rng()
-        weights = self.model.state_dict()
+        weights = self.model.state_dict()  # save_checkpoint stores CPU tensors (loads on any device)
         bad = nonfinite_tensors(weights)
         if self.dd.any(bool(bad)):
             shown = ", ".join(bad[:5]) + (f", ... ({len(bad)} in all)" if len(bad) > 5 else "")
@@ -768,7 +819,7 @@ class _Trainer:
             return
         st = {"model": weights, "model_config": self.mcfg.to_dict(), "config": self.cfg,
               "optimizer": self.opt.state_dict(), "epoch": epoch, "batch_in_epoch": batch, "step": self.step,
-              "rng": {"torch": rngs}, "meta": dataset_summary(self.ds), "metrics": dict(self.last_metrics),
+              "rng": rngs, "meta": dataset_summary(self.ds), "metrics": dict(self.last_metrics),
               "best_val_acc": self.best_acc, "world_size": self.dd.world, "total_batch": self.total_batch}
         save_checkpoint(self.out_dir / "last.pt", st)
         if best:
