@@ -90,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     """The ``agents/evaluate.py`` / ``vfe-evaluate-agents`` command line; 0 when the report was written
     (user errors exit with one line naming the file or argument)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--policy", action="append", default=[], help="SB3 model.zip (repeatable)")
+    ap.add_argument("--policy", action="append", default=[],
+                    help="SB3 model.zip or RLlib checkpoint folder of agents/train_rllib.py (repeatable)")
     ap.add_argument("--baseline", action="append", default=[], choices=sorted(BASELINES))
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
@@ -124,7 +125,8 @@ def _main(args) -> None:
     kwargs = env_kwargs(run_cfg.get("env"), features=args.features, checkpoint=args.checkpoint, **overrides)
     agents, agent_kwargs = {}, {}
     for p in args.policy:
-        name = Path(p).parent.name if Path(p).name == "model.zip" else Path(p).stem
+        # a run's model.zip (SB3) or checkpoint/ folder (RLlib, agents/train_rllib.py): named after the run
+        name = Path(p).parent.name if Path(p).name in ("model.zip", "checkpoint") else Path(p).stem
         name = name if name not in agents else p
         agents[name] = make_agent(p, args.seed)
         # every policy plays in the env of its own run (its features, room, camera), on the same seeds

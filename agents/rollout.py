@@ -119,10 +119,30 @@ def run_config_of(policy_path: str | os.PathLike) -> dict:
 
 
 def make_agent(spec: str, seed: int = 0):
-    """'random' | 'heuristic' | a path to an SB3 model.zip -> an object with ``predict``."""
+    """'random' | 'heuristic' | a path to an SB3 model.zip | an RLlib checkpoint folder -> an object
+    with ``predict``."""
     if spec in BASELINES:
         return BASELINES[spec](seed=seed)
+    if Path(spec).is_dir():
+        return load_rllib_policy(spec)
     return load_policy(spec)
+
+
+# -- RLlib checkpoints (the optional ``scale`` extra; see agents/train_rllib.py) ---------------------
+def load_rllib_policy(path: str | os.PathLike):
+    """The policy of an RLlib checkpoint folder written by agents/train_rllib.py, with SB3's
+    ``predict`` (:class:`agents.rllib_model.RLlibPolicy`); a folder RLlib did not write, or RLlib
+    not installed, is a :class:`PolicyFileError` naming the folder."""
+    from agents.rllib_model import HAVE_RLLIB, RLlibPolicy, is_rllib_checkpoint
+
+    if not is_rllib_checkpoint(path):
+        raise PolicyFileError(f"policy {str(path)!r} is a folder but not an RLlib checkpoint (no "
+                              f"rllib_checkpoint.json with learner_group/, nor an RLModule folder); expected an "
+                              f"SB3 model.zip or a checkpoint folder written by agents/train_rllib.py")
+    if not HAVE_RLLIB:
+        raise PolicyFileError(f"policy {str(path)!r} is an RLlib checkpoint, but Ray RLlib is not installed "
+                              f"(pip install -e \".[scale]\")")
+    return RLlibPolicy.load(path)
 
 
 def _reset_agent(agent, seed: int) -> None:
