@@ -15,7 +15,9 @@ env runners import ``vfe_env`` and ``agents``.
 
 Every hyper-parameter lives in the YAML config; ``key=value`` overrides use dotted keys (values parsed
 as YAML 1.2 by :mod:`vfe.config`). Sections: ``env`` (``vfe_env.EnvConfig`` fields), ``ppo`` (arguments
-of ``PPOConfig.training``), ``env_runners`` (of ``AlgorithmConfig.env_runners``), ``policy`` (the
+of ``PPOConfig.training``), ``env_runners`` (of ``AlgorithmConfig.env_runners``), ``learners`` (of
+``AlgorithmConfig.learners``: ``num_learners: 0`` trains in this process; ``num_gpus_per_learner: 1`` puts
+each learner on a GPU of the cluster), ``policy`` (the
 module's ``net_arch``, ``activation`` and ``extractor``), ``eval``, ``checkpoint``, ``ray``.
 
 Written to ``--out`` (default: the config's ``out``):
@@ -107,6 +109,7 @@ def config_schema() -> dict:
         "env": EnvConfig,
         "ppo": _method_schema(PPOConfig.training, AlgorithmConfig.training, exclude=TRAINING_SET_BY_SCRIPT),
         "env_runners": _method_schema(AlgorithmConfig.env_runners, exclude=ENV_RUNNERS_SET_BY_SCRIPT),
+        "learners": _method_schema(AlgorithmConfig.learners),
         "policy": {"net_arch": None,
                    "activation": Key("Tanh", str, "torch.nn activation class name of the heads"),
                    "ortho_init": Key(True, bool, "SB3's orthogonal initialisation"),
@@ -164,7 +167,7 @@ def build_algo_config(cfg: dict):
             .framework("torch")
             .environment(ENV_NAME, env_config=dict(cfg["env"]))
             .env_runners(**cfg["env_runners"])
-            .learners(num_learners=0)  # the learner in this process: one CPU learner, as SB3
+            .learners(**{"num_learners": 0, **cfg.get("learners", {})})  # 0: the learner in this process, as SB3
             .training(**cfg["ppo"])
             .rl_module(rl_module_spec=RLModuleSpec(module_class=LandmarkSetPPOModule, model_config=model_config))
             .callbacks(SearchMetricsCallback)

@@ -34,6 +34,10 @@ env_runners:              # AlgorithmConfig.env_runners arguments
   num_cpus_per_env_runner: 1
   rollout_fragment_length: auto   # train_batch_size_per_learner / num_env_runners
 
+learners:                 # AlgorithmConfig.learners arguments
+  num_learners: 0         # 0: one learner in the driver process (as SB3); N: N learner actors (DDP)
+  num_gpus_per_learner: 0 # 1: the learner(s) on a GPU (a cluster with GPUs)
+
 ppo:                      # PPOConfig.training arguments, matched to the SB3 run's
   lr: 5.0e-4
   train_batch_size_per_learner: 256   # SB3: n_steps 128 x 2 envs
