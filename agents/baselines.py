@@ -10,6 +10,8 @@ from a VecEnv (dict of (N, ...) arrays -> (N,) actions).
   towards it is blocked and it is near); otherwise explore: move forward, turn on collisions
   (detected from the pose estimate not moving after MOVE_FORWARD) and now and then at random.
 * ``heuristic_scan`` (:func:`ScanHeuristicAgent`): the same with a full turn on the spot first.
+* ``frontier`` (:class:`agents.frontier.FrontierAgent`): frontier exploration on an occupancy grid
+  built from the depth observation (needs ``include_depth=True``), then the most likely target landmark.
 """
 
 from __future__ import annotations
@@ -137,4 +139,7 @@ def ScanHeuristicAgent(seed: int | None = 0, **kw) -> HeuristicAgent:
     return HeuristicAgent(scan_turns=12, seed=seed, **kw)
 
 
-BASELINES = {"random": RandomAgent, "heuristic": HeuristicAgent, "heuristic_scan": ScanHeuristicAgent}
+from agents.frontier import FrontierAgent  # noqa: E402 (after the helpers it shares nothing with)
+
+BASELINES = {"random": RandomAgent, "heuristic": HeuristicAgent, "heuristic_scan": ScanHeuristicAgent,
+             "frontier": FrontierAgent}

@@ -7,6 +7,7 @@
 from gymnasium.envs.registration import register, registry
 
 from vfe_env.env import EnvConfig, VFEObjectSearchEnv
+from vfe_env.tasks import load_task, task_names
 
 ENV_ID = "VFEObjectSearch-v0"
 
@@ -16,4 +17,4 @@ ENV_ID = "VFEObjectSearch-v0"
 if ENV_ID not in registry:
     register(id=ENV_ID, entry_point="vfe_env.env:make_env")
 
-__all__ = ["ENV_ID", "EnvConfig", "VFEObjectSearchEnv"]
+__all__ = ["ENV_ID", "EnvConfig", "VFEObjectSearchEnv", "load_task", "task_names"]

@@ -30,7 +30,7 @@ from vfe_env.robot import (
     noisy_odometry,
     wrap,
 )
-from vfe_env.scene import Room
+from vfe_env.scene import Room, grid_walls
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,16 @@ MAX_OBJECTS = 200
 MAX_LAYOUTS = {"all": 100, "best_effort": 20}
 PLACEMENTS = tuple(MAX_LAYOUTS)
 MESH_CHECKS = ("header", "full")
+#: "open": one room (the default); "grid": the footprint divided into ``room_grid`` rooms by
+#: interior walls with a doorway between every two neighbouring rooms (:func:`vfe_env.scene.grid_walls`)
+LAYOUTS = ("open", "grid")
+#: classes that look alike (a near class of each): with ``near_distractors`` > 0 a layout holds that
+#: many objects of the target's near class (a desk when the target is a table, a dresser when it is a
+#: night stand), placed away from the target; targets without a near class get none
+NEAR_CLASSES: dict[str, tuple[str, ...]] = {"table": ("desk",), "desk": ("table",),
+                                            "dresser": ("night_stand",), "night_stand": ("dresser",)}
+#: start poses tried per layout for ``target_hidden`` before the layout is redrawn
+HIDDEN_START_TRIES = 200
 
 
 def object_capacity(room_size, clearance: float) -> int:
@@ -155,6 +165,20 @@ class EnvConfig:
     # once: ~35 s for them); a file that fails a later full load at reset is treated the same way
     mesh_check: str = "header"
     skip_bad_meshes: bool = False  # True: log bad meshes and leave them out instead of raising
+    # the floor plan (LAYOUTS): "open" = one room; "grid" = room_grid (nx, ny) rooms separated by
+    # interior walls of wall_thickness m with a door_width m doorway (positions drawn per reset);
+    # in "grid" furniture stands square to the walls (yaw a multiple of 90 degrees) and gets 200
+    # placement tries instead of 50 (10 objects fit a 10 x 8 m four-room plan with placement="all")
+    layout: str = "open"
+    room_grid: tuple[int, int] = (2, 2)
+    door_width: float = 1.0
+    wall_thickness: float = 0.1
+    # objects (among n_objects) of the target's near class (NEAR_CLASSES), at least
+    # 2 * success_distance from every target footprint
+    near_distractors: int = 0
+    # True: the start pose sees no target-class object at any heading (every line of sight to their
+    # footprints crosses an interior wall; needs layout="grid")
+    target_hidden: bool = False
     robot: RobotConfig = field(default_factory=RobotConfig)
     mapper: EMConfig = field(default_factory=EMConfig)
 
@@ -170,7 +194,9 @@ class EnvConfig:
             raise ValueError(f"placement must be one of {PLACEMENTS}, got {self.placement!r}")
         if self.mesh_check not in MESH_CHECKS:
             raise ValueError(f"mesh_check must be one of {MESH_CHECKS}, got {self.mesh_check!r}")
-        for name in ("include_depth", "include_action_history", "skip_bad_meshes"):
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
+        for name in ("include_depth", "include_action_history", "skip_bad_meshes", "target_hidden"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if isinstance(self.classes, str) or not self.classes or len(set(self.classes)) != len(self.classes):
@@ -186,6 +212,18 @@ class EnvConfig:
                              f"room with placement_clearance={self.placement_clearance:g} m holds at most {cap} "
                              f"objects (an upper bound; far fewer fit in practice); valid: 1..{cap}")
         check_int("n_objects", self.n_objects, 1, cap)
+        self.room_grid = self._pair("room_grid", self.room_grid, lambda n, v: check_int(n, v, 1, 10))
+        check_real("door_width", self.door_width, 0.0, 5.0, lo_open=True)
+        check_real("wall_thickness", self.wall_thickness, 0.0, 1.0, lo_open=True)
+        if self.layout == "grid":
+            for i, (side, n) in enumerate(zip(self.room_size, self.room_grid)):
+                if n > 1 and side / n < self.door_width + 0.6:
+                    raise ValueError(f"room_grid[{i}]={n}: rooms {side / n:.2f} m wide cannot hold a "
+                                     f"door_width={self.door_width:g} m doorway (need door_width + 0.6 m)")
+        check_int("near_distractors", self.near_distractors, 0, self.n_objects - 1)
+        if self.target_hidden and (self.layout != "grid" or self.room_grid == (1, 1)):
+            raise ValueError("target_hidden=True needs interior walls (layout='grid' with room_grid other "
+                             f"than (1, 1)), got layout={self.layout!r}, room_grid={self.room_grid}")
         check_int("procedural_per_class", self.procedural_per_class, 1, 100_000)
         check_int("procedural_test_per_class", self.procedural_test_per_class, 1, 100_000)
         if self.torch_threads is not None:
@@ -291,6 +329,17 @@ class VFEObjectSearchEnv(gym.Env):
     with the same target class (so the other objects lean towards the smaller classes in a crowded
     room), and after 100 failed layouts ``reset`` raises an error naming ``n_objects`` and the most
     that fitted. Placement is bounded: at most 20 (100) layouts of n_objects × 50 tries.
+
+    ``layout="grid"`` divides the footprint into ``room_grid`` rooms by interior walls (2.5 m tall,
+    ``wall_thickness`` m) with a ``door_width`` m doorway between every two neighbouring rooms, at
+    positions drawn per reset before the furniture; walls are rendered, block moves, enter the
+    geodesic distance (shortest paths go through the doorways) and occlude views (a view cut by a
+    wall carries no class evidence with ``semantic_views="complete"``). Furniture stands square to the
+    walls (200 tries per object) and never in front of a doorway. ``near_distractors`` of the objects
+    are of the target's near class (:data:`NEAR_CLASSES`) at least 2 × ``success_distance`` from the
+    target; ``target_hidden=True`` draws the start among free cells from which every line of sight to
+    every target-class footprint crosses a wall (at most :data:`HIDDEN_START_TRIES` per layout).
+    Named task configurations (``configs/tasks/*.yaml``, :func:`vfe_env.load_task`) hold these settings.
 
     ## Episode End
     Terminated when the agent calls STOP (success or not); truncated after ``max_steps`` (500):
@@ -456,6 +505,9 @@ class VFEObjectSearchEnv(gym.Env):
             self._open()
         cfg = self.cfg
         rng = self.np_random
+        if cfg.layout == "grid":  # a new floor plan (door positions) per episode
+            walls, doors, keep = grid_walls(cfg.room_size, cfg.room_grid, cfg.door_width, cfg.wall_thickness, rng)
+            self.room.set_interior_walls(walls, doors, keep)
         keep_target = cfg.placement == "all"
         target, most, tries = None, 0, MAX_LAYOUTS[cfg.placement]
         for _ in range(tries):
@@ -507,8 +559,13 @@ class VFEObjectSearchEnv(gym.Env):
         cfg = self.cfg
         self.room.clear_objects()
         self.target = int(rng.integers(self.n_classes)) if target is None else int(target)
-        classes = [self.target] + [int(rng.integers(self.n_classes)) for _ in range(cfg.n_objects - 1)]
+        near = [self.classes.index(c) for c in NEAR_CLASSES.get(self.classes[self.target], ()) if c in self.classes]
+        n_near = cfg.near_distractors if near else 0
+        classes = [self.target] + [near[int(rng.integers(len(near)))] for _ in range(n_near)]
+        classes += [int(rng.integers(self.n_classes)) for _ in range(cfg.n_objects - 1 - n_near)]
         w, d = self.room.size
+        aligned = cfg.layout == "grid"
+        tries = 200 if aligned else 50
         for n, cls in enumerate(classes):
             pool = self._items[self.classes[cls]]
             item = pool[int(rng.integers(len(pool)))]
@@ -518,13 +575,15 @@ class VFEObjectSearchEnv(gym.Env):
                 return 0
             lo, hi = mesh.bounds
             half = 0.5 * (hi[:2] - lo[:2])
-            for _ in range(50):
+            for _ in range(tries):
                 pos = rng.uniform([0.3, 0.3], [w - 0.3, d - 0.3])
-                yaw = float(rng.uniform(-math.pi, math.pi))
+                # furniture in a floor plan stands square to the walls (packs far better); open room: any yaw
+                yaw = float(rng.integers(4)) * 0.5 * math.pi if aligned else float(rng.uniform(-math.pi, math.pi))
                 c, s = math.cos(yaw), math.sin(yaw)
                 corners = np.array([[half[0], half[1]], [-half[0], half[1]], [-half[0], -half[1]],
                                     [half[0], -half[1]]]) @ np.array([[c, -s], [s, c]]).T + pos
-                if self.room.can_place(corners, cfg.placement_clearance):
+                if self.room.can_place(corners, cfg.placement_clearance) and (
+                        not n_near or self._apart(cls, pos, yaw, half, n_near)):
                     self._add(item, mesh, cls, pos, yaw)
                     break
             else:
@@ -533,6 +592,26 @@ class VFEObjectSearchEnv(gym.Env):
                     return n  # the target itself (n = 0) or object n does not fit
         self.room.refresh_free()
         return len(self.room.objects)
+
+    def _apart(self, cls: int, pos, yaw: float, half, n_near: int) -> bool:
+        """True unless a footprint of class ``cls`` at (pos, yaw, half) would stand within 2 success
+        distances of its opposite: a near-class distractor (objects 1..n_near) of any target-class
+        footprint, or a later target-class object of a distractor (it must not stand in a goal region)."""
+        from vfe_env.scene import SceneObject
+
+        n = len(self.room.objects)
+        if 1 <= n <= n_near:
+            others = [o for o in self.room.objects if o.class_id == self.target]
+        elif cls == self.target:
+            others = self.room.objects[1:n_near + 1]
+        else:
+            return True
+        cand = SceneObject(body=-1, class_name="", class_id=cls, name="", position=np.asarray(pos, float),
+                           yaw=float(yaw), half_extents=np.asarray(half, float), height=0.0)
+        far = 2.0 * self.cfg.success_distance
+        # the gap of two disjoint rectangles is reached at a corner of one of them
+        return all(min(o.distance_to_footprint(cand.corners()).min(), cand.distance_to_footprint(o.corners()).min())
+                   > far for o in others)
 
     def _load_for_layout(self, item, pool: list):
         """``item``'s mesh, or None for a bad one with ``skip_bad_meshes`` (then dropped from ``pool``)."""
@@ -567,10 +646,25 @@ class VFEObjectSearchEnv(gym.Env):
                            (self._dist >= 1.0) & ~self._goal)
         if len(free) == 0:
             return False
-        i, j = free[int(rng.integers(len(free)))]
         cell = self.room.cell
+        if cfg.target_hidden:
+            points = np.concatenate([_footprint_samples(o) for o in targets])
+            for k in rng.permutation(len(free))[:HIDDEN_START_TRIES]:
+                xy = (free[k] + 0.5) * cell
+                if not self.room.line_of_sight(xy, points):
+                    i, j = free[k]
+                    break
+            else:
+                return False
+        else:
+            i, j = free[int(rng.integers(len(free)))]
         self._pose = np.array([(i + 0.5) * cell, (j + 0.5) * cell, float(rng.uniform(-math.pi, math.pi))])
         return True
+
+    def target_visible_from(self, xy) -> bool:
+        """True if a line of sight from ``xy`` reaches a target-class footprint past the interior walls."""
+        points = np.concatenate([_footprint_samples(o) for o in self.room.objects if o.class_id == self.target])
+        return self.room.line_of_sight(xy, points)
 
     def _geodesic(self, pose) -> float:
         return float(self._dist[self.room.to_cell(pose[:2])])
@@ -644,7 +738,7 @@ class VFEObjectSearchEnv(gym.Env):
         true_class = {o.body: o.class_id for o in self.room.objects}
         # the camera in the robot's own frame: perception never sees the true world pose
         dets, det_bodies = self.perception.detect(depth, seg, camera_pose((0.0, 0.0, 0.0), cfg.robot),
-                                                  bodies, true_class)
+                                                  bodies, true_class, occluders=self.room.wall_bodies)
         t2 = time.perf_counter()
         self.mapper.step(odom, dets)
         t3 = time.perf_counter()
@@ -748,6 +842,16 @@ class VFEObjectSearchEnv(gym.Env):
     @property
     def config(self) -> dict:
         return asdict(self.cfg)
+
+
+def _footprint_samples(obj, spacing: float = 0.05) -> np.ndarray:
+    """Points on a footprint's edges, every ``spacing`` m or closer, and its centre (n, 2)."""
+    c = obj.corners()
+    pts = [obj.position[None]]
+    for a, b in zip(c, np.roll(c, -1, axis=0)):
+        n = max(2, int(math.ceil(np.linalg.norm(b - a) / spacing)) + 1)
+        pts.append(a + (b - a) * np.linspace(0.0, 1.0, n)[:, None])
+    return np.concatenate(pts)
 
 
 def make_env(**kwargs) -> gym.Env:

@@ -107,11 +107,13 @@ class Perception:
         self.last_loglik: np.ndarray | None = None  # kept for evaluation (benchmarks/bench_env_consistency.py)
 
     def views(self, depth: np.ndarray, seg: np.ndarray, cam_pose_robot: np.ndarray,
-              bodies: list[int]) -> list[ObjectView]:
-        """Single views of the bodies seen in this frame (skipping those with too few pixels)."""
+              bodies: list[int], occluders=frozenset()) -> list[ObjectView]:
+        """Single views of the bodies seen in this frame (skipping those with too few pixels).
+        A view is occluded when another of ``bodies`` or one of ``occluders`` (interior walls) hides part of it."""
         out = []
         ids, counts = np.unique(seg[seg >= 0], return_counts=True)
         wanted = set(bodies)
+        occluders = set(occluders)
         for body, count in zip(ids.tolist(), counts.tolist()):
             if body not in wanted or count < self.min_pixels:
                 continue
@@ -124,15 +126,18 @@ class Perception:
             rows, cols = np.nonzero(mask)
             border = rows.min() == 0 or cols.min() == 0 or rows.max() == mask.shape[0] - 1 or \
                 cols.max() == mask.shape[1] - 1
+            hiders = (wanted | occluders) - {body}
             out.append(ObjectView(body=body, grid=sv.grid, position=np.asarray(sv.centroid[:2]), n_pixels=sv.n_points,
-                                  truncated=bool(border), occluded=_occluded(depth, seg, mask, wanted - {body})))
+                                  truncated=bool(border), occluded=_occluded(depth, seg, mask, hiders)))
         return out
 
-    def detect(self, depth, seg, cam_pose_robot, bodies: list[int], true_class: dict[int, int]):
+    def detect(self, depth, seg, cam_pose_robot, bodies: list[int], true_class: dict[int, int],
+               occluders=frozenset()):
         """Detections of this frame and their bodies (for evaluation only: the env never gives the
-        body ids to the agent). ``true_class`` maps body -> class id (used by "oracle" only)."""
+        body ids to the agent). ``true_class`` maps body -> class id (used by "oracle" only);
+        ``occluders``: other bodies (interior walls) that make a view they hide part of incomplete."""
         t0 = time.perf_counter()
-        views = self.views(depth, seg, cam_pose_robot, bodies)
+        views = self.views(depth, seg, cam_pose_robot, bodies, occluders)
         t1 = time.perf_counter()
         self.timings["voxelize"] = t1 - t0
         sem = [k for k, v in enumerate(views) if self.semantic_views == "all" or v.complete]

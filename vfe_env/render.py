@@ -1,9 +1,11 @@
 """``render_mode="rgb_array"``: the camera image beside a top-down map of the room.
 
-The map shows the room, every object's footprint filled in its class colour (the target class
-outlined in black), the robot's true path and pose, and the mapper's landmarks as circles coloured by
-their most likely class, with an outer ring whose thickness grows with the belief that the landmark
-is the target. Drawn with Pillow (fast enough for video: a few ms per frame).
+The map shows the room and its interior walls (dark grey, doorways open), every object's footprint
+filled in its class colour (the target class outlined in black), the robot's true path and pose, and
+the mapper's landmarks: each a pie of its class belief b_j(c) (one slice per class with belief above
+2 %, in the class colours, so a landmark torn between a table and a desk shows both), inside a black
+ring whose thickness grows with the belief that the landmark is the target. Drawn with Pillow (fast
+enough for video: a few ms per frame).
 """
 
 from __future__ import annotations
@@ -43,6 +45,9 @@ def _top_down(env, size: int) -> Image.Image:
         return [(margin + x * s, size - margin - y * s) for x, y in xy]
 
     dr.rectangle([margin, size - margin - d * s, margin + w * s, size - margin], outline=(60, 60, 60), width=2)
+    for x0, y0, x1, y1 in getattr(room, "walls", ()):
+        (ax, ay), (bx, by) = px([[x0, y1], [x1, y0]])
+        dr.rectangle([ax, ay, max(bx, ax + 1), max(by, ay + 1)], fill=(60, 60, 60))
     for obj in room.objects:
         outline = (0, 0, 0) if obj.class_id == env.target else (90, 90, 90)
         dr.polygon(px(obj.corners()), fill=class_colour(obj.class_id), outline=outline,
@@ -54,10 +59,17 @@ def _top_down(env, size: int) -> Image.Image:
         (cx, cy), = px(env.world_from_map(lm.position[None]))
         r = 4 + 3 * min(1.0, lm.n_obs / 5.0)
         colour = class_colour(lm.label) if lm.label >= 0 else (120, 120, 120)
-        p_target = math.exp(lm.class_logbelief[env.target]) if lm.class_logbelief is not None else 0.0
+        belief = np.exp(lm.class_logbelief) if lm.class_logbelief is not None else None
+        p_target = float(belief[env.target]) if belief is not None else 0.0
         ring = 1 + int(round(3 * p_target))
         dr.ellipse([cx - r - ring, cy - r - ring, cx + r + ring, cy + r + ring], fill=(0, 0, 0))
         dr.ellipse([cx - r, cy - r, cx + r, cy + r], fill=colour)
+        if belief is not None:  # the class belief as a pie, from 12 o'clock clockwise
+            start = -90.0
+            for c in np.flatnonzero(belief > 0.02):
+                extent = 360.0 * float(belief[c]) / float(belief[belief > 0.02].sum())
+                dr.pieslice([cx - r, cy - r, cx + r, cy + r], start, start + extent, fill=class_colour(int(c)))
+                start += extent
     # robot: disc + heading + field of view
     x, y, yaw = env._pose
     (rx, ry), = px([x, y])

@@ -6,6 +6,12 @@ is its **footprint rectangle** (the oriented bounding box of its mesh in x-y), w
 border, and the robot is a disc. That is exact for the kinematic base the task uses, deterministic,
 and avoids PyBullet colliding concave meshes as their convex hulls. The same grid gives geodesic
 distances (Dijkstra over 8-connected free cells, :func:`scipy.sparse.csgraph.dijkstra`).
+
+Interior walls (:func:`grid_walls`, set with :meth:`Room.set_interior_walls`) are axis-aligned
+rectangles with doorways between them: they are PyBullet bodies (so the camera sees them and they
+occlude what is behind), cells of the occupancy grid (so collisions and geodesic distances go
+around them, through the doorways) and obstacles for furniture placement, which also keeps a zone
+in front of every doorway clear so each room stays reachable.
 """
 
 from __future__ import annotations
@@ -64,6 +70,56 @@ def rectangles_overlap(a: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
+def rect_corners(rect) -> np.ndarray:
+    """(4, 2) corners of an axis-aligned rectangle ``(x0, y0, x1, y1)``, in the order of
+    :meth:`SceneObject.corners` (so :func:`_grow` and :func:`rectangles_overlap` accept them)."""
+    x0, y0, x1, y1 = (float(v) for v in rect)
+    return np.array([[x1, y1], [x0, y1], [x0, y0], [x1, y0]])
+
+
+def grid_walls(size, grid, door_width: float, thickness: float, rng: np.random.Generator,
+               keep_out_depth: float = 0.6) -> tuple[list[tuple], list[tuple], list[tuple]]:
+    """Interior walls dividing the ``size`` = (W, D) footprint into ``grid`` = (nx, ny) equal rooms,
+    with one doorway of ``door_width`` m in every wall between two neighbouring rooms (its position
+    along the wall drawn from ``rng``, at least 0.3 m from the wall's ends).
+
+    Returns (walls, doors, keep_out): axis-aligned rectangles ``(x0, y0, x1, y1)`` of the wall
+    pieces, of the door openings (the wall's thickness), and of the doors grown by
+    ``keep_out_depth`` on both sides (where furniture may not stand, so no doorway is blocked).
+    ``grid = (1, 1)`` gives no walls and draws nothing from ``rng``.
+    """
+    w, d = (float(v) for v in size)
+    nx, ny = (int(v) for v in grid)
+    t = 0.5 * float(thickness)
+    walls, doors, keep = [], [], []
+
+    def split(axis_pos: float, lo: float, hi: float, vertical: bool) -> None:
+        # one wall line from lo to hi (along y if vertical, else along x) with a door in [lo, hi]
+        seg = hi - lo
+        if seg < door_width + 0.6:
+            raise ValueError(f"rooms {seg:.2f} m wide cannot hold a door_width={door_width:g} m doorway "
+                             f"(need door_width + 0.6 m); use fewer rooms or a narrower door")
+        a = lo + 0.3 + float(rng.uniform(0.0, seg - door_width - 0.6))
+        b = a + door_width
+        pieces = [(lo, a), (b, hi)]
+        for p0, p1 in pieces:
+            if p1 - p0 > 1e-9:
+                walls.append((axis_pos - t, p0, axis_pos + t, p1) if vertical else (p0, axis_pos - t, p1, axis_pos + t))
+        doors.append((axis_pos - t, a, axis_pos + t, b) if vertical else (a, axis_pos - t, b, axis_pos + t))
+        k = t + keep_out_depth
+        keep.append((axis_pos - k, a, axis_pos + k, b) if vertical else (a, axis_pos - k, b, axis_pos + k))
+
+    for i in range(1, nx):  # vertical walls at x = i W / nx, one door per room row
+        x = w * i / nx
+        for j in range(ny):
+            split(x, d * j / ny, d * (j + 1) / ny, vertical=True)
+    for j in range(1, ny):  # horizontal walls at y = j D / ny, one door per room column
+        y = d * j / ny
+        for i in range(nx):
+            split(y, w * i / nx, w * (i + 1) / nx, vertical=False)
+    return walls, doors, keep
+
+
 def _grow(corners: np.ndarray, margin: float) -> np.ndarray:
     centre = corners.mean(axis=0)
     out = corners - centre
@@ -95,10 +151,15 @@ class Room:
         self.cell = float(cell)
         self.robot_radius = float(robot_radius)
         self.objects: list[SceneObject] = []
+        self.walls: list[tuple] = []  # interior wall rectangles (x0, y0, x1, y1)
+        self.doors: list[tuple] = []  # their doorways
+        self._keep_out: list[np.ndarray] = []  # corners of the walls and the zones before the doors
+        self._wall_bodies: list[int] = []
         self._static: list[int] = []
         self._visuals: dict[str, int] = {}  # visual shapes by model name, reused across resets
         self._build_shell(wall_height)
         self.shape = (int(round(self.size[0] / cell)), int(round(self.size[1] / cell)))
+        self.wall_mask = np.zeros(self.shape, bool)  # cells of the interior walls
         self.occupied = np.zeros(self.shape, bool)
         self.free = self._free_space()
 
@@ -119,14 +180,44 @@ class Room:
 
     @property
     def static_bodies(self) -> set[int]:
-        return set(self._static)
+        return set(self._static) | set(self._wall_bodies)
+
+    @property
+    def wall_bodies(self) -> set[int]:
+        """PyBullet bodies of the interior walls (occluders for perception)."""
+        return set(self._wall_bodies)
+
+    def set_interior_walls(self, walls, doors=(), keep_out=(), height: float = 2.5) -> None:
+        """Replace the interior walls by ``walls`` (rectangles ``(x0, y0, x1, y1)``, ``height`` m tall:
+        above the camera's highest line of sight, so nothing behind a wall is seen over it), with
+        ``doors`` (their openings, for drawing and tests) and ``keep_out`` rectangles where furniture
+        may not stand. Removes the furniture (the grid is rebuilt from the walls)."""
+        for body in self._wall_bodies:
+            p.removeBody(body, physicsClientId=self.client)
+        self._wall_bodies = []
+        self.clear_objects()
+        self.walls = [tuple(float(v) for v in r) for r in walls]
+        self.doors = [tuple(float(v) for v in r) for r in doors]
+        self._keep_out = [rect_corners(r) for r in (*self.walls, *keep_out)]
+        self.wall_mask = np.zeros(self.shape, bool)
+        xs, ys = self._cell_centres()
+        half = 0.5 * self.cell
+        for x0, y0, x1, y1 in self.walls:
+            self.wall_mask |= ((xs[:, None] >= x0 - half) & (xs[:, None] <= x1 + half) &
+                               (ys[None, :] >= y0 - half) & (ys[None, :] <= y1 + half))
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[(x1 - x0) / 2, (y1 - y0) / 2, height / 2],
+                                      rgbaColor=[0.82, 0.82, 0.8, 1], physicsClientId=self.client)
+            self._wall_bodies.append(p.createMultiBody(0, -1, vis, [(x0 + x1) / 2, (y0 + y1) / 2, height / 2],
+                                                       physicsClientId=self.client))
+        self.occupied = self.wall_mask.copy()
+        self.free = self._free_space()
 
     # -- furniture -----------------------------------------------------------------------------------
     def clear_objects(self) -> None:
         for obj in self.objects:
             p.removeBody(obj.body, physicsClientId=self.client)
         self.objects = []
-        self.occupied[:] = False
+        self.occupied = self.wall_mask.copy()
         self.free = self._free_space()
 
     def can_place(self, corners: np.ndarray, clearance: float) -> bool:
@@ -136,6 +227,10 @@ class Room:
         lo, hi = corners.min(axis=0), corners.max(axis=0)
         if lo.min() < clearance or hi[0] > self.size[0] - clearance or hi[1] > self.size[1] - clearance:
             return False
+        if self._keep_out:
+            grown = _grow(corners, clearance)
+            if any(rectangles_overlap(grown, r) for r in self._keep_out):
+                return False
         if not self.objects:
             return True
         grown = _grow(corners, clearance)
@@ -209,6 +304,32 @@ class Room:
         a, b = np.asarray(a, float), np.asarray(b, float)
         n = max(2, int(math.ceil(np.linalg.norm(b - a) / (0.5 * self.cell))) + 1)
         return all(self.is_free(a + (b - a) * t) for t in np.linspace(0.0, 1.0, n))
+
+    def line_of_sight(self, a, b) -> bool:
+        """True if the straight segment a -> b crosses no interior wall rectangle (exact slab test;
+        walls only: furniture is lower than the camera's view over it). ``b`` may be (n, 2): True if
+        any of the n segments is clear."""
+        return bool(self.sight_lines(a, b).any())
+
+    def sight_lines(self, a, b) -> np.ndarray:
+        """(n,) bool: which of the segments a -> b[k] cross no interior wall rectangle."""
+        a = np.asarray(a, float)
+        b = np.atleast_2d(np.asarray(b, float))
+        clear = np.ones(len(b), bool)
+        d = b - a
+        for x0, y0, x1, y1 in self.walls:
+            t_in, t_out = np.zeros(len(b)), np.ones(len(b))
+            hit = np.ones(len(b), bool)
+            for axis, lo, hi in ((0, x0, x1), (1, y0, y1)):
+                da = d[:, axis]
+                par = np.abs(da) < 1e-12
+                hit &= ~(par & ((a[axis] < lo) | (a[axis] > hi)))
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t1, t2 = (lo - a[axis]) / da, (hi - a[axis]) / da
+                t_in = np.where(par, t_in, np.maximum(t_in, np.minimum(t1, t2)))
+                t_out = np.where(par, t_out, np.minimum(t_out, np.maximum(t1, t2)))
+            clear &= ~(hit & (t_in <= t_out))
+        return clear
 
     def distance_field(self, goal_mask: np.ndarray) -> np.ndarray:
         """Geodesic distance (m) from every free cell to the nearest cell of ``goal_mask`` moving

@@ -1,0 +1,347 @@
+"""Frontier-based exploration with a semantic map: the classical ObjectNav baseline.
+
+:class:`FrontierAgent` keeps, per environment, a 2D occupancy grid in the frame of the pose
+estimate (``obs["pose"]``, the start frame of the env's mapper), built from the **depth
+observation** (``include_depth=True``): every depth pixel is back-projected with the robot's camera
+model (:class:`vfe_env.robot.RobotConfig`); points on the floor (below ``floor_height``) and the
+ground line from the robot to them are free, points between ``floor_height`` and
+``obstacle_height`` are obstacles (furniture, walls). A blocked MOVE_FORWARD (``obs["collided"]``
+or a pose that did not move) marks the cells ahead as occupied. Then each step:
+
+1. if a landmark's target belief ``landmark_target`` exceeds ``belief_threshold``, the goal is the
+   most likely one: STOP within ``stop_distance`` of it (or within ``blocked_stop_distance`` once
+   the nearest reachable cell is reached), else plan to the reachable cells nearest to it;
+2. otherwise the goal is the nearest frontier (a known-free cell next to unknown space, in a
+   cluster of at least 3 cells and not in a disc already reached), by geodesic distance on the grid;
+3. no frontier left: move forward, turn on collisions.
+
+Plans are 8-connected Dijkstra paths (:func:`scipy.sparse.csgraph.dijkstra`) on the grid with
+obstacles inflated by the robot radius plus a margin; unknown cells count as traversable (the usual
+optimistic planner). The agent turns towards a waypoint ``lookahead`` m along the path when its
+bearing exceeds half a turn, else moves forward. An episode starts with a full turn on the spot
+(``scan_turns``; turning is free for SPL). Same SB3-style ``predict`` interface as
+:mod:`agents.baselines`; deterministic for a given observation sequence.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from vfe.camera import pose_from_xyz_yaw_pitch
+from vfe_env.robot import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, RobotConfig
+
+_NEIGHBOURS = [(1, 0, 1.0), (0, 1, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2))]
+
+
+class FrontierAgent:
+    """Frontier exploration on a depth-built occupancy grid, then the most likely target landmark.
+
+    Args:
+        robot: :class:`vfe_env.robot.RobotConfig` fields of the env's robot (camera model, radius,
+            step); the defaults match the env's.
+        cell: grid resolution (m). extent: the grid covers [-extent, extent]² m around the start.
+        belief_threshold: ``landmark_target`` above which a landmark is taken as the goal.
+        stop_distance: STOP when the goal landmark is this near (m).
+        blocked_stop_distance: STOP when the nearest reachable cell is reached and the landmark is
+            this near, or when a move is blocked this near to it.
+        inflation: margin (m) added to the robot radius around obstacles for planning.
+        floor_height, obstacle_height: points below the first are floor; between the two, obstacles.
+        free_range: floor rays mark free space up to this distance (m).
+        lookahead: distance (m) along the path of the waypoint steered to.
+        min_frontier_distance: frontier cells nearer than this (m) are skipped (they are usually
+            in the camera's blind zone around the robot).
+        scan_turns: TURN_LEFT steps at the start of an episode (12 × 30° = a full look around).
+        seed: the generator of the exploration fallback's turns.
+    """
+
+    def __init__(self, robot: dict | RobotConfig | None = None, cell: float = 0.1, extent: float = 21.0,
+                 belief_threshold: float = 0.5, stop_distance: float = 0.8, blocked_stop_distance: float = 1.4,
+                 inflation: float = 0.05, floor_height: float = 0.08, obstacle_height: float = 2.0,
+                 free_range: float = 4.0, lookahead: float = 0.5, min_frontier_distance: float = 0.6,
+                 scan_turns: int = 12, seed: int | None = 0):
+        self.robot = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
+        self.cell = float(cell)
+        self.n = int(math.ceil(2 * extent / self.cell))
+        self.origin = -0.5 * self.n * self.cell
+        self.belief_threshold = belief_threshold
+        self.stop_distance = stop_distance
+        self.blocked_stop_distance = blocked_stop_distance
+        self.inflate_cells = int(math.ceil((self.robot.radius + inflation) / self.cell))
+        self.floor_height = floor_height
+        self.obstacle_height = obstacle_height
+        self.free_range = free_range
+        self.lookahead = lookahead
+        self.min_frontier_distance = min_frontier_distance
+        self.scan_turns = int(scan_turns)
+        self.half_turn = 0.5 * math.radians(self.robot.turn_angle)
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self._memory: list[dict] = []
+
+    # -- SB3-style interface -------------------------------------------------------------------------
+    def reset(self, seed: int | None = None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self._memory = []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic: bool = False):
+        single = np.asarray(obs["target"]).ndim == 1
+        b = {k: (np.asarray(v)[None] if single else np.asarray(v)) for k, v in obs.items()}
+        if "depth" not in b:
+            raise ValueError("FrontierAgent needs the depth observation to build its occupancy map: make the env "
+                             "with include_depth=True (agents/evaluate.py --env include_depth=true)")
+        n = len(b["target"])
+        if len(self._memory) != n:
+            self._memory = [self._new_memory() for _ in range(n)]
+        starts = np.zeros(n, bool) if episode_start is None else np.atleast_1d(np.asarray(episode_start, bool))
+        actions = np.zeros(n, np.int64)
+        for i in range(n):
+            if starts[i]:
+                self._memory[i] = self._new_memory()
+            actions[i] = self._act({k: v[i] for k, v in b.items()}, self._memory[i])
+        return (actions[0] if single else actions), state
+
+    def _new_memory(self) -> dict:
+        return {"occ": np.zeros((self.n, self.n), bool), "free": np.zeros((self.n, self.n), bool),
+                "visited": np.zeros((self.n, self.n), bool), "scanned": 0, "goal": None,
+                "last_action": None, "last_pose": None}
+
+    # -- mapping -------------------------------------------------------------------------------------
+    def _to_cell(self, xy: np.ndarray) -> np.ndarray:
+        return np.clip(np.floor((np.asarray(xy) - self.origin) / self.cell).astype(int), 0, self.n - 1)
+
+    def _to_xy(self, ij: np.ndarray) -> np.ndarray:
+        return (np.asarray(ij) + 0.5) * self.cell + self.origin
+
+    def _integrate_depth(self, depth: np.ndarray, pose: np.ndarray, mem: dict) -> None:
+        """Back-project the (h, w) depth observation (depth / depth_max) into the grid."""
+        cfg, cam = self.robot, self.robot.camera
+        h, w = depth.shape
+        rows = ((np.arange(h) + 0.5) * cam.height / h).astype(int)  # the env's nearest-pixel downsampling
+        cols = ((np.arange(w) + 0.5) * cam.width / w).astype(int)
+        z = depth.astype(np.float64) * cfg.depth_max
+        valid = (z > cfg.depth_min) & (z < 0.999 * cfg.depth_max)
+        r, c = np.nonzero(valid)
+        if len(r) == 0:
+            return
+        zz = z[r, c]
+        ox, oy = cam.pixel_offset
+        pts = np.stack([(cols[c] + ox - cam.cx) / cam.fx * zz, (rows[r] + oy - cam.cy) / cam.fy * zz, zz,
+                        np.ones_like(zz)], axis=1)
+        x, y, yaw = pose
+        world = (pose_from_xyz_yaw_pitch((x, y, cfg.camera_height), yaw, math.radians(cfg.camera_pitch)) @ pts.T).T
+        height = world[:, 2]
+        obst = (height >= self.floor_height) & (height <= self.obstacle_height)
+        floor = height < self.floor_height
+        fpts = world[floor, :2]
+        if len(fpts):
+            rel = fpts - pose[:2]
+            dist = np.hypot(rel[:, 0], rel[:, 1])
+            keep = dist <= self.free_range
+            rel, dist = rel[keep], dist[keep]
+            steps = np.arange(0.0, self.free_range + 1e-9, 0.5 * self.cell)
+            for k in range(0, len(rel), 256):  # sample every ray at half-cell spacing up to its floor point
+                rr, dd = rel[k:k + 256], dist[k:k + 256]
+                t = steps[None, :] / np.maximum(dd[:, None], 1e-9)
+                ok = t <= 1.0
+                samples = pose[:2] + rr[:, None, :] * t[..., None]
+                ij = self._to_cell(samples[ok])
+                mem["free"][ij[:, 0], ij[:, 1]] = True
+        if obst.any():
+            ij = self._to_cell(world[obst, :2])
+            mem["occ"][ij[:, 0], ij[:, 1]] = True
+
+    def _mark_robot(self, pose: np.ndarray, mem: dict) -> None:
+        """The cells under the robot's disc are free (it stands there)."""
+        i, j = self._to_cell(pose[:2])
+        r = max(1, int(self.robot.radius / self.cell))
+        sl = (slice(max(0, i - r), i + r + 1), slice(max(0, j - r), j + r + 1))
+        mem["occ"][sl] = False
+        mem["free"][sl] = True
+
+    def _mark_blocked(self, pose: np.ndarray, mem: dict) -> None:
+        """A blocked forward move: the cells just beyond the robot's front are occupied."""
+        x, y, yaw = pose
+        for d in (self.robot.radius + 0.05, self.robot.radius + 0.15):
+            for off in (-0.1, 0.0, 0.1):
+                px = x + d * math.cos(yaw) - off * math.sin(yaw)
+                py = y + d * math.sin(yaw) + off * math.cos(yaw)
+                i, j = self._to_cell([px, py])
+                mem["occ"][i, j] = True
+                mem["free"][i, j] = False
+
+    # -- planning ------------------------------------------------------------------------------------
+    def _plan(self, mem: dict, start: np.ndarray):
+        """Dijkstra from the robot's cell over the non-inflated cells of a crop of the grid:
+        (distance (crop), predecessors (crop), crop offset, traversable crop)."""
+        known = mem["free"] | mem["occ"]
+        ii, jj = np.nonzero(known)
+        margin = int(1.5 / self.cell)
+        i0 = max(0, min(int(ii.min()) if len(ii) else start[0], start[0]) - margin)
+        i1 = min(self.n, max(int(ii.max()) if len(ii) else start[0], start[0]) + margin + 1)
+        j0 = max(0, min(int(jj.min()) if len(jj) else start[1], start[1]) - margin)
+        j1 = min(self.n, max(int(jj.max()) if len(jj) else start[1], start[1]) + margin + 1)
+        occ = mem["occ"][i0:i1, j0:j1]
+        r = self.inflate_cells
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        blocked = ndimage.binary_dilation(occ, structure=xx**2 + yy**2 <= r * r) if occ.any() else occ.copy()
+        si, sj = start[0] - i0, start[1] - j0
+        k = max(1, r - 1)  # the robot's own neighbourhood stays traversable (pose drift near walls)
+        blocked[max(0, si - k):si + k + 1, max(0, sj - k):sj + k + 1] &= occ[max(0, si - k):si + k + 1,
+                                                                              max(0, sj - k):sj + k + 1]
+        blocked[si, sj] = False
+        trav = ~blocked
+        shape = trav.shape
+        idx = -np.ones(shape, np.int64)
+        idx[trav] = np.arange(int(trav.sum()))
+        rows, cols, wts = [], [], []
+        n0, n1 = shape
+        for di, dj, cost in _NEIGHBOURS:
+            c0, c1 = max(0, -dj), n1 - max(0, dj)
+            a = idx[0:n0 - di, c0:c1]
+            b = idx[di:n0, c0 + dj:c1 + dj]
+            ok = (a >= 0) & (b >= 0)
+            rows.append(a[ok])
+            cols.append(b[ok])
+            wts.append(np.full(int(ok.sum()), cost * self.cell))
+        m = int(trav.sum())
+        graph = coo_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(m, m)).tocsr()
+        dist, pred = dijkstra(graph, directed=False, indices=int(idx[si, sj]), return_predecessors=True)
+        field = np.full(shape, np.inf)
+        field[trav] = dist
+        return field, pred, idx, (i0, j0), trav
+
+    def _steer(self, pose, mem: dict, plan, goal_cells: np.ndarray, blocked: bool) -> int | None:
+        """The action towards the nearest of ``goal_cells`` (crop indices, (n, 2)); None if none is reachable."""
+        field, pred, idx, (i0, j0), _ = plan
+        if len(goal_cells) == 0:
+            return None
+        d = field[goal_cells[:, 0], goal_cells[:, 1]]
+        if not np.isfinite(d).any():
+            return None
+        g = goal_cells[int(np.argmin(d))]
+        # walk back from the goal to the robot; the waypoint is the path cell ``lookahead`` m from the robot
+        node = int(idx[g[0], g[1]])
+        inv = np.argwhere(idx >= 0)
+        path = [node]
+        while pred[node] >= 0:
+            node = int(pred[node])
+            path.append(node)
+        path = path[::-1]  # robot -> goal
+        cells = inv[np.asarray(path)] if len(path) > 1 else inv[np.asarray(path)]
+        along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(cells, axis=0).T))]) * self.cell
+        k = int(np.searchsorted(along, self.lookahead))
+        k = min(max(k, 1), len(cells) - 1) if len(cells) > 1 else 0
+        wp = self._to_xy(cells[k] + np.array([i0, j0]))
+        dx, dy = wp - pose[:2]
+        if math.hypot(dx, dy) < 1e-6:
+            return None
+        bearing = (math.atan2(dy, dx) - pose[2] + math.pi) % (2 * math.pi) - math.pi
+        if abs(bearing) > self.half_turn:
+            return TURN_LEFT if bearing > 0 else TURN_RIGHT
+        return MOVE_FORWARD
+
+    def _frontiers(self, mem: dict, plan) -> np.ndarray:
+        """Crop indices (n, 2) of reachable frontier cells in clusters of >= 3, not yet visited,
+        at least ``min_frontier_distance`` away."""
+        field, _, _, (i0, j0), trav = plan
+        h, w = field.shape
+        free = mem["free"][i0:i0 + h, j0:j0 + w] & ~mem["occ"][i0:i0 + h, j0:j0 + w]
+        unknown = ~(mem["free"][i0:i0 + h, j0:j0 + w] | mem["occ"][i0:i0 + h, j0:j0 + w])
+        nb = ndimage.binary_dilation(unknown, structure=ndimage.generate_binary_structure(2, 1))
+        front = free & nb & trav & ~mem["visited"][i0:i0 + h, j0:j0 + w]
+        if front.any():
+            front &= ndimage.convolve(front.astype(np.int32), np.ones((3, 3), np.int32), mode="constant") >= 3
+        front &= np.isfinite(field) & (field >= self.min_frontier_distance)
+        return np.argwhere(front)
+
+    # -- decision ------------------------------------------------------------------------------------
+    def _act(self, o: dict, mem: dict) -> int:
+        pose = np.array([o["pose"][0], o["pose"][1], math.atan2(o["pose"][3], o["pose"][2])], np.float64)
+        moved = mem["last_pose"] is None or np.hypot(*(pose[:2] - mem["last_pose"][:2])) >= 0.05
+        blocked = mem["last_action"] == MOVE_FORWARD and (
+            bool(o["collided"][0] > 0.5) if "collided" in o else not moved)
+        if blocked:
+            self._mark_blocked(pose, mem)
+        self._integrate_depth(np.asarray(o["depth"])[0], pose, mem)
+        self._mark_robot(pose, mem)
+        action = self._choose(o, pose, mem, blocked)
+        mem["last_action"], mem["last_pose"] = action, pose
+        return action
+
+    def _choose(self, o: dict, pose: np.ndarray, mem: dict, blocked: bool) -> int:
+        start = self._to_cell(pose[:2])
+        target = self._target_landmark(o, pose)
+        if target is None and mem["scanned"] < self.scan_turns:
+            mem["scanned"] += 1
+            return TURN_LEFT
+        plan = self._plan(mem, start)
+        field, _, _, (i0, j0), trav = plan
+        if target is not None:
+            dist = float(np.hypot(*(target - pose[:2])))
+            if dist <= self.stop_distance or (blocked and dist <= self.blocked_stop_distance):
+                return STOP
+            h, w = field.shape
+            xy = self._to_xy(np.stack(np.meshgrid(np.arange(h) + i0, np.arange(w) + j0, indexing="ij"), -1))
+            d_lm = np.hypot(xy[..., 0] - target[0], xy[..., 1] - target[1])
+            reach = np.isfinite(field)
+            if reach.any():
+                best = float(d_lm[reach].min())
+                goal = np.argwhere(reach & (d_lm <= max(self.stop_distance - 0.1, best + 0.1)))
+                si, sj = start[0] - i0, start[1] - j0
+                if any((gi == si and gj == sj) for gi, gj in goal) and dist <= self.blocked_stop_distance:
+                    return STOP
+                a = self._steer(pose, mem, plan, goal, blocked)
+                if a is not None:
+                    return a
+        goal = mem["goal"]
+        if goal is not None:  # keep the current frontier while it is one and not reached
+            gi, gj = goal[0] - i0, goal[1] - j0
+            fronts = self._frontiers(mem, plan)
+            still = len(fronts) and bool(np.any((fronts[:, 0] == gi) & (fronts[:, 1] == gj)))
+            if np.hypot(*(self._to_xy(goal) - pose[:2])) < 0.4 or not still:
+                self._visit(mem, goal)
+                goal = None
+        if goal is None:
+            fronts = self._frontiers(mem, plan)
+            if len(fronts):
+                d = field[fronts[:, 0], fronts[:, 1]]
+                goal = fronts[int(np.argmin(d))] + np.array([i0, j0])
+        mem["goal"] = goal
+        if goal is not None:
+            a = self._steer(pose, mem, plan, np.array([goal - np.array([i0, j0])]), blocked)
+            if a is not None:
+                return a
+            self._visit(mem, goal)
+            mem["goal"] = None
+        # nothing left to explore (or no path): wander
+        if blocked:
+            return int(self.rng.choice([TURN_LEFT, TURN_RIGHT]))
+        return MOVE_FORWARD
+
+    def _visit(self, mem: dict, goal: np.ndarray) -> None:
+        r = int(0.6 / self.cell)
+        i, j = int(goal[0]), int(goal[1])
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        disc = xx**2 + yy**2 <= r * r
+        i0, j0 = max(0, i - r), max(0, j - r)
+        i1, j1 = min(self.n, i + r + 1), min(self.n, j + r + 1)
+        mem["visited"][i0:i1, j0:j1] |= disc[i0 - (i - r):i1 - (i - r), j0 - (j - r):j1 - (j - r)]
+
+    def _target_landmark(self, o: dict, pose: np.ndarray) -> np.ndarray | None:
+        """The map position of the landmark most likely to be the target, if its belief passes the threshold."""
+        valid = np.asarray(o["landmark_mask"]) > 0.5
+        if not valid.any():
+            return None
+        belief = np.where(valid, o["landmark_target"], -1.0)
+        j = int(np.argmax(belief))
+        if belief[j] <= self.belief_threshold:
+            return None
+        x, y = (float(v) for v in o["landmark_position"][j])
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        return pose[:2] + np.array([c * x - s * y, s * x + c * y])
