@@ -33,6 +33,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from vfe.camera import pose_from_xyz_yaw_pitch
+from vfe.config import ConfigError
 from vfe_env.robot import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, RobotConfig
 
 _NEIGHBOURS = [(1, 0, 1.0), (0, 1, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2))]
@@ -93,8 +94,9 @@ class FrontierAgent:
         single = np.asarray(obs["target"]).ndim == 1
         b = {k: (np.asarray(v)[None] if single else np.asarray(v)) for k, v in obs.items()}
         if "depth" not in b:
-            raise ValueError("FrontierAgent needs the depth observation to build its occupancy map: make the env "
-                             "with include_depth=True (agents/evaluate.py --env include_depth=true)")
+            # a ConfigError (a ValueError): agents/evaluate.py reports it in one line
+            raise ConfigError("the frontier baseline needs the depth observation to build its occupancy map: make "
+                              "the env with include_depth=True (agents/evaluate.py --env include_depth=true)")
         n = len(b["target"])
         if len(self._memory) != n:
             self._memory = [self._new_memory() for _ in range(n)]

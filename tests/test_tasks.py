@@ -215,3 +215,7 @@ def test_evaluate_cli_runs_the_frontier_baseline(tmp_path, tiny_checkpoint):
                "--checkpoint", str(tiny_checkpoint), "--env", "include_depth=true", "--env", "room_size=[3.5, 3.5]",
                "--env", "n_objects=3", "--env", "max_steps=30", "--out", str(tmp_path / "eval")])
     assert rc == 0 and (tmp_path / "eval" / "results.json").is_file()
+    with pytest.raises(SystemExit, match=r"evaluate.py: error: the frontier baseline needs the depth observation"):
+        main(["--baseline", "frontier", "--episodes", "1", "--features", "oracle", "--checkpoint", str(tiny_checkpoint),
+              "--env", "max_steps=5", "--out", str(tmp_path / "nodepth")])
+    assert not (tmp_path / "nodepth" / "results.json").exists()
