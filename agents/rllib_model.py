@@ -20,13 +20,12 @@ and ``distance_to_goal`` (means over the last 100 training episodes) into RLlib'
 ``env_runners``, like ``EpisodeStatsCallback`` does for SB3.
 
 :class:`RLlibPolicy` wraps an RLModule (a live one or one loaded from a checkpoint folder written by
-``agents/train_ppo.py``'s RLlib twin ``agents/train_rllib.py``) with the ``predict`` of an SB3 model,
+``agents/train_rllib.py``) with the ``predict`` of an SB3 model,
 so :func:`agents.rollout.evaluate_agents` plays it on the same seeded episodes as SB3 policies.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -204,8 +203,3 @@ class RLlibPolicy:
         act = act.cpu().numpy()
         return (act[0] if single else act), None
 
-
-def read_run_info(checkpoint: str | os.PathLike) -> dict:
-    """The ``rllib_checkpoint.json`` of an Algorithm checkpoint (RLlib's own metadata), or {}."""
-    f = Path(checkpoint) / "rllib_checkpoint.json"
-    return json.loads(f.read_text()) if f.is_file() else {}
