@@ -2,8 +2,9 @@
 
     python scripts/plot_learning_curves.py --run runs/vae/A --run runs/vae/B --out docs/results/curves.png
 
-Four panels against the global step: the training loss terms KL and L^rc (weighted as logged, log
-scale), the reconstruction IoU of the training batches, and the validation MLE accuracy and IoU
+Four panels against the global step: the training KL and the reconstruction's binary cross-entropy
+(the logged ``bce``, per sample; L^rc itself, with the paper's [−1, 2] targets, is unbounded below
+and negative), log scale; the reconstruction IoU of the training batches, and the validation MLE accuracy and IoU
 (one point per epoch). A run is labelled by its folder name (``NAME=DIR`` sets the label).
 """
 
@@ -50,7 +51,7 @@ def main(argv=None) -> int:
             ap.error(str(err))
         name = name or d.name
         steps = [r["step"] for r in train]
-        for key, style in (("kl", "-"), ("rc", "--")):
+        for key, style in (("kl", "-"), ("bce", "--")):
             ys = [r.get(key) for r in train]
             axes[0].plot(steps, ys, style, label=f"{name} {key}")
         axes[1].plot(steps, [r.get("iou") for r in train], label=name)
@@ -58,7 +59,7 @@ def main(argv=None) -> int:
         axes[2].plot(vs, [r.get("val_acc") for r in val], "o-", label=name)
         axes[3].plot(vs, [r.get("val_iou") for r in val], "o-", label=name)
     axes[0].set_yscale("log")
-    for ax, title in zip(axes, ("training KL (—) and L^rc (– –)", "training IoU", "validation MLE accuracy",
+    for ax, title in zip(axes, ("training KL (—) and reconstruction BCE (– –)", "training IoU", "validation MLE accuracy",
                                 "validation IoU")):
         ax.set_title(title)
         ax.set_xlabel("step")
