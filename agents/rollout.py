@@ -18,27 +18,22 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import yaml
 
 import vfe_env  # registers the env id
 from agents.baselines import BASELINES
 from agents.stats import summarise
+from vfe.config import load_yaml
 
 #: the env id for vector envs: "module:id" makes each (spawned) worker import vfe_env, which registers it
 ENV_ENTRY = "vfe_env:VFEObjectSearch-v0"
-_TUPLE_KEYS = ("room_size", "depth_obs_size", "classes")
 
 
 # -- env ---------------------------------------------------------------------------------------------
 def env_kwargs(cfg_env: dict | None = None, split: str = "eval", **overrides) -> dict:
     """Env kwargs from a config's ``env`` section plus overrides (None values dropped), split forced."""
-    kw = {**(cfg_env or {}), **{k: v for k, v in overrides.items() if v is not None}}
-    for k in _TUPLE_KEYS:
-        if isinstance(kw.get(k), list):
-            kw[k] = tuple(kw[k])
-    for k in ("robot", "mapper"):
-        if isinstance(kw.get(k), dict):
-            kw[k] = {a: tuple(b) if isinstance(b, list) else b for a, b in kw[k].items()}
+    from vfe_env.tasks import normalise_env_kwargs
+
+    kw = normalise_env_kwargs({**(cfg_env or {}), **{k: v for k, v in overrides.items() if v is not None}})
     kw["split"] = split
     return kw
 
@@ -114,7 +109,7 @@ def run_config_of(policy_path: str | os.PathLike) -> dict:
     p = Path(policy_path).resolve()
     for d in (p.parent, p.parent.parent):
         if (d / "config.yaml").is_file():
-            return yaml.safe_load((d / "config.yaml").read_text()) or {}
+            return load_yaml(d / "config.yaml") or {}
     return {}
 
 

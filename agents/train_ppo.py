@@ -113,17 +113,11 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
     config dict, every key checked against :func:`config_schema` (:mod:`vfe.config`): an unknown key
     is a :class:`vfe.config.ConfigError` naming it and the valid ones, e.g. ``ppo.target_kl=0.02``
     is accepted (a PPO argument) and ``ppo.not_an_arg=1`` refused."""
-    from vfe.config import ConfigError, apply_overrides, load_yaml, merge
+    from vfe.config import ConfigError, load_config_file
 
     path = Path(path or DEFAULT_CONFIG)
-    if not path.is_file():
-        raise FileNotFoundError(f"PPO config {path} does not exist")
-    schema = config_schema()
-    cfg = merge({}, load_yaml(path), schema, where=f"{path}: ")
-    cfg = apply_overrides(cfg, overrides, schema)
-    for section in ("env", "ppo", "policy", "eval", "checkpoint"):
-        if not isinstance(cfg.get(section), dict):
-            raise ConfigError(f"{path}: section {section!r} missing or not a mapping")
+    cfg = load_config_file(path, overrides, config_schema(), ("env", "ppo", "policy", "eval", "checkpoint"),
+                           "PPO config")
     if cfg.get("bc") is not None and not isinstance(cfg["bc"], dict):
         raise ConfigError(f"{path}: section 'bc' must be a mapping")
     return cfg

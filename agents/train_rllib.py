@@ -129,18 +129,10 @@ def config_schema() -> dict:
 def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> dict:
     """The YAML file then dotted ``key=value`` overrides, every key checked against
     :func:`config_schema`: an unknown key is a :class:`vfe.config.ConfigError` naming it."""
-    from vfe.config import ConfigError, apply_overrides, load_yaml, merge
+    from vfe.config import load_config_file
 
-    path = Path(path or DEFAULT_CONFIG)
-    if not path.is_file():
-        raise FileNotFoundError(f"RLlib config {path} does not exist")
-    schema = config_schema()
-    cfg = merge({}, load_yaml(path), schema, where=f"{path}: ")
-    cfg = apply_overrides(cfg, overrides, schema)
-    for section in ("env", "ppo", "env_runners", "policy", "eval", "checkpoint", "ray"):
-        if not isinstance(cfg.get(section), dict):
-            raise ConfigError(f"{path}: section {section!r} missing or not a mapping")
-    return cfg
+    return load_config_file(Path(path or DEFAULT_CONFIG), overrides, config_schema(),
+                            ("env", "ppo", "env_runners", "policy", "eval", "checkpoint", "ray"), "RLlib config")
 
 
 # -- RLlib -------------------------------------------------------------------------------------------

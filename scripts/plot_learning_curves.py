@@ -59,8 +59,9 @@ def main(argv=None) -> int:
         axes[2].plot(vs, [r.get("val_acc") for r in val], "o-", label=name)
         axes[3].plot(vs, [r.get("val_iou") for r in val], "o-", label=name)
     axes[0].set_yscale("log")
-    for ax, title in zip(axes, ("training KL (—) and reconstruction BCE (– –)", "training IoU", "validation MLE accuracy",
-                                "validation IoU")):
+    titles = ("training KL (—) and reconstruction BCE (– –)", "training IoU", "validation MLE accuracy",
+              "validation IoU")
+    for ax, title in zip(axes, titles):
         ax.set_title(title)
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)

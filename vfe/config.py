@@ -49,8 +49,8 @@ from typing import Any
 import yaml
 
 __all__ = ["ConfigError", "Key", "Yaml12Loader", "apply_overrides", "check_kwargs", "check_values",
-           "dataclass_keys", "defaults_of", "load_yaml", "merge", "parse_override", "parse_value", "signature_keys",
-           "signature_schema"]
+           "dataclass_keys", "defaults_of", "load_config_file", "load_yaml", "merge", "parse_override",
+           "parse_value", "signature_keys", "signature_schema"]
 
 
 class ConfigError(ValueError):
@@ -474,3 +474,19 @@ def _schema_from(cfg: Mapping) -> dict:
     """The implicit schema of a config given without one: its own keys; a non-empty mapping is a
     section of the keys it holds, an empty one an open section, anything else a leaf."""
     return {k: (_schema_from(v) if v else None) if isinstance(v, Mapping) else _LEAF for k, v in cfg.items()}
+
+
+def load_config_file(path: str | os.PathLike, overrides: Iterable[str] = (), schema: Mapping | None = None,
+                     sections: Iterable[str] = (), what: str = "config") -> dict:
+    """A config file (:func:`load_yaml`) merged against ``schema``, then ``overrides`` applied
+    (:func:`apply_overrides`); each name in ``sections`` must be a mapping in the result. ``what``
+    names the file's kind in the errors ("PPO config"). A missing file is a FileNotFoundError."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} {path} does not exist")
+    cfg = merge({}, load_yaml(path), schema, where=f"{path}: ")
+    cfg = apply_overrides(cfg, overrides, schema)
+    for section in sections:
+        if not isinstance(cfg.get(section), Mapping):
+            raise ConfigError(f"{path}: section {section!r} missing or not a mapping")
+    return cfg

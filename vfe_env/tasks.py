@@ -12,11 +12,23 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import yaml
-
 #: where the named task configurations live (the repository's ``configs/tasks``)
 TASKS_DIR = Path(__file__).resolve().parent.parent / "configs" / "tasks"
-_TUPLE_KEYS = ("room_size", "depth_obs_size", "classes", "room_grid")
+#: EnvConfig fields that are tuples (YAML and JSON give lists)
+TUPLE_KEYS = ("room_size", "depth_obs_size", "classes", "room_grid")
+
+
+def normalise_env_kwargs(kw: dict) -> dict:
+    """A copy of env kwargs with the lists of YAML / JSON turned into the tuples :class:`EnvConfig`
+    holds (top-level tuple fields, and list values inside the ``robot`` / ``mapper`` dicts)."""
+    kw = dict(kw)
+    for k in TUPLE_KEYS:
+        if isinstance(kw.get(k), list):
+            kw[k] = tuple(kw[k])
+    for k in ("robot", "mapper"):
+        if isinstance(kw.get(k), dict):
+            kw[k] = {a: tuple(b) if isinstance(b, list) else b for a, b in kw[k].items()}
+    return kw
 
 
 def task_names() -> list[str]:
@@ -37,20 +49,16 @@ def load_task(name_or_path: str | Path, **overrides) -> dict:
         path = TASKS_DIR / f"{name_or_path}.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"task {str(name_or_path)!r}: no file {path} (named tasks: {task_names()})")
+    from vfe.config import ConfigError, load_yaml
+
     try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ValueError(f"task file {path}: not valid YAML ({err})") from None
+        data = load_yaml(path) or {}  # YAML 1.2 numbers, as every config of the project
+    except ConfigError as err:
+        raise ValueError(f"task file {path}: {err}") from None
     if not isinstance(data, dict):
         raise ValueError(f"task file {path}: expected a mapping of VFEObjectSearch-v0 arguments, "
                          f"got {type(data).__name__}")
-    kw = {**data, **overrides}
-    for k in _TUPLE_KEYS:
-        if isinstance(kw.get(k), list):
-            kw[k] = tuple(kw[k])
-    for k in ("robot", "mapper"):
-        if isinstance(kw.get(k), dict):
-            kw[k] = {a: tuple(b) if isinstance(b, list) else b for a, b in kw[k].items()}
+    kw = normalise_env_kwargs({**data, **overrides})
     unknown = sorted(set(kw) - set(EnvConfig.__dataclass_fields__))
     if unknown:
         raise ValueError(f"task file {path}: unknown keys {unknown}; valid: {sorted(EnvConfig.__dataclass_fields__)}")
