@@ -10,6 +10,9 @@ Every agent plays the same N episodes: episode i is ``reset(seed=seed + i)`` of 
 rooms, targets and start poses are identical across agents. The env settings are those of the policy's
 run (``config.yaml`` beside ``model.zip``, section ``env``) with ``split="eval"``; ``--features``,
 ``--checkpoint`` and ``--env key=value`` override them (without a policy: the env defaults).
+``--task NAME|FILE`` (a task of ``configs/tasks/``: ``default``, ``small_room``, ``multiroom``) sets the
+env instead, for every agent, policies included (a policy is then evaluated outside its training room
+when the task differs); ``--features``, ``--checkpoint`` and ``--env`` still override it.
 
 Reported per agent (``results.json`` and ``results.md``): Success, SPL, SoftSPL, distance_to_goal
 (geodesic, m, at the episode's end), episode_length and return, each as mean with a 95 % interval over
@@ -98,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--features", default=None, help="override the env's features (vfe|oracle|geometry)")
     ap.add_argument("--checkpoint", default=None, help="encoder checkpoint for the env")
     ap.add_argument("--env", action="append", default=[], metavar="KEY=VALUE", help="env override")
+    ap.add_argument("--task", default=None, metavar="NAME|FILE",
+                    help="task configuration for every agent's env (configs/tasks/NAME.yaml or a YAML file)")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--stochastic", dest="deterministic", action="store_false", default=None,
                       help="sample policy actions")
@@ -116,13 +121,27 @@ def main(argv: list[str] | None = None) -> int:
         sys.exit(f"evaluate.py: error: {err}")
 
 
+def _task_env(task: str | None) -> dict | None:
+    """The env kwargs of ``--task`` (None without it); a bad task is a one-line error naming it."""
+    if task is None:
+        return None
+    from vfe_env.tasks import load_task
+
+    try:
+        return load_task(task)
+    except ValueError as err:
+        sys.exit(f"evaluate.py: error: --task {task}: {err}")
+
+
 def _main(args) -> None:
+    task_env = _task_env(args.task)
     run_cfg = run_config_of(args.policy[0]) if args.policy else {}
     deterministic = args.deterministic
     if deterministic is None:  # as the run was evaluated during training (default: deterministic)
         deterministic = bool(run_cfg.get("eval", {}).get("deterministic", True))
     overrides = parse_env_overrides(args.env)
-    kwargs = env_kwargs(run_cfg.get("env"), features=args.features, checkpoint=args.checkpoint, **overrides)
+    base_env = task_env if task_env is not None else run_cfg.get("env")
+    kwargs = env_kwargs(base_env, features=args.features, checkpoint=args.checkpoint, **overrides)
     agents, agent_kwargs = {}, {}
     for p in args.policy:
         # a run's model.zip (SB3) or checkpoint/ folder (RLlib, agents/train_rllib.py): named after the run
@@ -130,8 +149,8 @@ def _main(args) -> None:
         name = name if name not in agents else p
         agents[name] = make_agent(p, args.seed)
         # every policy plays in the env of its own run (its features, room, camera), on the same seeds
-        kw = env_kwargs(run_config_of(p).get("env"), features=args.features, checkpoint=args.checkpoint,
-                        **overrides)
+        own_env = task_env if task_env is not None else run_config_of(p).get("env")
+        kw = env_kwargs(own_env, features=args.features, checkpoint=args.checkpoint, **overrides)
         if kw != kwargs:
             agent_kwargs[name] = kw
             diff = sorted(k for k in set(kw) | set(kwargs) if kw.get(k) != kwargs.get(k))
@@ -141,7 +160,7 @@ def _main(args) -> None:
         agents[b] = make_agent(b, args.seed)
     results = evaluate_agents(agents, kwargs, args.episodes, args.seed, deterministic=deterministic,
                               agent_kwargs=agent_kwargs)
-    meta = {"split": kwargs["split"], "seed": args.seed, "episodes": args.episodes,
+    meta = {"task": args.task, "split": kwargs["split"], "seed": args.seed, "episodes": args.episodes,
             "features": kwargs.get("features", "vfe"), "env": kwargs, "policies": args.policy,
             "baselines": args.baseline, "deterministic": deterministic, "agent_env": agent_kwargs}
     if args.video:

@@ -1,44 +1,48 @@
-"""Environment speed at the default config, one process: prints JSON.
+"""Environment speed per task configuration, one process and N worker processes: prints JSON.
 
-    python benchmarks/bench_env.py [--steps 300] [--features vfe|oracle|geometry] [--checkpoint C]
+    python benchmarks/bench_env.py [--task default --task small_room --task multiroom] [--workers 1 2]
+        [--steps 300] [--features vfe|oracle|geometry] [--checkpoint C] [--out FILE]
 
-Steps/s of ``VFEObjectSearch-v0`` under a random policy (resets included in the total but not in
-the per-step breakdown), with the mean per-step cost of each stage: render (PyBullet TinyRenderer
-depth + segmentation), voxelize (single views of the visible objects), encode (one batched encoder
-call), associate (EM data association + sliding-window optimisation), rest (motion, reward,
-observation).
+For each task of ``configs/tasks/`` (``vfe_env.load_task``) and each worker count N, N processes each
+step their own ``VFEObjectSearch-v0`` under a random policy for ``--steps`` steps (one torch thread
+each, as ``agents/train_ppo.py``'s SubprocVecEnv workers); ``steps_per_s`` is the steps of all workers
+over the wall time of the slowest (resets included), ``steps_per_s_excluding_resets`` the same from
+the per-step timings. The per-step breakdown (mean over workers) of the env's own timings: render
+(PyBullet TinyRenderer depth + segmentation), voxelize (single views of the visible objects), encode
+(one batched encoder call), associate (EM data association + sliding-window optimisation), rest
+(motion, reward, observation). On a machine with C cores, N > C only measures contention.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
+import os
 import time
 
-import gymnasium as gym
 import numpy as np
 
-import vfe_env
+STAGES = ("render", "voxelize", "encode", "associate", "rest", "total")
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--features", default="vfe")
-    ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
-    kw = {"features": args.features}
-    if args.checkpoint:
-        kw["checkpoint"] = args.checkpoint
-    env = gym.make(vfe_env.ENV_ID, **kw)
-    rng = np.random.default_rng(args.seed)
-    env.reset(seed=args.seed)
-    stages = {k: [] for k in ("render", "voxelize", "encode", "associate", "rest", "total")}
+def _worker(args: tuple) -> dict:
+    """One process's benchmark: (task, kwargs, steps, seed) -> its timings."""
+    task, kw, steps, seed = args
+    import gymnasium as gym
+    import torch
+
+    import vfe_env
+
+    torch.set_num_threads(1)
+    env = gym.make(vfe_env.ENV_ID, **vfe_env.load_task(task, **kw))
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    stages = {k: [] for k in STAGES}
     dets, lms = [], []
-    t0 = time.perf_counter()
     episodes = 1
-    for _ in range(args.steps):
+    t0 = time.perf_counter()
+    for _ in range(steps):
         a = int(rng.choice([1, 1, 1, 2, 3]))  # no STOP: keep episodes long, as a searching agent does
         _, _, term, trunc, info = env.step(a)
         for k in stages:
@@ -49,21 +53,62 @@ def main():
             env.reset(seed=int(rng.integers(1 << 30)))
             episodes += 1
     wall = time.perf_counter() - t0
-    ms = {k: round(1000 * float(np.mean(v)), 3) for k, v in stages.items()}
-    out = {
-        "features": args.features, "steps": args.steps, "episodes": episodes,
-        "steps_per_s": round(args.steps / wall, 1),
-        "steps_per_s_excluding_resets": round(1000 / ms["total"], 1),
-        "ms_per_step": ms,
-        "perception_and_mapping_ms": round(ms["voxelize"] + ms["encode"] + ms["associate"], 3),
-        "perception_and_mapping_over_render": round((ms["voxelize"] + ms["encode"] + ms["associate"]) /
-                                                    max(ms["render"], 1e-9), 3),
-        "mean_detections_per_step": round(float(np.mean(dets)), 2),
-        "mean_landmarks": round(float(np.mean(lms)), 2),
-        "camera": f"{env.unwrapped.camera.width}x{env.unwrapped.camera.height}",
-    }
+    cam = f"{env.unwrapped.camera.width}x{env.unwrapped.camera.height}"
     env.close()
+    return {"wall_s": wall, "episodes": episodes, "ms": {k: 1000 * float(np.mean(v)) for k, v in stages.items()},
+            "detections": float(np.mean(dets)), "landmarks": float(np.mean(lms)), "camera": cam}
+
+
+def bench(task: str, kw: dict, steps: int, workers: int, seed: int) -> dict:
+    """Run ``workers`` processes (spawned; in this process when 1) on ``task`` and summarise."""
+    jobs = [(task, kw, steps, seed + 1000 * w) for w in range(workers)]
+    t0 = time.perf_counter()
+    if workers == 1:
+        res = [_worker(jobs[0])]
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            res = pool.map(_worker, jobs)
+    wall = max(r["wall_s"] for r in res)
+    ms = {k: round(float(np.mean([r["ms"][k] for r in res])), 3) for k in STAGES}
+    pm = ms["voxelize"] + ms["encode"] + ms["associate"]
+    return {
+        "workers": workers, "steps_per_worker": steps, "episodes": sum(r["episodes"] for r in res),
+        "steps_per_s": round(workers * steps / wall, 1),
+        "steps_per_s_excluding_resets": round(workers * 1000 / ms["total"], 1),
+        "ms_per_step": ms,
+        "perception_and_mapping_ms": round(pm, 3),
+        "perception_and_mapping_over_render": round(pm / max(ms["render"], 1e-9), 3),
+        "mean_detections_per_step": round(float(np.mean([r["detections"] for r in res])), 2),
+        "mean_landmarks": round(float(np.mean([r["landmarks"] for r in res])), 2),
+        "camera": res[0]["camera"], "wall_including_spawn_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--task", action="append", default=None,
+                    help="task name of configs/tasks/ or a YAML file (repeatable; default: default)")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1], help="worker counts to measure")
+    ap.add_argument("--steps", type=int, default=300, help="steps per worker")
+    ap.add_argument("--features", default="vfe")
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="also write the JSON here (atomically)")
+    args = ap.parse_args(argv)
+    if any(n < 1 for n in args.workers) or args.steps < 1:
+        ap.error("--workers and --steps must be >= 1")
+    kw = {"features": args.features}
+    if args.checkpoint:
+        kw["checkpoint"] = args.checkpoint
+    out = {"features": args.features, "cpu_count": os.cpu_count(), "tasks": {}}
+    for task in args.task or ["default"]:
+        out["tasks"][task] = [bench(task, kw, args.steps, n, args.seed) for n in args.workers]
     print(json.dumps(out, indent=2))
+    if args.out:
+        from vfe.fileio import write_json
+
+        write_json(args.out, out)
+    return out
 
 
 if __name__ == "__main__":

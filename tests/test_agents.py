@@ -440,3 +440,22 @@ def test_proportion_interval_refuses_non_binary_values():
     with pytest.raises(ValueError, match=r"values must be 0 or 1 .*0\.5"):
         proportion_interval([1.0, 0.5, 0.0])
     assert all(np.isnan(proportion_interval([])))
+
+
+def test_evaluate_task_sets_every_agents_env(tmp_path, capsys):
+    """``--task`` gives every agent the task's env (here the small room), still overridable by
+    ``--env``; an unknown task is one line naming the task names."""
+    import json
+
+    from agents import evaluate
+
+    out = tmp_path / "eval"
+    evaluate.main(["--baseline", "random", "--task", "small_room", "--features", "oracle",
+                   "--env", "max_steps=3", "--episodes", "1", "--out", str(out)])
+    meta = json.loads((out / "results.json").read_text())["meta"]
+    assert meta["task"] == "small_room"
+    assert list(meta["env"]["room_size"]) == [3.5, 3.5] and meta["env"]["n_objects"] == 3
+    assert meta["env"]["max_steps"] == 3 and meta["env"]["split"] == "eval"
+    with pytest.raises(SystemExit) as err:
+        evaluate.main(["--baseline", "random", "--task", "no_such_task", "--out", str(tmp_path / "x")])
+    assert "no_such_task" in str(err.value) and "multiroom" in str(err.value)
