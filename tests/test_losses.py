@@ -132,3 +132,14 @@ def test_vfe_loss_terms_and_weights():
                                              rel=1e-5)
     with pytest.raises(ValueError, match="unknown loss config keys"):
         LossConfig.from_dict({"kl_wieght": 1.0})
+
+
+def test_loss_config_rc_detach_is_checked():
+    from vfe.losses import LossConfig
+
+    assert LossConfig().rc_detach == []
+    assert LossConfig.from_dict({"rc_detach": ["class"]}).rc_detach == ["class"]
+    with pytest.raises(ValueError, match="unknown factors"):
+        LossConfig(rc_detach=["shape"])
+    with pytest.raises(ValueError, match="list of factor names"):
+        LossConfig(rc_detach="class")

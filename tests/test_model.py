@@ -160,3 +160,29 @@ def test_bench_encoder_model_override_errors(bad, match, capsys):
     with pytest.raises(SystemExit):
         bench.main(["--model", bad, "--skip-train"])
     assert match in capsys.readouterr().err
+
+
+def test_detach_stops_the_decoders_gradient_into_those_encoder_heads():
+    """``detach=("class",)`` (``loss.rc_detach``): the same logits, but a loss on them sends no
+    gradient into the class rows of the encoder's output layer, while the other factors' rows get it."""
+    torch.manual_seed(0)
+    model = VFE(VFEConfig(**TINY)).train()
+    g = model.cfg.grid
+    x = (torch.rand(4, 1, g, g, g) > 0.7).float()
+    zc, zi, z = model.cfg.latent_sizes["class"], model.cfg.latent_sizes["instance"], model.cfg.z_dim
+    grads = {}
+    for detach in ((), ("class",)):
+        model.zero_grad()
+        torch.manual_seed(1)
+        out = model(x, detach=detach)
+        out["logits"].sigmoid().sum().backward()
+        grads[detach] = model.encoder.out.weight.grad.clone()
+        grads[(detach, "logits")] = out["logits"].detach()
+    assert torch.equal(grads[((), "logits")], grads[(("class",), "logits")])
+    rows_c = list(range(zc)) + list(range(z, z + zc))          # μ^c and σ^c rows
+    rows_i = list(range(zc, zc + zi)) + list(range(z + zc, z + zc + zi))
+    assert grads[()][rows_c].abs().sum() > 0
+    assert torch.count_nonzero(grads[("class",)][rows_c]) == 0
+    assert grads[("class",)][rows_i].abs().sum() > 0
+    with pytest.raises(ValueError, match="unknown factors"):
+        model(x, detach=("colour",))

@@ -116,6 +116,12 @@ class LossConfig:
     ``rg_instance`` selects which instance priors enter L^rg: "batch" (the labels present in the
     batch: O(B²) per step instead of O(L_i²), and every pair of instances meets over an epoch) or
     "all". The small factors (class, viewpoint, translation) always use all their labels.
+
+    ``rc_detach`` lists factors whose encoder heads L^rc does not train: their part of z enters the
+    decoder detached (the decoder still reads it), so those heads learn from their KL to the
+    label-conditioned prior alone. ``["class"]`` keeps the class factor a clean class code while the
+    reconstruction weight is raised for the others (docs/results/modelnet10_study.md); ``[]`` is the
+    paper's model, where every term trains every head.
     """
 
     kl_weight: float = 1.0
@@ -125,11 +131,18 @@ class LossConfig:
                                                  "translation": 3.0})
     recon_logit_clip: float | None = 7.0
     rg_instance: str = "batch"
+    rc_detach: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.delta) - set(FACTORS))
         if unknown:
             raise ValueError(f"LossConfig.delta has unknown factors {unknown}; valid: {list(FACTORS)}")
+        if isinstance(self.rc_detach, str) or not all(isinstance(f, str) for f in self.rc_detach):
+            raise ValueError(f"LossConfig.rc_detach must be a list of factor names, got {self.rc_detach!r}")
+        bad = sorted(set(self.rc_detach) - set(FACTORS))
+        if bad:
+            raise ValueError(f"LossConfig.rc_detach has unknown factors {bad}; valid: {list(FACTORS)}")
+        self.rc_detach = list(self.rc_detach)
         if self.rg_instance not in ("batch", "all"):
             raise ValueError(f"LossConfig.rg_instance must be 'batch' or 'all', got {self.rg_instance!r}")
 

@@ -285,7 +285,7 @@ class VFE(nn.Module):
         self.priors = PriorNets(cfg)
 
     def forward(self, single_view: torch.Tensor, labels: dict[str, torch.Tensor] | None = None,
-                sample: bool | None = None) -> dict:
+                sample: bool | None = None, detach: tuple[str, ...] = ()) -> dict:
         """(N, 1, G, G, G) -> dict with
 
         * ``mu``, ``sigma``: {ω: (N, Z_ω)} of q_φ(z|s°);
@@ -293,7 +293,13 @@ class VFE(nn.Module):
           ``self.training``; otherwise z = μ);
         * ``logits``: (N, 1, G, G, G) decoder logits of p_θ(s^f|z);
         * ``prior_mu``: {ω: (N, Z_ω)} μ^ω = f_ψ(l^ω), only for the factors given in ``labels``.
+
+        ``detach``: factors whose part of z enters the decoder detached, so that a loss on the logits
+        sends no gradient into those encoder heads (``loss.rc_detach``); values are unchanged.
         """
+        unknown = sorted(set(detach) - set(FACTORS))
+        if unknown:
+            raise ValueError(f"detach: unknown factors {unknown}; valid: {list(FACTORS)}")
         enc = self.encoder(single_view)
         mu = torch.cat([enc["mu"][f] for f in FACTORS], dim=1)          # (N, Z)
         if self.training if sample is None else sample:
@@ -301,7 +307,11 @@ class VFE(nn.Module):
             z = mu + sigma * torch.randn_like(mu)
         else:
             z = mu
-        out = {"mu": enc["mu"], "sigma": enc["sigma"], "z": z, "logits": self.decoder(z)}
+        z_dec = z
+        if detach:
+            parts = list(torch.split(z, [self.cfg.latent_sizes[f] for f in FACTORS], dim=1))
+            z_dec = torch.cat([p.detach() if f in detach else p for f, p in zip(FACTORS, parts)], dim=1)
+        out = {"mu": enc["mu"], "sigma": enc["sigma"], "z": z, "logits": self.decoder(z_dec)}
         if labels is not None:
             out["prior_mu"] = {f: self.priors(f, labels[f]) for f in FACTORS if f in labels}
         return out

@@ -270,7 +270,7 @@ class TrainModule(nn.Module):
         self.loss_cfg = loss_cfg
 
     def forward(self, x, target, labels):
-        out = self.model(x)                                  # (N, 1, G, G, G) -> mu/sigma/z/logits
+        out = self.model(x, detach=tuple(self.loss_cfg.rc_detach))  # (N,1,G,G,G) -> mu/sigma/z/logits
         with torch.autocast(x.device.type, enabled=False):    # prior means in fp32
             out["prior_mu"] = {f: self.model.priors(f, labels[f]) for f in FACTORS}
             tables = {}
