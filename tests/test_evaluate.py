@@ -81,6 +81,10 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     for key in ("mle", "retrieval", "prior_distances", "reconstruction_iou", "baselines", "viewpoint_accuracy"):
         assert key in saved
     assert saved["baselines"]["full"]["input"] == "full"
+    rec = saved["reconstruction_iou"]
+    assert rec["threshold"] == 0.5 and set(rec["by_threshold"]) == {"0.2", "0.3"}
+    # a lower threshold predicts a superset of the voxels; the counts are of 32³ grids
+    assert 0 <= rec["occupied_predicted_mean"] <= 32**3 and 0 < rec["occupied_true_mean"] <= 32**3
     # the μ^{sC} form: same samples, its own predictions and per-object column, a paired difference to the MLE
     sc = saved["mle_sC"]
     assert 0.0 <= sc["accuracy"] <= 1.0 and len(saved["predictions"]["mle_sC"]) == 24

@@ -173,6 +173,10 @@ def retrieval(features: np.ndarray, labels: np.ndarray, objects: np.ndarray, lev
             "pr_curve": {"recall": recall_levels.tolist(), "precision": mean_curve.tolist()}}
 
 
+#: thresholds of the extra IoU figures (``reconstruction_iou.by_threshold``); the reported one is 0.5
+RECON_THRESHOLDS = (0.2, 0.3, 0.5)
+
+
 def iou(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
     inter = (pred & true).reshape(len(pred), -1).sum(1)
     union = (pred | true).reshape(len(pred), -1).sum(1)
@@ -308,12 +312,20 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
     result["prior_distances"] = prior_distances(prior)
     objects = ds.model_index[idx]
     result["retrieval"] = retrieval(code.mu_C, labels, objects)
-    recon = enc.reconstruct(views) >= 0.5
+    probs = enc.reconstruct(views)
     full = ds.full_shapes(idx, translation=centre)
+    recon = probs >= 0.5
     ious = iou(recon, full)
+    # the paper's L^rc predicts a voxel occupied only where it is sure (p > 0.5 iff the voxel's
+    # occupancy probability is > 0.5); lower thresholds and the occupied counts show how sparse it is
+    by_thr = {str(t): float(iou(probs >= t, full).mean()) for t in RECON_THRESHOLDS if t != 0.5}
     result["reconstruction_iou"] = {"mean": float(ious.mean()), "median": float(np.median(ious)),
+                                    "threshold": 0.5, "by_threshold": by_thr,
+                                    "occupied_predicted_mean": float(recon.reshape(len(recon), -1).sum(1).mean()),
+                                    "occupied_true_mean": float(full.reshape(len(full), -1).sum(1).mean()),
                                     "per_class": {c: float(ious[labels == i].mean()) for i, c in enumerate(ds.classes)
                                                   if (labels == i).any()}}
+    del probs
     result["baselines"] = {}
     for name, path in (baselines or {}).items():
         from vfe.classifier import load_classifier

@@ -1,0 +1,94 @@
+"""Decoder-only probe: how much shape a finished run's latent holds.
+
+    python scripts/decoder_probe.py --checkpoint runs/study/vae_rc0.002/last.pt \
+        --data data/dev1000_extent.npz [--input mean|sample] [--steps 1500] [--val-samples 400]
+
+The run's encoder is frozen (eval mode) and every train sample (noisy copies included, stored
+translations) is encoded once; then only the decoder is trained, on (μ, s^f) (``--input mean``) or on
+z = μ + σ·ε (``sample``, the ELBO's input), with the paper's L^rc (weight 1: no other term depends on
+the decoder) and Adam 1e-3, batch 32. Every 250 steps it prints the validation IoU (clean views,
+centred, ``--val-samples`` of them) at thresholds 0.2 / 0.3 / 0.5. If IoU stays low while the decoder
+trains alone, the latent, not the decoder's training, limits reconstruction.
+One thread; results: docs/results/modelnet10_study.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--input", choices=("mean", "sample"), default="mean")
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--val-samples", type=int, default=400)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    from vfe.checkpoint import load_model
+    from vfe.dataset import VoxelDataset
+    from vfe.losses import reconstruction_loss
+    from vfe.model import FACTORS
+    from vfe.protocol import centre_translation, test_samples
+
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    ds = VoxelDataset.load(args.data)
+    c = centre_translation(ds)
+    tr = test_samples(ds, "train", include_noisy=True)
+    va = test_samples(ds, "val")
+    va = np.sort(rng.choice(va, min(args.val_samples, len(va)), replace=False))
+    model, _ = load_model(args.checkpoint)
+    model.eval()
+
+    def encode(idx, translation):
+        mus, sigmas = [], []
+        with torch.no_grad():
+            for i in range(0, len(idx), 256):
+                x = torch.from_numpy(ds.single_views(idx[i:i + 256], translation=translation)).float()[:, None]
+                e = model.encoder(x)
+                mus.append(torch.cat([e["mu"][f] for f in FACTORS], 1))
+                sigmas.append(torch.cat([e["sigma"][f] for f in FACTORS], 1))
+        return torch.cat(mus), torch.cat(sigmas)
+
+    t0 = time.perf_counter()
+    mu_tr, s_tr = encode(tr, None)
+    mu_va, _ = encode(va, c)
+    print(f"encoded {len(tr)} train samples in {time.perf_counter() - t0:.0f} s; "
+          f"mean posterior sigma {s_tr.mean().item():.3f}", flush=True)
+    target_va = torch.from_numpy(ds.full_shapes(va, translation=c)).bool().flatten(1)
+    dec = model.decoder
+    opt = torch.optim.Adam(dec.parameters(), lr=1e-3)
+
+    def val_iou() -> dict:
+        dec.eval()
+        with torch.no_grad():
+            p = torch.cat([dec(mu_va[i:i + 100]).sigmoid() for i in range(0, len(va), 100)]).flatten(1)
+        dec.train()
+        return {thr: round((((p > thr) & target_va).sum(1) / ((p > thr) | target_va).sum(1).clamp(min=1))
+                           .float().mean().item(), 3) for thr in (0.2, 0.3, 0.5)}
+
+    print("step 0", val_iou(), flush=True)
+    dec.train()
+    t0 = time.perf_counter()
+    for step in range(1, args.steps + 1):
+        b = rng.choice(len(tr), 32, replace=False)
+        z = mu_tr[b] + (s_tr[b] * torch.randn_like(mu_tr[b]) if args.input == "sample" else 0.0)
+        target = torch.from_numpy(ds.full_shapes(tr[b])).bool()[:, None]
+        loss = reconstruction_loss(dec(z), target, 7.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 250 == 0:
+            print(f"step {step} ({time.perf_counter() - t0:.0f} s)", val_iou(), flush=True)
+
+
+if __name__ == "__main__":
+    main()
