@@ -325,3 +325,40 @@ def test_bad_mesh_under_modelnet_root_fails_at_construction_or_is_skipped(make, 
         for seed in range(6):
             strict.reset(seed=seed)
     strict.close()
+
+
+def test_modelnet_scene_with_the_bundled_encoder(modelnet_root, tmp_path):
+    """``modelnet_root=`` with the bundled ``modelnet10`` encoder: training episodes draw train-split
+    meshes, evaluation episodes test-split ones, every object at its class's catalogue size, and the
+    encoder's features and class beliefs reach the observation (the MANIFEST's mini rows: 2 train +
+    1 test model per class)."""
+    import csv
+    import shutil
+
+    from vfe.catalogue import MODELNET10_CLASSES, metric_size
+    from pathlib import Path
+
+    root = tmp_path / "mn"
+    with open(modelnet_root / "MANIFEST.tsv") as fh:
+        rows = [r for r in csv.DictReader(fh, delimiter="\t") if r["mini"] == "1"]
+    for r in rows:
+        (root / r["path"]).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(modelnet_root / r["path"], root / r["path"])
+    files = {s: {Path(r["path"]).stem for r in rows if r["split"] == s} for s in ("train", "test")}
+    for split, folder in (("train", "train"), ("eval", "test")):
+        env = gym.make(vfe_env.ENV_ID, modelnet_root=str(root), checkpoint="modelnet10", split=split,
+                       room_size=(4.0, 4.0), n_objects=3, max_steps=10)
+        obs, info = env.reset(seed=1)
+        objs = env.unwrapped.room.objects
+        assert objs and tuple(env.unwrapped.classes) == tuple(MODELNET10_CLASSES)
+        for o in objs:
+            assert o.name in files[folder], (split, o.name)
+            extent = max(2 * float(np.max(o.half_extents)), o.height)
+            assert extent == pytest.approx(metric_size(o.class_name), rel=0.03), o.name
+        seen = 0
+        for _ in range(6):
+            obs, _, _, _, info = env.step(TURN_LEFT)
+            seen += info["n_detections"]
+            assert np.isfinite(obs["landmark_feature"]).all() and np.isfinite(obs["landmark_logbelief"]).all()
+        assert seen > 0 and obs["landmark_mask"].sum() >= 1
+        env.close()
