@@ -143,3 +143,34 @@ def test_loss_config_rc_detach_is_checked():
         LossConfig(rc_detach=["shape"])
     with pytest.raises(ValueError, match="list of factor names"):
         LossConfig(rc_detach="class")
+
+
+def test_free_bits_floor_each_dimensions_batch_mean_kl():
+    """``free_bits {ω: λ}``: the loss uses Σ_j max(λ, batch-mean KL_j) for factor ω (no gradient for a
+    dimension below λ), the reported KL stays the true one, and λ = 0 is the paper's loss."""
+    from vfe.losses import kl_diag_gauss_per_dim
+
+    torch.manual_seed(0)
+    sizes = {"class": 3, "instance": 4, "viewpoint": 2, "translation": 1}
+    mu = {f: torch.randn(8, z, requires_grad=True) for f, z in sizes.items()}
+    out = {"mu": mu, "sigma": {f: torch.rand(8, z) + 0.5 for f, z in sizes.items()},
+           "prior_mu": {f: torch.zeros(8, z) for f, z in sizes.items()},
+           "logits": torch.randn(8, 1, 4, 4, 4)}
+    target = torch.rand(8, 1, 4, 4, 4) < 0.5
+    tables = {f: torch.randn(4, z) * 10 for f, z in sizes.items()}
+    base = vfe_loss(out, target, tables, LossConfig(rg_weight=0.0))
+    per_dim = kl_diag_gauss_per_dim(mu["instance"], out["sigma"]["instance"]).mean(0).detach()
+    lam = float(per_dim.median())
+    fb = vfe_loss(out, target, tables, LossConfig(rg_weight=0.0, free_bits={"instance": lam}))
+    assert torch.equal(fb["kl_instance"], base["kl_instance"]) and torch.equal(fb["kl"], base["kl"])
+    assert fb["loss"].item() == pytest.approx(
+        base["loss"].item() - per_dim.sum().item() + per_dim.clamp(min=lam).sum().item(), rel=1e-5)
+    fb["loss"].backward()
+    below = per_dim < lam
+    assert below.any() and (~below).any()
+    assert torch.count_nonzero(mu["instance"].grad[:, below]) == 0
+    assert torch.count_nonzero(mu["instance"].grad[:, ~below]) > 0
+    assert LossConfig.from_dict({"free_bits": {"instance": 0.5}}).free_bits == {"instance": 0.5}
+    for bad, msg in (({"shape": 1.0}, "unknown factors"), ({"instance": -1}, ">= 0"), ([0.5], "mapping")):
+        with pytest.raises(ValueError, match=msg):
+            LossConfig(free_bits=bad)

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from vfe.model import FACTORS, gaussian_class_loglik, instance_mixture_loglik
 
 __all__ = ["LossConfig", "bce_loss", "gaussian_class_loglik", "instance_mixture_loglik",
-           "kl_diag_gauss", "prior_separation_loss", "reconstruction_loss", "vfe_loss", "voxel_iou"]
+           "kl_diag_gauss", "kl_diag_gauss_per_dim", "prior_separation_loss", "reconstruction_loss", "vfe_loss", "voxel_iou"]
 
 
 def kl_diag_gauss(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor | float = 0.0,
@@ -31,11 +31,16 @@ def kl_diag_gauss(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor 
 
     (…, D) inputs (broadcasting) -> (…,): summed over the last dimension.
     """
+    return kl_diag_gauss_per_dim(mu_q, sigma_q, mu_p, sigma_p).sum(dim=-1)
+
+
+def kl_diag_gauss_per_dim(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor | float = 0.0,
+                          sigma_p: torch.Tensor | float = 1.0) -> torch.Tensor:
+    """The terms of :func:`kl_diag_gauss` before the sum: (…, D) -> (…, D)."""
     mu_p = torch.as_tensor(mu_p, dtype=mu_q.dtype, device=mu_q.device)
     sigma_p = torch.as_tensor(sigma_p, dtype=mu_q.dtype, device=mu_q.device)
-    kl = (torch.log(sigma_p) - torch.log(sigma_q)
-          + (sigma_q**2 + (mu_q - mu_p) ** 2) / (2.0 * sigma_p**2) - 0.5)
-    return kl.sum(dim=-1)
+    return (torch.log(sigma_p) - torch.log(sigma_q)
+            + (sigma_q**2 + (mu_q - mu_p) ** 2) / (2.0 * sigma_p**2) - 0.5)
 
 
 def reconstruction_loss(logits: torch.Tensor, target: torch.Tensor,
@@ -122,6 +127,12 @@ class LossConfig:
     label-conditioned prior alone. ``["class"]`` keeps the class factor a clean class code while the
     reconstruction weight is raised for the others (docs/results/modelnet10_study.md); ``[]`` is the
     paper's model, where every term trains every head.
+
+    ``free_bits`` {ω: λ} (nats per latent dimension, default 0 = the paper's KL): the loss uses
+    Σ_j max(λ, KL_j) with KL_j the batch mean of dimension j's KL (Kingma et al. 2016, "free bits"), so
+    a factor may carry up to λ nats per dimension of information about s° without KL cost — room for
+    L^rc to use the instance, viewpoint and translation factors while the class factor stays held by
+    its prior. The reported ``kl_<ω>`` terms are the true KL.
     """
 
     kl_weight: float = 1.0
@@ -132,6 +143,7 @@ class LossConfig:
     recon_logit_clip: float | None = 7.0
     rg_instance: str = "batch"
     rc_detach: list = field(default_factory=list)
+    free_bits: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.delta) - set(FACTORS))
@@ -143,6 +155,16 @@ class LossConfig:
         if bad:
             raise ValueError(f"LossConfig.rc_detach has unknown factors {bad}; valid: {list(FACTORS)}")
         self.rc_detach = list(self.rc_detach)
+        if not isinstance(self.free_bits, dict):
+            raise ValueError(f"LossConfig.free_bits must be a mapping {{factor: nats per dimension}}, got "
+                             f"{self.free_bits!r}")
+        bad = sorted(set(self.free_bits) - set(FACTORS))
+        if bad:
+            raise ValueError(f"LossConfig.free_bits has unknown factors {bad}; valid: {list(FACTORS)}")
+        for f, v in self.free_bits.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"LossConfig.free_bits[{f!r}] must be a finite number >= 0, got {v!r}")
+        self.free_bits = {f: float(v) for f, v in self.free_bits.items()}
         if self.rg_instance not in ("batch", "all"):
             raise ValueError(f"LossConfig.rg_instance must be 'batch' or 'all', got {self.rg_instance!r}")
 
@@ -169,11 +191,14 @@ def vfe_loss(out: dict, target: torch.Tensor, prior_tables: dict[str, torch.Tens
     L^rg. Returns scalars: ``loss``, ``kl`` and ``kl_<ω>``, ``rc``, ``rg`` and ``rg_<ω>``, ``bce``.
     """
     terms: dict[str, torch.Tensor] = {}
-    kl = 0.0
+    kl, kl_loss = 0.0, 0.0
     for f in FACTORS:
-        k = kl_diag_gauss(out["mu"][f], out["sigma"][f], out["prior_mu"][f].float()).mean()
+        per_dim = kl_diag_gauss_per_dim(out["mu"][f], out["sigma"][f], out["prior_mu"][f].float()).mean(0)
+        k = per_dim.sum()
         terms[f"kl_{f}"] = k
         kl = kl + k
+        lam = cfg.free_bits.get(f, 0.0)
+        kl_loss = kl_loss + (per_dim.clamp(min=lam).sum() if lam > 0 else k)
     terms["kl"] = kl
     terms["rc"] = reconstruction_loss(out["logits"], target, cfg.recon_logit_clip)
     rg = 0.0
@@ -182,7 +207,7 @@ def vfe_loss(out: dict, target: torch.Tensor, prior_tables: dict[str, torch.Tens
         terms[f"rg_{f}"] = r
         rg = rg + r
     terms["rg"] = rg
-    terms["loss"] = cfg.kl_weight * kl + cfg.rc_weight * terms["rc"] + cfg.rg_weight * rg
+    terms["loss"] = cfg.kl_weight * kl_loss + cfg.rc_weight * terms["rc"] + cfg.rg_weight * rg
     with torch.no_grad():
         terms["bce"] = bce_loss(out["logits"], target)
     return terms
