@@ -10,9 +10,11 @@ Every agent plays the same N episodes: episode i is ``reset(seed=seed + i)`` of 
 rooms, targets and start poses are identical across agents. The env settings are those of the policy's
 run (``config.yaml`` beside ``model.zip``, section ``env``) with ``split="eval"``; ``--features``,
 ``--checkpoint`` and ``--env key=value`` override them (without a policy: the env defaults).
-``--task NAME|FILE`` (a task of ``configs/tasks/``: ``default``, ``small_room``, ``multiroom``) sets the
-env instead, for every agent, policies included (a policy is then evaluated outside its training room
-when the task differs); ``--features``, ``--checkpoint`` and ``--env`` still override it.
+``--task NAME|FILE`` (a task of ``configs/tasks/``: ``default``, ``small_room``, ``multiroom``) replaces
+the keys the task file sets (room, layout, objects, step budget, …) for every agent; a policy keeps the
+rest of its run's env (features, encoder checkpoint, slots, camera, reward), so it is evaluated in the
+task's rooms with the observations it was trained on, and the keys the task changed are printed.
+``--features``, ``--checkpoint`` and ``--env`` still override both.
 
 Reported per agent (``results.json`` and ``results.md``): Success, SPL, SoftSPL, distance_to_goal
 (geodesic, m, at the episode's end), episode_length and return, each as mean with a 95 % interval over
@@ -133,6 +135,17 @@ def _task_env(task: str | None) -> dict | None:
         sys.exit(f"evaluate.py: error: --task {task}: {err}")
 
 
+def _with_task(run_env: dict | None, task_env: dict | None, policy: str | None) -> dict | None:
+    """A run's env with ``--task``'s keys replacing the run's (printed for ``policy`` when they differ)."""
+    if task_env is None:
+        return run_env
+    run_env = dict(run_env or {})
+    changed = sorted(k for k, v in task_env.items() if k in run_env and run_env[k] != v)
+    if policy is not None and changed:
+        print(f"{policy}: --task replaces its run's env keys {changed}", file=sys.stderr)
+    return {**run_env, **task_env}
+
+
 def _main(args) -> None:
     task_env = _task_env(args.task)
     run_cfg = run_config_of(args.policy[0]) if args.policy else {}
@@ -140,7 +153,7 @@ def _main(args) -> None:
     if deterministic is None:  # as the run was evaluated during training (default: deterministic)
         deterministic = bool(run_cfg.get("eval", {}).get("deterministic", True))
     overrides = parse_env_overrides(args.env)
-    base_env = task_env if task_env is not None else run_cfg.get("env")
+    base_env = _with_task(run_cfg.get("env"), task_env, args.policy[0] if args.policy else None)
     kwargs = env_kwargs(base_env, features=args.features, checkpoint=args.checkpoint, **overrides)
     agents, agent_kwargs = {}, {}
     for p in args.policy:
@@ -149,7 +162,7 @@ def _main(args) -> None:
         name = name if name not in agents else p
         agents[name] = make_agent(p, args.seed)
         # every policy plays in the env of its own run (its features, room, camera), on the same seeds
-        own_env = task_env if task_env is not None else run_config_of(p).get("env")
+        own_env = _with_task(run_config_of(p).get("env"), task_env, p if p != args.policy[0] else None)
         kw = env_kwargs(own_env, features=args.features, checkpoint=args.checkpoint, **overrides)
         if kw != kwargs:
             agent_kwargs[name] = kw

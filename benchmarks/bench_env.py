@@ -6,7 +6,7 @@
 For each task of ``configs/tasks/`` (``vfe_env.load_task``) and each worker count N, N processes each
 step their own ``VFEObjectSearch-v0`` under a random policy for ``--steps`` steps (one torch thread
 each, as ``agents/train_ppo.py``'s SubprocVecEnv workers); ``steps_per_s`` is the steps of all workers
-over the wall time of the slowest (resets included), ``steps_per_s_excluding_resets`` the same from
+over the wall time of the slowest, all starting together once every env is built (resets included), ``steps_per_s_excluding_resets`` the same from
 the per-step timings. The per-step breakdown (mean over workers) of the env's own timings: render
 (PyBullet TinyRenderer depth + segmentation), voxelize (single views of the visible objects), encode
 (one batched encoder call), associate (EM data association + sliding-window optimisation), rest
@@ -24,6 +24,12 @@ import time
 import numpy as np
 
 STAGES = ("render", "voxelize", "encode", "associate", "rest", "total")
+_BARRIER = None  # set in each pool worker: every worker starts its clock together
+
+
+def _init_worker(barrier) -> None:
+    global _BARRIER
+    _BARRIER = barrier
 
 
 def _worker(args: tuple) -> dict:
@@ -38,6 +44,8 @@ def _worker(args: tuple) -> dict:
     env = gym.make(vfe_env.ENV_ID, **vfe_env.load_task(task, **kw))
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
+    if _BARRIER is not None:  # env built and reset in every worker: now all step at once
+        _BARRIER.wait()
     stages = {k: [] for k in STAGES}
     dets, lms = [], []
     episodes = 1
@@ -66,8 +74,9 @@ def bench(task: str, kw: dict, steps: int, workers: int, seed: int) -> dict:
     if workers == 1:
         res = [_worker(jobs[0])]
     else:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            res = pool.map(_worker, jobs)
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(ctx.Barrier(workers),)) as pool:
+            res = pool.map(_worker, jobs, chunksize=1)
     wall = max(r["wall_s"] for r in res)
     ms = {k: round(float(np.mean([r["ms"][k] for r in res])), 3) for k in STAGES}
     pm = ms["voxelize"] + ms["encode"] + ms["associate"]
@@ -100,6 +109,13 @@ def main(argv: list[str] | None = None) -> dict:
     kw = {"features": args.features}
     if args.checkpoint:
         kw["checkpoint"] = args.checkpoint
+    import vfe_env
+
+    for task in args.task or ["default"]:  # a bad task: one line here, not a child's traceback
+        try:
+            vfe_env.load_task(task, **kw)
+        except (FileNotFoundError, ValueError) as err:
+            ap.error(f"--task {task}: {err}")
     out = {"features": args.features, "cpu_count": os.cpu_count(), "tasks": {}}
     for task in args.task or ["default"]:
         out["tasks"][task] = [bench(task, kw, args.steps, n, args.seed) for n in args.workers]

@@ -83,8 +83,15 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     assert saved["baselines"]["full"]["input"] == "full"
     rec = saved["reconstruction_iou"]
     assert rec["threshold"] == 0.5 and set(rec["by_threshold"]) == {"0.2", "0.3"}
-    # a lower threshold predicts a superset of the voxels; the counts are of 32³ grids
-    assert 0 <= rec["occupied_predicted_mean"] <= 32**3 and 0 < rec["occupied_true_mean"] <= 32**3
+    assert all(0.0 <= v <= 1.0 for v in rec["by_threshold"].values())
+    from vfe.dataset import VoxelDataset
+    from vfe.protocol import centre_translation, test_samples
+
+    ds = VoxelDataset.load(data)
+    idx = test_samples(ds, "test")
+    true_occ = ds.full_shapes(idx, translation=centre_translation(ds)).reshape(len(idx), -1).sum(1).mean()
+    assert rec["occupied_true_mean"] == pytest.approx(float(true_occ))
+    assert 0 <= rec["occupied_predicted_mean"] <= 32**3
     # the μ^{sC} form: same samples, its own predictions and per-object column, a paired difference to the MLE
     sc = saved["mle_sC"]
     assert 0.0 <= sc["accuracy"] <= 1.0 and len(saved["predictions"]["mle_sC"]) == 24

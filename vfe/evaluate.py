@@ -313,19 +313,21 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
     objects = ds.model_index[idx]
     result["retrieval"] = retrieval(code.mu_C, labels, objects)
     probs = enc.reconstruct(views)
+    # the paper's L^rc predicts a voxel occupied only where it is sure (p ≥ 0.5 iff the voxel's
+    # occupancy probability is ≥ 0.5); lower thresholds and the occupied counts show how sparse it is
+    masks = {t: probs >= t for t in RECON_THRESHOLDS}
+    del probs  # the float grids go before the full shapes are unpacked
     full = ds.full_shapes(idx, translation=centre)
-    recon = probs >= 0.5
+    recon = masks.pop(0.5)
     ious = iou(recon, full)
-    # the paper's L^rc predicts a voxel occupied only where it is sure (p > 0.5 iff the voxel's
-    # occupancy probability is > 0.5); lower thresholds and the occupied counts show how sparse it is
-    by_thr = {str(t): float(iou(probs >= t, full).mean()) for t in RECON_THRESHOLDS if t != 0.5}
+    by_thr = {str(t): float(iou(m, full).mean()) for t, m in masks.items()}
+    del masks
     result["reconstruction_iou"] = {"mean": float(ious.mean()), "median": float(np.median(ious)),
                                     "threshold": 0.5, "by_threshold": by_thr,
                                     "occupied_predicted_mean": float(recon.reshape(len(recon), -1).sum(1).mean()),
                                     "occupied_true_mean": float(full.reshape(len(full), -1).sum(1).mean()),
                                     "per_class": {c: float(ious[labels == i].mean()) for i, c in enumerate(ds.classes)
                                                   if (labels == i).any()}}
-    del probs
     result["baselines"] = {}
     for name, path in (baselines or {}).items():
         from vfe.classifier import load_classifier

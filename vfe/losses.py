@@ -132,7 +132,10 @@ class LossConfig:
     Σ_j max(λ, KL_j) with KL_j the batch mean of dimension j's KL (Kingma et al. 2016, "free bits"), so
     a factor may carry up to λ nats per dimension of information about s° without KL cost — room for
     L^rc to use the instance, viewpoint and translation factors while the class factor stays held by
-    its prior. The reported ``kl_<ω>`` terms are the true KL.
+    its prior. The reported ``kl_<ω>`` terms are the true KL. Meant for the factors the likelihoods do
+    not use: a dimension under its floor sends no KL gradient to the prior net either, so on the class
+    factor the prior means would stop following the posteriors. Under DDP the floor applies to each
+    rank's batch mean (the mask can differ between world sizes at the same total batch).
     """
 
     kl_weight: float = 1.0
@@ -149,12 +152,12 @@ class LossConfig:
         unknown = sorted(set(self.delta) - set(FACTORS))
         if unknown:
             raise ValueError(f"LossConfig.delta has unknown factors {unknown}; valid: {list(FACTORS)}")
-        if isinstance(self.rc_detach, str) or not all(isinstance(f, str) for f in self.rc_detach):
+        if not isinstance(self.rc_detach, (list, tuple)) or not all(isinstance(f, str) for f in self.rc_detach):
             raise ValueError(f"LossConfig.rc_detach must be a list of factor names, got {self.rc_detach!r}")
         bad = sorted(set(self.rc_detach) - set(FACTORS))
         if bad:
             raise ValueError(f"LossConfig.rc_detach has unknown factors {bad}; valid: {list(FACTORS)}")
-        self.rc_detach = list(self.rc_detach)
+        self.rc_detach = [f for f in FACTORS if f in set(self.rc_detach)]  # one order: resumes compare equal
         if not isinstance(self.free_bits, dict):
             raise ValueError(f"LossConfig.free_bits must be a mapping {{factor: nats per dimension}}, got "
                              f"{self.free_bits!r}")
