@@ -14,8 +14,9 @@ loss:
   delta: {class: 6.0, instance: 3.0, viewpoint: 3.0, translation: 3.0}
   recon_logit_clip: 7.0
   rg_instance: batch
+  free_bits: {instance: 2.0}  # nats per instance dimension free of KL cost (validation: docs/results/modelnet10_study.md)
 train:
-  epochs: 20
+  epochs: 12
   batch_size: 32          # per rank: under torchrun --nproc_per_node=2 the total batch is 64
   lr: 0.001
   lr_schedule: cosine
