@@ -1,7 +1,7 @@
 """Consistency of the environment's perception with the VAE's training data: prints JSON.
 
     python benchmarks/bench_env_consistency.py [--checkpoint procedural] [--data data/procedural_12v.npz]
-        [--episodes 40] [--steps 40]
+        [--episodes 40] [--steps 40] [--modelnet-root ROOT] [--out FILE]
 
 The encoder's MLE accuracy on single views cut from environment renders of **evaluation-split**
 objects (unseen instances), against its accuracy on the dataset's test single views (clean views,
@@ -30,6 +30,7 @@ def main():
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="also write the JSON here (atomically)")
     args = ap.parse_args()
     # every view is encoded here ("all"), and accuracy is reported for all and for complete views
     kw = {"features": "vfe", "split": "eval", "semantic_views": "all"}
@@ -83,6 +84,10 @@ def main():
             out["gap_points_complete_views"] = round(
                 100 * (out["dataset_test_accuracy"] - out["env_accuracy_complete_views"]), 2)
     print(json.dumps(out, indent=2))
+    if args.out:
+        from vfe.fileio import write_json
+
+        write_json(args.out, out)
 
 
 if __name__ == "__main__":

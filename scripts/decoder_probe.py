@@ -7,8 +7,8 @@ The run's encoder is frozen (eval mode) and every train sample (noisy copies inc
 translations) is encoded once; then only the decoder is trained, on (μ, s^f) (``--input mean``) or on
 z = μ + σ·ε (``sample``, the ELBO's input), with the paper's L^rc (weight 1: no other term depends on
 the decoder) and Adam 1e-3, batch 32. Every 250 steps it prints the validation IoU (clean views,
-centred, ``--val-samples`` of them) at thresholds 0.2 / 0.3 / 0.5. If IoU stays low while the decoder
-trains alone, the latent, not the decoder's training, limits reconstruction.
+centred, ``--val-samples`` of them) at ``vfe.evaluate``'s thresholds (0.2 / 0.3 / 0.5, p ≥ t).
+If IoU stays low while the decoder trains alone, the latent, not the decoder's training, limits reconstruction.
 One thread; results: docs/results/modelnet10_study.md.
 """
 
@@ -33,6 +33,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from vfe.checkpoint import load_model
     from vfe.dataset import VoxelDataset
+    from vfe.evaluate import RECON_THRESHOLDS, iou
     from vfe.losses import reconstruction_loss
     from vfe.model import FACTORS
     from vfe.protocol import centre_translation, test_samples
@@ -63,17 +64,16 @@ def main(argv: list[str] | None = None) -> None:
     mu_va, _ = encode(va, c)
     print(f"encoded {len(tr)} train samples in {time.perf_counter() - t0:.0f} s; "
           f"mean posterior sigma {s_tr.mean().item():.3f}", flush=True)
-    target_va = torch.from_numpy(ds.full_shapes(va, translation=c)).bool().flatten(1)
+    target_va = ds.full_shapes(va, translation=c)
     dec = model.decoder
     opt = torch.optim.Adam(dec.parameters(), lr=1e-3)
 
     def val_iou() -> dict:
         dec.eval()
         with torch.no_grad():
-            p = torch.cat([dec(mu_va[i:i + 100]).sigmoid() for i in range(0, len(va), 100)]).flatten(1)
+            p = torch.cat([dec(mu_va[i:i + 100]).sigmoid() for i in range(0, len(va), 100)])[:, 0].numpy()
         dec.train()
-        return {thr: round((((p > thr) & target_va).sum(1) / ((p > thr) | target_va).sum(1).clamp(min=1))
-                           .float().mean().item(), 3) for thr in (0.2, 0.3, 0.5)}
+        return {t: round(float(iou(p >= t, target_va).mean()), 3) for t in RECON_THRESHOLDS}
 
     print("step 0", val_iou(), flush=True)
     dec.train()
