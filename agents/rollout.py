@@ -225,8 +225,8 @@ def check_observation_space(name: str, agent, env: gym.Env) -> None:
         if tuple(env_space[k].shape) != tuple(sub.shape):
             raise ValueError(f"policy {name!r}: observation {k!r} has shape {tuple(env_space[k].shape)} in this "
                              f"env but {tuple(sub.shape)} in training: was it trained with other env settings "
-                             f"(features, n_slots, camera)? Give it its run's config.yaml beside model.zip, and check that "
-                             f"no --env / --task value changes those keys")
+                             f"(features, n_slots, camera)? Give it its run's config.yaml beside model.zip, and "
+                             f"check that no --env / --task value changes those keys")
 
 
 def evaluate_agents(agents: dict, kwargs: dict, episodes: int, seed: int, deterministic: bool = True,

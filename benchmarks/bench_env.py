@@ -6,11 +6,12 @@
 For each task of ``configs/tasks/`` (``vfe_env.load_task``) and each worker count N, N processes each
 step their own ``VFEObjectSearch-v0`` under a random policy for ``--steps`` steps (one torch thread
 each, as ``agents/train_ppo.py``'s SubprocVecEnv workers); ``steps_per_s`` is the steps of all workers
-over the wall time of the slowest, all starting together once every env is built (resets included), ``steps_per_s_excluding_resets`` the same from
-the per-step timings. The per-step breakdown (mean over workers) of the env's own timings: render
-(PyBullet TinyRenderer depth + segmentation), voxelize (single views of the visible objects), encode
-(one batched encoder call), associate (EM data association + sliding-window optimisation), rest
-(motion, reward, observation). On a machine with C cores, N > C only measures contention.
+over the wall time of the slowest, all starting together once every env is built (resets included),
+``steps_per_s_excluding_resets`` the same from the per-step timings. The per-step breakdown (mean
+over workers) of the env's own timings: render (PyBullet TinyRenderer depth + segmentation),
+voxelize (single views of the visible objects), encode (one batched encoder call), associate (EM
+data association + sliding-window optimisation), rest (motion, reward, observation). On a machine
+with C cores, N > C only measures contention.
 """
 
 from __future__ import annotations

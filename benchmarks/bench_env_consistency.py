@@ -72,7 +72,14 @@ def main():
            "env_accuracy_by_distance": {f"{a}-{b} m": float(ok[(dist >= a) & (dist < b)].mean())
                                         for a, b in [(0, 1.5), (1.5, 2.5), (2.5, 4), (4, 99)]
                                         if ((dist >= a) & (dist < b)).any()},
-           "env_accuracy_per_class": {u.classes[c]: float(ok[true == c].mean()) for c in np.unique(true)}}
+           "env_accuracy_per_class": {u.classes[c]: float(ok[true == c].mean()) for c in np.unique(true)},
+           # per class over complete views only, with the counts behind every rate (a class whose
+           # objects never fit in the image has no complete view and no entry here)
+           "env_accuracy_complete_per_class": {u.classes[c]: float(ok[(true == c) & ~trunc].mean())
+                                               for c in np.unique(true[~trunc])},
+           "env_views_per_class": {u.classes[c]: int((true == c).sum()) for c in np.unique(true)},
+           "env_complete_views_per_class": {u.classes[c]: int(((true == c) & ~trunc).sum())
+                                            for c in np.unique(true)}}
     if args.data:
         from vfe.evaluate import evaluate
 

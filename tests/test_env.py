@@ -334,9 +334,9 @@ def test_modelnet_scene_with_the_bundled_encoder(modelnet_root, tmp_path):
     1 test model per class)."""
     import csv
     import shutil
+    from pathlib import Path
 
     from vfe.catalogue import MODELNET10_CLASSES, metric_size
-    from pathlib import Path
 
     root = tmp_path / "mn"
     with open(modelnet_root / "MANIFEST.tsv") as fh:

@@ -15,6 +15,7 @@ from vfe.losses import (
     instance_mixture_loglik,
     kl_diag_gauss,
     prior_separation_loss,
+    prior_spread_loss,
     reconstruction_loss,
     vfe_loss,
 )
@@ -132,6 +133,50 @@ def test_vfe_loss_terms_and_weights():
                                              rel=1e-5)
     with pytest.raises(ValueError, match="unknown loss config keys"):
         LossConfig.from_dict({"kl_wieght": 1.0})
+
+
+def test_prior_spread_hand_case_and_config():
+    m = torch.tensor([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]])  # distances 3, 4, 5: mean 4, 6 ordered pairs
+    assert prior_spread_loss(m, 4.0).item() == pytest.approx(0.0, abs=1e-6)  # mean at δ, none below δ/2
+    assert prior_spread_loss(m, 5.0).item() == pytest.approx(6.0)            # 6·(4 − 5)²
+    # floor 1: the hinge at δ = 5 adds (5 − 3)² + (5 − 4)², for both orders
+    assert prior_spread_loss(m, 5.0, floor=1.0).item() == pytest.approx(6.0 + 10.0)
+    assert prior_spread_loss(m[:1], 5.0).item() == 0.0
+    with pytest.raises(ValueError, match="floor"):
+        prior_spread_loss(m, 5.0, floor=1.5)
+    cfg = LossConfig.from_dict({"rg_mode": {"class": "spread"}, "rg_floor": 0.25})
+    assert cfg.rg_mode == {"class": "spread"} and cfg.rg_floor == 0.25
+    for bad, msg in (({"rg_mode": {"shape": "spread"}}, "unknown factors"),
+                     ({"rg_mode": {"class": "pin"}}, "'hinge' or 'spread'"),
+                     ({"rg_mode": "spread"}, "mapping"), ({"rg_floor": 2.0}, "rg_floor")):
+        with pytest.raises(ValueError, match=msg):
+            LossConfig.from_dict(bad)
+
+
+def test_prior_spread_lets_an_attracted_pair_come_closer_than_delta():
+    """Under a pull between priors 0 and 1 (what the KL does for two classes whose views overlap), the
+    paper's hinge pins that pair at δ, while the spread form lets it sit closer (down to the floor)
+    with the mean distance still at δ: the distances then say which classes are alike."""
+    delta = 6.0
+
+    def fit(reg):
+        torch.manual_seed(0)
+        m = (torch.randn(5, 4) * 4).requires_grad_(True)
+        opt = torch.optim.Adam([m], lr=0.05)
+        for _ in range(800):
+            opt.zero_grad()
+            pull = 0.05 * (m[0] - m[1]).pow(2).sum() + 0.01 * m.pow(2).sum()  # a pair pulled, all shrunk
+            (pull + reg(m)).backward()
+            opt.step()
+        m = m.detach()
+        d = torch.cdist(m, m)
+        return d[0, 1].item(), d[~torch.eye(5, dtype=torch.bool)].mean().item()
+
+    d01_hinge, _ = fit(lambda m: prior_separation_loss(m, delta))
+    d01_spread, mean_spread = fit(lambda m: prior_spread_loss(m, delta, floor=0.5))
+    assert d01_hinge == pytest.approx(delta, abs=0.3)             # pinned at the hinge
+    assert 0.5 * delta - 0.35 < d01_spread < delta - 1.0          # closer, held by the floor
+    assert mean_spread == pytest.approx(delta, abs=0.5)
 
 
 def test_loss_config_rc_detach_is_checked():

@@ -22,7 +22,8 @@ import torch.nn.functional as F
 from vfe.model import FACTORS, gaussian_class_loglik, instance_mixture_loglik
 
 __all__ = ["LossConfig", "bce_loss", "gaussian_class_loglik", "instance_mixture_loglik",
-           "kl_diag_gauss", "kl_diag_gauss_per_dim", "prior_separation_loss", "reconstruction_loss", "vfe_loss", "voxel_iou"]
+           "kl_diag_gauss", "kl_diag_gauss_per_dim", "prior_separation_loss", "prior_spread_loss",
+           "reconstruction_loss", "vfe_loss", "voxel_iou"]
 
 
 def kl_diag_gauss(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor | float = 0.0,
@@ -113,6 +114,35 @@ def prior_separation_loss(prior_means: torch.Tensor, delta: float) -> torch.Tens
     return gap.pow(2).sum()
 
 
+def prior_spread_loss(prior_means: torch.Tensor, delta: float, floor: float = 0.5) -> torch.Tensor:
+    """A prior regulariser that fixes the **scale** of one factor's prior means, not every pair.
+
+    L = P·(d̄ − δ)² + Σ_{i≠j} (‖μ_i − μ_j‖ − f·δ)² over the pairs closer than f·δ, with d̄ the mean
+    distance over the P ordered pairs (i ≠ j) and f = ``floor``. The paper's hinge
+    (:func:`prior_separation_loss`) holds every pair at ≥ δ; as the KL term pulls the prior means
+    together (a smaller configuration costs less KL for the views between classes) it pins every pair
+    that wants to be closer at exactly δ, and the distances carry no class similarity. Here only the
+    mean distance is held at δ, so the KL is free to place similar classes closer and dissimilar ones
+    farther; the floor hinge at f·δ keeps two classes from merging. P·(...)² weighs the mean's
+    constraint as the hinge would weigh P pairs each off by the same amount.
+
+    prior_means (L, Z) -> scalar.
+    """
+    if prior_means.dim() != 2:
+        raise ValueError(f"prior_means must be (L, Z), got {tuple(prior_means.shape)}")
+    if not 0.0 <= floor <= 1.0:
+        raise ValueError(f"floor must be in [0, 1], got {floor!r}")
+    n = prior_means.shape[0]
+    if n < 2:
+        return prior_means.sum() * 0.0
+    m = prior_means.float()
+    d2 = (m[:, None, :] - m[None, :, :]).pow(2).sum(-1)
+    off = ~torch.eye(n, dtype=torch.bool, device=m.device)
+    d = torch.sqrt(d2[off].clamp(min=1e-12))
+    spread = d.numel() * (d.mean() - delta).pow(2)
+    return spread + (floor * delta - d).clamp(min=0.0).pow(2).sum()
+
+
 # ---------------------------------------------------------------------------------------------------
 @dataclass
 class LossConfig:
@@ -136,6 +166,11 @@ class LossConfig:
     not use: a dimension under its floor sends no KL gradient to the prior net either, so on the class
     factor the prior means would stop following the posteriors. Under DDP the floor applies to each
     rank's batch mean (the mask can differ between world sizes at the same total batch).
+
+    ``rg_mode`` {ω: "hinge" | "spread"} (default "hinge" for every factor, the paper's L^rg): "spread"
+    uses :func:`prior_spread_loss` for that factor — the mean distance between its prior means held at
+    δ^ω, single pairs free down to ``rg_floor``·δ^ω — so that the class priors can show which classes
+    are alike instead of all sitting at δ.
     """
 
     kl_weight: float = 1.0
@@ -147,6 +182,8 @@ class LossConfig:
     rg_instance: str = "batch"
     rc_detach: list = field(default_factory=list)
     free_bits: dict = field(default_factory=dict)
+    rg_mode: dict = field(default_factory=dict)
+    rg_floor: float = 0.5
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.delta) - set(FACTORS))
@@ -168,6 +205,19 @@ class LossConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"LossConfig.free_bits[{f!r}] must be a finite number >= 0, got {v!r}")
         self.free_bits = {f: float(v) for f, v in self.free_bits.items()}
+        if not isinstance(self.rg_mode, dict):
+            raise ValueError(f"LossConfig.rg_mode must be a mapping {{factor: 'hinge' | 'spread'}}, got "
+                             f"{self.rg_mode!r}")
+        bad = sorted(set(self.rg_mode) - set(FACTORS))
+        if bad:
+            raise ValueError(f"LossConfig.rg_mode has unknown factors {bad}; valid: {list(FACTORS)}")
+        for f, v in self.rg_mode.items():
+            if v not in ("hinge", "spread"):
+                raise ValueError(f"LossConfig.rg_mode[{f!r}] must be 'hinge' or 'spread', got {v!r}")
+        if isinstance(self.rg_floor, bool) or not isinstance(self.rg_floor, (int, float)) \
+                or not 0.0 <= self.rg_floor <= 1.0:
+            raise ValueError(f"LossConfig.rg_floor must be a number in [0, 1], got {self.rg_floor!r}")
+        self.rg_floor = float(self.rg_floor)
         if self.rg_instance not in ("batch", "all"):
             raise ValueError(f"LossConfig.rg_instance must be 'batch' or 'all', got {self.rg_instance!r}")
 
@@ -206,7 +256,10 @@ def vfe_loss(out: dict, target: torch.Tensor, prior_tables: dict[str, torch.Tens
     terms["rc"] = reconstruction_loss(out["logits"], target, cfg.recon_logit_clip)
     rg = 0.0
     for f in FACTORS:
-        r = prior_separation_loss(prior_tables[f], float(cfg.delta.get(f, 0.0)))
+        if cfg.rg_mode.get(f, "hinge") == "spread":
+            r = prior_spread_loss(prior_tables[f], float(cfg.delta.get(f, 0.0)), cfg.rg_floor)
+        else:
+            r = prior_separation_loss(prior_tables[f], float(cfg.delta.get(f, 0.0)))
         terms[f"rg_{f}"] = r
         rg = rg + r
     terms["rg"] = rg
