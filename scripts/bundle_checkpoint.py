@@ -50,6 +50,8 @@ def main():
         save_checkpoint(dest / "model.pt", keep)
         shutil.copyfile(run / "config.yaml", dest / "config.yaml")
         (dest / "command.txt").write_text("\n".join(args.command) + "\n")
+    if (dest / "eval").is_dir():  # figures of an earlier bundle (e.g. its baselines) must not stay beside these
+        shutil.rmtree(dest / "eval")
     result = evaluate(dest / "model.pt", args.data, out=dest / "eval", baselines=baselines)
     write_json(dest / "eval.json", {"summary": summary_line(result), **result})
     print(summary_line(result))

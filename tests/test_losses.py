@@ -219,3 +219,27 @@ def test_free_bits_floor_each_dimensions_batch_mean_kl():
     for bad, msg in (({"shape": 1.0}, "unknown factors"), ({"instance": -1}, ">= 0"), ([0.5], "mapping")):
         with pytest.raises(ValueError, match=msg):
             LossConfig(free_bits=bad)
+
+
+def test_prior_geometry_probe_fits_the_priors_the_loss_asks_for():
+    """scripts/prior_geometry.py: with no regulariser the fit lands on the class centroids of μ^{sc};
+    with the paper's hinge it keeps every pair at ≥ δ (held near δ where the centroids are closer)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "prior_geometry.py"
+    spec = importlib.util.spec_from_file_location("prior_geometry", path)
+    pg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pg)
+    rng = np.random.default_rng(0)
+    cent = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 8.0]])            # classes 0 and 1 close
+    labels = np.repeat(np.arange(3), 200)
+    mu = cent[labels] + rng.normal(0, 0.3, (600, 2))
+    init = rng.normal(0, 1, (3, 2))
+    free = pg.fit_priors(mu, labels, 3, init, lambda m: m.sum() * 0.0, steps=1500, lr=0.05)
+    np.testing.assert_allclose(free, np.stack([mu[labels == c].mean(0) for c in range(3)]), atol=1e-3)
+    hinged = pg.fit_priors(mu, labels, 3, init, lambda m: prior_separation_loss(m, 4.0), steps=1500, lr=0.05)
+    d = np.linalg.norm(hinged[:, None] - hinged[None], axis=-1)
+    assert 3.5 < d[0, 1] < 4.0 and d[0, 2] > 7.0
+    info = pg.describe(hinged, mu, labels, ["a", "b", "c"], 4.0)
+    assert info["pairs"] == 3 and info["val_mle_accuracy"] > 0.9

@@ -1,0 +1,130 @@
+"""Where the class priors would sit without the hinge: a frozen-encoder probe of L^rg; prints JSON.
+
+    python scripts/prior_geometry.py --checkpoint resume/modelnet10_full/last.pt \
+        --data data/modelnet10_12v.npz [--train-samples 6000] [--out runs/prior_geometry]
+
+The encoder of a trained checkpoint is kept fixed. Its class posteriors μ^{sc} on clean train views
+(the train split without the validation models) enter the part of the training loss that moves the
+class prior means: the batch mean of ½‖μ^{sc} − μ_{c}‖² (the class KL's μ-term, Σ^c = I) plus
+L^rg. The class prior means are then fitted anew with
+
+* ``hinge``: the paper's L^rg (:func:`vfe.losses.prior_separation_loss`) — a check of the probe:
+  it should land near the checkpoint's own priors;
+* ``spread``: :func:`vfe.losses.prior_spread_loss` (``loss.rg_mode: {class: spread}``), which holds
+  only the mean pairwise distance at δ^c;
+* ``centroids``: no regulariser (the class means of μ^{sc}: what the KL alone asks for),
+
+and each set is scored by MLE accuracy on the validation split's clean views, with its distance
+matrix, the number of pairs pinned at δ^c, and the named pairs of the paper's Fig. 5 (desk–table,
+night stand–dresser against bed–monitor). The encoder learnt its posteriors beside the hinge's
+priors, so this shows the pull on the priors, not what a training run with ``spread`` ends at.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vfe.api import load_encoder
+from vfe.dataset import VoxelDataset
+from vfe.evaluate import plot_prior_distances, prior_distances
+from vfe.losses import prior_separation_loss, prior_spread_loss
+from vfe.protocol import centre_translation, test_samples
+
+PAIRS = [("desk", "table"), ("night_stand", "dresser"), ("bed", "monitor")]
+
+
+def fit_priors(mu: np.ndarray, labels: np.ndarray, n_classes: int, init: np.ndarray, reg,
+               steps: int = 3000, lr: float = 0.02) -> np.ndarray:
+    """argmin_m mean_s ½‖μ_s − m_{c(s)}‖² + reg(m), by Adam from ``init``: the class KL's μ-term is
+    quadratic in m, so the mean over samples is Σ_c (n_c / N)·½‖m_c − centroid_c‖² + a constant."""
+    cent = np.stack([mu[labels == c].mean(0) for c in range(n_classes)])
+    w = torch.tensor(np.bincount(labels, minlength=n_classes) / len(labels), dtype=torch.float64)
+    cent_t = torch.tensor(cent, dtype=torch.float64)
+    m = torch.tensor(init, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([m], lr=lr)
+    for _ in range(steps):
+        opt.zero_grad()
+        loss = (w * 0.5 * (m - cent_t).pow(2).sum(1)).sum() + reg(m)
+        loss.backward()
+        opt.step()
+    return m.detach().numpy()
+
+
+def describe(means: np.ndarray, mu_val: np.ndarray, y_val: np.ndarray, classes: list[str], delta: float) -> dict:
+    d = np.linalg.norm(means[:, None] - means[None], axis=-1)
+    iu = np.triu_indices(len(classes), 1)
+    ll = -0.5 * ((mu_val[:, None, :] - means[None]) ** 2).sum(-1)
+    idx = {c: i for i, c in enumerate(classes)}
+    return {"val_mle_accuracy": float((ll.argmax(1) == y_val).mean()),
+            "pairs_within_0.1_of_delta": int((np.abs(d[iu] - delta) < 0.1).sum()),
+            "pairs": int(len(iu[0])),
+            "distance_min_median_max": [float(d[iu].min()), float(np.median(d[iu])), float(d[iu].max())],
+            "named_pairs": {f"{a}-{b}": float(d[idx[a], idx[b]]) for a, b in PAIRS if a in idx and b in idx},
+            "closest_pairs": [f"{classes[i]}-{classes[j]} {d[i, j]:.2f}"
+                              for i, j in sorted(zip(*iu), key=lambda p: d[p])[:5]],
+            "euclidean": d.round(3).tolist()}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--train-samples", type=int, default=6000, help="clean train views encoded (seeded sample)")
+    ap.add_argument("--floor", type=float, default=0.5, help="rg_floor of the spread form")
+    ap.add_argument("--delta", type=float, default=None, help="δ^c (default: the checkpoint's own)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="folder for result.json and the heatmaps")
+    args = ap.parse_args()
+    enc = load_encoder(args.checkpoint)
+    ds = VoxelDataset.load(args.data)
+    if ds.classes != enc.classes:
+        raise SystemExit(f"--checkpoint classes {enc.classes} differ from --data's {ds.classes}")
+    delta = args.delta
+    if delta is None:  # the δ^c the checkpoint was trained with (its saved config), else the default
+        from vfe.checkpoint import load_checkpoint
+        from vfe.losses import LossConfig
+
+        loss_cfg = (load_checkpoint(enc.source).get("config") or {}).get("loss") or {}
+        delta = float(LossConfig.from_dict(loss_cfg).delta["class"])
+    rng = np.random.default_rng(args.seed)
+    tr = test_samples(ds, "train")
+    tr = np.sort(rng.choice(tr, min(args.train_samples, len(tr)), replace=False))
+    va = test_samples(ds, "val")
+
+    def mu_of(idx):
+        views = ds.single_views(idx, translation=np.full(len(idx), centre_translation(ds)))
+        return enc.encode(views).mu["class"].astype(np.float64)
+
+    mu_tr, y_tr = mu_of(tr), ds.label_class[tr].astype(np.int64)
+    mu_va, y_va = mu_of(va), ds.label_class[va].astype(np.int64)
+    C = len(ds.classes)
+    learned = enc.prior_means("class").astype(np.float64)
+    torch.manual_seed(args.seed)
+    sets = {
+        "checkpoint": learned,
+        "hinge": fit_priors(mu_tr, y_tr, C, learned, lambda m: prior_separation_loss(m, delta)),
+        "spread": fit_priors(mu_tr, y_tr, C, learned, lambda m: prior_spread_loss(m, delta, args.floor)),
+        "centroids": np.stack([mu_tr[y_tr == c].mean(0) for c in range(C)]),
+    }
+    out = {"checkpoint": str(enc.source), "data": args.data, "delta_class": delta, "floor": args.floor,
+           "train_views": int(len(tr)), "val_views": int(len(va)),
+           "priors": {k: describe(v, mu_va, y_va, ds.classes, delta) for k, v in sets.items()}}
+    if args.out:
+        from vfe.fileio import write_json
+
+        folder = Path(args.out)
+        folder.mkdir(parents=True, exist_ok=True)
+        write_json(folder / "result.json", out)
+        for k, v in sets.items():
+            plot_prior_distances(prior_distances(v), ds.classes, folder / f"prior_distances_{k}.png")
+    print(json.dumps({**out, "priors": {k: {kk: vv for kk, vv in v.items() if kk != "euclidean"}
+                                        for k, v in out["priors"].items()}}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
