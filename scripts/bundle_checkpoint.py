@@ -18,7 +18,7 @@ from pathlib import Path
 
 from vfe.checkpoint import load_checkpoint, save_checkpoint
 from vfe.evaluate import evaluate, parse_baselines, summary_line
-from vfe.fileio import write_json
+from vfe.fileio import atomic_write_text, write_json
 
 
 def main():
@@ -48,11 +48,18 @@ def main():
         keep = {k: state[k] for k in ("model", "model_config", "config", "epoch", "step", "meta", "metrics")
                 if k in state}
         save_checkpoint(dest / "model.pt", keep)
-        shutil.copyfile(run / "config.yaml", dest / "config.yaml")
-        (dest / "command.txt").write_text("\n".join(args.command) + "\n")
-    if (dest / "eval").is_dir():  # figures of an earlier bundle (e.g. its baselines) must not stay beside these
+        atomic_write_text(dest / "config.yaml", (run / "config.yaml").read_text())
+        atomic_write_text(dest / "command.txt", "\n".join(args.command) + "\n")
+    # the figures go to a fresh folder that replaces eval/ only once the evaluation succeeded: an earlier
+    # bundle's figures (e.g. of baselines not evaluated now) do not stay beside these, and a failed
+    # evaluation leaves the earlier eval/ and eval.json as they were
+    tmp = dest / "eval.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    result = evaluate(dest / "model.pt", args.data, out=tmp, baselines=baselines)
+    if (dest / "eval").exists():
         shutil.rmtree(dest / "eval")
-    result = evaluate(dest / "model.pt", args.data, out=dest / "eval", baselines=baselines)
+    tmp.rename(dest / "eval")
     write_json(dest / "eval.json", {"summary": summary_line(result), **result})
     print(summary_line(result))
 

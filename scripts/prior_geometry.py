@@ -8,8 +8,9 @@ The encoder of a trained checkpoint is kept fixed. Its class posteriors μ^{sc} 
 class prior means: the batch mean of ½‖μ^{sc} − μ_{c}‖² (the class KL's μ-term, Σ^c = I) plus
 L^rg. The class prior means are then fitted anew with
 
-* ``hinge``: the paper's L^rg (:func:`vfe.losses.prior_separation_loss`) — a check of the probe:
-  it should land near the checkpoint's own priors;
+* ``own_regulariser``: the checkpoint's own class L^rg (``loss.rg_mode``, δ^c, weights from its
+  saved config) — the probe's check: it should land near the checkpoint's own priors;
+* ``hinge``: the paper's L^rg (:func:`vfe.losses.prior_separation_loss`);
 * ``spread``: :func:`vfe.losses.prior_spread_loss` (``loss.rg_mode: {class: spread}``), which holds
   only the mean pairwise distance at δ^c;
 * ``centroids``: no regulariser (the class means of μ^{sc}: what the KL alone asks for),
@@ -30,18 +31,25 @@ import numpy as np
 import torch
 
 from vfe.api import load_encoder
+from vfe.checkpoint import load_checkpoint
 from vfe.dataset import VoxelDataset
 from vfe.evaluate import plot_prior_distances, prior_distances
-from vfe.losses import prior_separation_loss, prior_spread_loss
+from vfe.losses import LossConfig, prior_separation_loss, prior_spread_loss
+from vfe.model import gaussian_class_loglik
 from vfe.protocol import centre_translation, test_samples
+from vfe.splits import VAL_FRACTION, VAL_SEED
 
 PAIRS = [("desk", "table"), ("night_stand", "dresser"), ("bed", "monitor")]
 
 
 def fit_priors(mu: np.ndarray, labels: np.ndarray, n_classes: int, init: np.ndarray, reg,
-               steps: int = 3000, lr: float = 0.02) -> np.ndarray:
-    """argmin_m mean_s ½‖μ_s − m_{c(s)}‖² + reg(m), by Adam from ``init``: the class KL's μ-term is
-    quadratic in m, so the mean over samples is Σ_c (n_c / N)·½‖m_c − centroid_c‖² + a constant."""
+               steps: int = 3000, lr: float = 0.02, kl_weight: float = 1.0) -> np.ndarray:
+    """argmin_m kl_weight·mean_s ½‖μ_s − m_{c(s)}‖² + reg(m), by Adam from ``init`` (the prior net taken
+    as free parameters): the class KL's μ-term is quadratic in m, so the mean over samples is
+    Σ_c (n_c / N)·½‖m_c − centroid_c‖² + a constant."""
+    missing = sorted(set(range(n_classes)) - set(np.unique(labels).tolist()))
+    if missing:
+        raise ValueError(f"classes {missing} have no views to fit their priors on")
     cent = np.stack([mu[labels == c].mean(0) for c in range(n_classes)])
     w = torch.tensor(np.bincount(labels, minlength=n_classes) / len(labels), dtype=torch.float64)
     cent_t = torch.tensor(cent, dtype=torch.float64)
@@ -49,16 +57,16 @@ def fit_priors(mu: np.ndarray, labels: np.ndarray, n_classes: int, init: np.ndar
     opt = torch.optim.Adam([m], lr=lr)
     for _ in range(steps):
         opt.zero_grad()
-        loss = (w * 0.5 * (m - cent_t).pow(2).sum(1)).sum() + reg(m)
+        loss = kl_weight * (w * 0.5 * (m - cent_t).pow(2).sum(1)).sum() + reg(m)
         loss.backward()
         opt.step()
     return m.detach().numpy()
 
 
 def describe(means: np.ndarray, mu_val: np.ndarray, y_val: np.ndarray, classes: list[str], delta: float) -> dict:
-    d = np.linalg.norm(means[:, None] - means[None], axis=-1)
+    d = np.asarray(prior_distances(means)["euclidean"])
     iu = np.triu_indices(len(classes), 1)
-    ll = -0.5 * ((mu_val[:, None, :] - means[None]) ** 2).sum(-1)
+    ll = gaussian_class_loglik(torch.from_numpy(mu_val), torch.from_numpy(means)).numpy()
     idx = {c: i for i, c in enumerate(classes)}
     return {"val_mle_accuracy": float((ll.argmax(1) == y_val).mean()),
             "pairs_within_0.1_of_delta": int((np.abs(d[iu] - delta) < 0.1).sum()),
@@ -75,7 +83,8 @@ def main():
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--data", required=True)
     ap.add_argument("--train-samples", type=int, default=6000, help="clean train views encoded (seeded sample)")
-    ap.add_argument("--floor", type=float, default=0.5, help="rg_floor of the spread form")
+    ap.add_argument("--floor", type=float, default=None, help="rg_floor of the spread form (default: the "
+                    "checkpoint's loss.rg_floor)")
     ap.add_argument("--delta", type=float, default=None, help="δ^c (default: the checkpoint's own)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for result.json and the heatmaps")
@@ -84,17 +93,26 @@ def main():
     ds = VoxelDataset.load(args.data)
     if ds.classes != enc.classes:
         raise SystemExit(f"--checkpoint classes {enc.classes} differ from --data's {ds.classes}")
-    delta = args.delta
-    if delta is None:  # the δ^c the checkpoint was trained with (its saved config), else the default
-        from vfe.checkpoint import load_checkpoint
-        from vfe.losses import LossConfig
-
-        loss_cfg = (load_checkpoint(enc.source).get("config") or {}).get("loss") or {}
-        delta = float(LossConfig.from_dict(loss_cfg).delta["class"])
+    # the checkpoint's own loss and split settings (an older checkpoint: the defaults)
+    cfg = load_checkpoint(enc.source).get("config") or {}
+    loss_cfg = LossConfig.from_dict(cfg.get("loss") or {})
+    data_cfg = cfg.get("data") or {}
+    delta = float(loss_cfg.delta["class"]) if args.delta is None else args.delta
+    floor = loss_cfg.rg_floor if args.floor is None else args.floor
+    own = (lambda m: loss_cfg.rg_weight * prior_spread_loss(m, delta, loss_cfg.rg_floor)) \
+        if loss_cfg.rg_mode.get("class") == "spread" else \
+        (lambda m: loss_cfg.rg_weight * prior_separation_loss(m, delta))
+    split = {"val_fraction": float(data_cfg.get("val_fraction", VAL_FRACTION)),
+             "val_seed": int(data_cfg.get("val_seed", VAL_SEED))}
     rng = np.random.default_rng(args.seed)
-    tr = test_samples(ds, "train")
+    tr = test_samples(ds, "train", **split)
     tr = np.sort(rng.choice(tr, min(args.train_samples, len(tr)), replace=False))
-    va = test_samples(ds, "val")
+    va = test_samples(ds, "val", **split)
+    for name, idx in (("train", tr), ("validation", va)):
+        absent = sorted(set(range(len(ds.classes))) - set(np.unique(ds.label_class[idx]).tolist()))
+        if absent:
+            raise SystemExit(f"--data {args.data}: the {name} views hold no view of class(es) "
+                             f"{[ds.classes[c] for c in absent]}; raise --train-samples or check the file")
 
     def mu_of(idx):
         views = ds.single_views(idx, translation=np.full(len(idx), centre_translation(ds)))
@@ -104,14 +122,19 @@ def main():
     mu_va, y_va = mu_of(va), ds.label_class[va].astype(np.int64)
     C = len(ds.classes)
     learned = enc.prior_means("class").astype(np.float64)
-    torch.manual_seed(args.seed)
+    kw = {"kl_weight": loss_cfg.kl_weight}
     sets = {
         "checkpoint": learned,
-        "hinge": fit_priors(mu_tr, y_tr, C, learned, lambda m: prior_separation_loss(m, delta)),
-        "spread": fit_priors(mu_tr, y_tr, C, learned, lambda m: prior_spread_loss(m, delta, args.floor)),
+        # the checkpoint's own L^rg on the class factor (the probe's check: it should land near the above)
+        "own_regulariser": fit_priors(mu_tr, y_tr, C, learned, own, **kw),
+        "hinge": fit_priors(mu_tr, y_tr, C, learned,
+                            lambda m: loss_cfg.rg_weight * prior_separation_loss(m, delta), **kw),
+        "spread": fit_priors(mu_tr, y_tr, C, learned,
+                             lambda m: loss_cfg.rg_weight * prior_spread_loss(m, delta, floor), **kw),
         "centroids": np.stack([mu_tr[y_tr == c].mean(0) for c in range(C)]),
     }
-    out = {"checkpoint": str(enc.source), "data": args.data, "delta_class": delta, "floor": args.floor,
+    out = {"checkpoint": str(enc.source), "data": args.data, "delta_class": delta, "floor": floor,
+           "checkpoint_rg_mode_class": loss_cfg.rg_mode.get("class", "hinge"), **split,
            "train_views": int(len(tr)), "val_views": int(len(va)),
            "priors": {k: describe(v, mu_va, y_va, ds.classes, delta) for k, v in sets.items()}}
     if args.out:

@@ -146,11 +146,28 @@ def test_prior_spread_hand_case_and_config():
         prior_spread_loss(m, 5.0, floor=1.5)
     cfg = LossConfig.from_dict({"rg_mode": {"class": "spread"}, "rg_floor": 0.25})
     assert cfg.rg_mode == {"class": "spread"} and cfg.rg_floor == 0.25
+    # one loss, one form: "hinge" entries and a floor without a spread factor compare equal to the
+    # default, so that a resume of an older run (no rg_mode key) is not refused
+    assert LossConfig.from_dict({"rg_mode": {"class": "hinge"}, "rg_floor": 0.3}) == LossConfig()
     for bad, msg in (({"rg_mode": {"shape": "spread"}}, "unknown factors"),
                      ({"rg_mode": {"class": "pin"}}, "'hinge' or 'spread'"),
-                     ({"rg_mode": "spread"}, "mapping"), ({"rg_floor": 2.0}, "rg_floor")):
+                     ({"rg_mode": "spread"}, "mapping"), ({"rg_floor": 2.0}, "rg_floor"),
+                     ({"rg_mode": {"class": "spread"}, "delta": {"class": 0.0}}, "delta")):
         with pytest.raises(ValueError, match=msg):
             LossConfig.from_dict(bad)
+    # vfe_loss uses the spread form for the factors rg_mode names, the hinge for the others
+    torch.manual_seed(0)
+    sizes = {"class": 3, "instance": 4, "viewpoint": 2, "translation": 1}
+    out = {"mu": {f: torch.randn(4, z) for f, z in sizes.items()},
+           "sigma": {f: torch.ones(4, z) for f, z in sizes.items()},
+           "prior_mu": {f: torch.zeros(4, z) for f, z in sizes.items()}, "logits": torch.randn(4, 1, 4, 4, 4)}
+    tables = {f: torch.randn(5, z) for f, z in sizes.items()}
+    terms = vfe_loss(out, torch.rand(4, 1, 4, 4, 4) < 0.5, tables, cfg)
+    d = LossConfig().delta
+    assert terms["rg_class"].item() == pytest.approx(prior_spread_loss(tables["class"], d["class"], 0.25).item())
+    assert terms["rg_viewpoint"].item() == pytest.approx(
+        prior_separation_loss(tables["viewpoint"], d["viewpoint"]).item())
+    assert terms["rg_class"].item() != pytest.approx(prior_separation_loss(tables["class"], d["class"]).item())
 
 
 def test_prior_spread_lets_an_attracted_pair_come_closer_than_delta():

@@ -4,6 +4,7 @@
 * :func:`reconstruction_loss` — the paper's l^rc: Bernoulli cross-entropy with targets moved from
   {0, 1} to {-1, 2}.
 * :func:`prior_separation_loss` — L^rg, pushing prior means of different labels ≥ δ apart.
+* :func:`prior_spread_loss` — an alternative L^rg (``loss.rg_mode``) holding only their mean distance at δ.
 * :func:`vfe_loss` — the total loss with config weights, every term returned separately.
 
 :func:`gaussian_class_loglik` and :func:`instance_mixture_loglik` (the Gaussian likelihoods under the
@@ -106,15 +107,25 @@ def prior_separation_loss(prior_means: torch.Tensor, delta: float) -> torch.Tens
     n = prior_means.shape[0]
     if n < 2:
         return prior_means.sum() * 0.0
-    m = prior_means.float()
-    d2 = (m[:, None, :] - m[None, :, :]).pow(2).sum(-1)                 # (L, L)
-    off = ~torch.eye(n, dtype=torch.bool, device=m.device)
-    d = torch.sqrt(d2[off].clamp(min=1e-12))                             # safe gradient at d = 0
-    gap = (delta - d).clamp(min=0.0)                                     # > 0 iff d < δ
+    gap = (delta - _pair_distances(prior_means)).clamp(min=0.0)         # > 0 iff d < δ
     return gap.pow(2).sum()
 
 
-def prior_spread_loss(prior_means: torch.Tensor, delta: float, floor: float = 0.5) -> torch.Tensor:
+def _pair_distances(prior_means: torch.Tensor) -> torch.Tensor:
+    """‖μ_i − μ_j‖ over the ordered pairs i ≠ j, (L·(L−1),) float32. The square root is taken of the
+    squared distance clamped at 1e-12, so two coincident means give a finite (zero) gradient: nothing
+    then pushes them apart, the one configuration neither regulariser can undo."""
+    m = prior_means.float()
+    d2 = (m[:, None, :] - m[None, :, :]).pow(2).sum(-1)                 # (L, L)
+    off = ~torch.eye(m.shape[0], dtype=torch.bool, device=m.device)
+    return torch.sqrt(d2[off].clamp(min=1e-12))
+
+
+#: default floor of :func:`prior_spread_loss` (a pair may come down to half the mean distance)
+RG_FLOOR = 0.5
+
+
+def prior_spread_loss(prior_means: torch.Tensor, delta: float, floor: float = RG_FLOOR) -> torch.Tensor:
     """A prior regulariser that fixes the **scale** of one factor's prior means, not every pair.
 
     L = P·(d̄ − δ)² + Σ_{i≠j} (‖μ_i − μ_j‖ − f·δ)² over the pairs closer than f·δ, with d̄ the mean
@@ -124,7 +135,9 @@ def prior_spread_loss(prior_means: torch.Tensor, delta: float, floor: float = 0.
     that wants to be closer at exactly δ, and the distances carry no class similarity. Here only the
     mean distance is held at δ, so the KL is free to place similar classes closer and dissimilar ones
     farther; the floor hinge at f·δ keeps two classes from merging. P·(...)² weighs the mean's
-    constraint as the hinge would weigh P pairs each off by the same amount.
+    constraint as the hinge would weigh P pairs each off by the same amount. Unlike the one-sided
+    hinge it is two-sided: a configuration wider than δ on average is pulled in too. On the instance
+    factor with ``rg_instance: batch`` the mean is that of each batch's instances (a noisy estimate).
 
     prior_means (L, Z) -> scalar.
     """
@@ -132,13 +145,9 @@ def prior_spread_loss(prior_means: torch.Tensor, delta: float, floor: float = 0.
         raise ValueError(f"prior_means must be (L, Z), got {tuple(prior_means.shape)}")
     if not 0.0 <= floor <= 1.0:
         raise ValueError(f"floor must be in [0, 1], got {floor!r}")
-    n = prior_means.shape[0]
-    if n < 2:
+    if prior_means.shape[0] < 2:
         return prior_means.sum() * 0.0
-    m = prior_means.float()
-    d2 = (m[:, None, :] - m[None, :, :]).pow(2).sum(-1)
-    off = ~torch.eye(n, dtype=torch.bool, device=m.device)
-    d = torch.sqrt(d2[off].clamp(min=1e-12))
+    d = _pair_distances(prior_means)
     spread = d.numel() * (d.mean() - delta).pow(2)
     return spread + (floor * delta - d).clamp(min=0.0).pow(2).sum()
 
@@ -183,7 +192,7 @@ class LossConfig:
     rc_detach: list = field(default_factory=list)
     free_bits: dict = field(default_factory=dict)
     rg_mode: dict = field(default_factory=dict)
-    rg_floor: float = 0.5
+    rg_floor: float = RG_FLOOR
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.delta) - set(FACTORS))
@@ -214,10 +223,16 @@ class LossConfig:
         for f, v in self.rg_mode.items():
             if v not in ("hinge", "spread"):
                 raise ValueError(f"LossConfig.rg_mode[{f!r}] must be 'hinge' or 'spread', got {v!r}")
+            if v == "spread" and not float(self.delta.get(f, 0.0)) > 0:
+                raise ValueError(f"LossConfig.rg_mode[{f!r}] = 'spread' needs delta[{f!r}] > 0 (the mean "
+                                 f"distance it holds), got {self.delta.get(f)!r}")
         if isinstance(self.rg_floor, bool) or not isinstance(self.rg_floor, (int, float)) \
                 or not 0.0 <= self.rg_floor <= 1.0:
             raise ValueError(f"LossConfig.rg_floor must be a number in [0, 1], got {self.rg_floor!r}")
-        self.rg_floor = float(self.rg_floor)
+        # one form for one loss, so that a resume compares equal: "hinge" is the default, and the
+        # floor means nothing without a spread factor
+        self.rg_mode = {f: "spread" for f in FACTORS if self.rg_mode.get(f) == "spread"}
+        self.rg_floor = float(self.rg_floor) if self.rg_mode else RG_FLOOR
         if self.rg_instance not in ("batch", "all"):
             raise ValueError(f"LossConfig.rg_instance must be 'batch' or 'all', got {self.rg_instance!r}")
 
