@@ -41,7 +41,7 @@ def main():
     env = gym.make(vfe_env.ENV_ID, **kw)
     u = env.unwrapped
     rng = np.random.default_rng(args.seed)
-    true, pred, trunc, dist = [], [], [], []
+    true, pred, trunc, dist, occ = [], [], [], [], []
 
     def collect():
         per = u.perception
@@ -53,6 +53,7 @@ def main():
             pred.append(int(np.argmax(ll)))
             trunc.append(not v.complete)
             dist.append(float(np.hypot(*v.position)))
+            occ.append(int(v.grid.sum()))
 
     for ep in range(args.episodes):
         env.reset(seed=args.seed * 100_000 + ep)
@@ -63,7 +64,7 @@ def main():
             if term or tr:
                 break
     env.close()
-    true, pred, trunc, dist = map(np.asarray, (true, pred, trunc, dist))
+    true, pred, trunc, dist, occ = map(np.asarray, (true, pred, trunc, dist, occ))
     ok = true == pred
     out = {"checkpoint": str(u.encoder.source), "episodes": args.episodes, "env_views": int(len(true)),
            "env_accuracy_all": float(ok.mean()),
@@ -72,6 +73,12 @@ def main():
            "env_accuracy_by_distance": {f"{a}-{b} m": float(ok[(dist >= a) & (dist < b)].mean())
                                         for a, b in [(0, 1.5), (1.5, 2.5), (2.5, 4), (4, 99)]
                                         if ((dist >= a) & (dist < b)).any()},
+           # complete views by the occupied voxels of their single-view grid: a small object far away
+           # is complete but seen by few pixels (the dataset's views: hundreds of voxels, `vfe.data summary`)
+           "env_accuracy_complete_by_voxels": {
+               f"{a}-{b}": {"accuracy": float(ok[sel].mean()), "views": int(sel.sum())}
+               for a, b in [(0, 150), (150, 300), (300, 10**9)]
+               for sel in [~trunc & (occ >= a) & (occ < b)] if sel.any()},
            "env_accuracy_per_class": {u.classes[c]: float(ok[true == c].mean()) for c in np.unique(true)},
            # per class over complete views only, with the counts behind every rate (a class whose
            # objects never fit in the image has no complete view and no entry here)

@@ -1,6 +1,6 @@
 """Where the class priors would sit without the hinge: a frozen-encoder probe of L^rg; prints JSON.
 
-    python scripts/prior_geometry.py --checkpoint resume/modelnet10_full/last.pt \
+    python scripts/prior_geometry.py --checkpoint modelnet10 \
         --data data/modelnet10_12v.npz [--train-samples 6000] [--out runs/prior_geometry]
 
 The encoder of a trained checkpoint is kept fixed. Its class posteriors μ^{sc} on clean train views

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from vfe.api import bundled_checkpoints, load_encoder
-from vfe.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, weights_digest
+from vfe.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint, save_checkpoint, weights_digest
 from vfe.model import VFE, VFEConfig
 
 
@@ -56,10 +56,18 @@ def test_digest_written_and_checked(tmp_path):
                        loaded["model"]["encoder.out.weight"])
 
 
-def test_old_checkpoints_without_digest_still_load():
+def test_old_checkpoints_without_digest_still_load(tmp_path):
+    """A checkpoint written before ``model_sha256`` existed (plain ``torch.save``, no digest) loads after
+    the CRC and finiteness checks; the bundled checkpoints load whether or not they carry one (the
+    `procedural` bundle predates digests, `modelnet10` was re-bundled with one)."""
+    state = {**_small_state(), "format": CHECKPOINT_FORMAT}
+    torch.save(state, tmp_path / "old.pt")
+    loaded = load_checkpoint(tmp_path / "old.pt")
+    assert "model_sha256" not in loaded
+    assert torch.equal(loaded["model"]["encoder.out.weight"], state["model"]["encoder.out.weight"])
     for name, path in bundled_checkpoints().items():
-        state = load_checkpoint(path)
-        assert "model_sha256" not in state, f"{name}: bundled before digests existed"
+        stored = load_checkpoint(path).get("model_sha256")
+        assert stored is None or stored == weights_digest(load_checkpoint(path)["model"]), name
         assert load_encoder(name).classes
 
 

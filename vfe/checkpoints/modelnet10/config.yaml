@@ -5,7 +5,7 @@ model:
   z_viewpoint: 8
   z_translation: 8
   n_classes: 10
-  n_instances: 2499
+  n_instances: 3928
   n_viewpoints: 12
   n_translations: 25
   enc_channels:
@@ -65,30 +65,36 @@ loss:
     translation: 3.0
   recon_logit_clip: 7.0
   rg_instance: batch
+  free_bits:
+    instance: 2.0
 train:
-  epochs: 9
+  epochs: 10
   batch_size: 32
   lr: 0.001
   lr_schedule: cosine
-  lr_min: 1e-5
-  init_from: runs/vae/modelnet10_rc002/last.pt
+  lr_min: 1.0e-05
+  init_from: null
   betas:
   - 0.9
   - 0.999
   weight_decay: 0.0
+  augment_translation: true
+  augment_mirror: 0.0
   seed: 0
-  time_budget_s: 6000
+  time_budget_s: null
   max_steps: null
-  bf16: auto
+  device: cpu
+  bf16: false
   channels_last: auto
-  num_threads: 1
+  num_threads: null
   log_every: 20
   progress: false
-  out_dir: runs/vae/modelnet10_ft
+  out_dir: resume/modelnet10_full
 data:
   path: data/modelnet10_12v.npz
-  val: test
+  val: val
   val_fraction: 0.1
+  val_seed: 0
   val_max_samples: 2000
   train_max_samples: null
   val_batch_size: 128
