@@ -41,19 +41,21 @@ def main():
     env = gym.make(vfe_env.ENV_ID, **kw)
     u = env.unwrapped
     rng = np.random.default_rng(args.seed)
-    true, pred, trunc, dist, occ = [], [], [], [], []
+    true, pred, trunc, dist, occ, names = [], [], [], [], [], []
 
     def collect():
         per = u.perception
         if per.last_loglik is None:
             return
         cls = {o.body: o.class_id for o in u.room.objects}
+        name = {o.body: o.name for o in u.room.objects}
         for v, ll in zip(per.last_views, per.last_loglik):
             true.append(cls[v.body])
             pred.append(int(np.argmax(ll)))
             trunc.append(not v.complete)
             dist.append(float(np.hypot(*v.position)))
             occ.append(int(v.grid.sum()))
+            names.append(name[v.body])
 
     for ep in range(args.episodes):
         env.reset(seed=args.seed * 100_000 + ep)
@@ -64,7 +66,7 @@ def main():
             if term or tr:
                 break
     env.close()
-    true, pred, trunc, dist, occ = map(np.asarray, (true, pred, trunc, dist, occ))
+    true, pred, trunc, dist, occ, names = map(np.asarray, (true, pred, trunc, dist, occ, names))
     ok = true == pred
     out = {"checkpoint": str(u.encoder.source), "episodes": args.episodes, "env_views": int(len(true)),
            "env_accuracy_all": float(ok.mean()),
@@ -86,7 +88,14 @@ def main():
                                                for c in np.unique(true[~trunc])},
            "env_views_per_class": {u.classes[c]: int((true == c).sum()) for c in np.unique(true)},
            "env_complete_views_per_class": {u.classes[c]: int(((true == c) & ~trunc).sum())
-                                            for c in np.unique(true)}}
+                                            for c in np.unique(true)},
+           # which models the complete views came from (a few objects seen often can carry a class)
+           "env_complete_views_per_object": {
+               str(n): {"views": int(sel.sum()), "correct": int(ok[sel].sum()),
+                        "median_voxels": float(np.median(occ[sel])),
+                        "median_distance_m": round(float(np.median(dist[sel])), 2),
+                        "predicted": {u.classes[c]: int((pred[sel] == c).sum()) for c in np.unique(pred[sel])}}
+               for n in np.unique(names[~trunc]) for sel in [(names == n) & ~trunc]}}
     if args.data:
         from vfe.evaluate import evaluate
 
