@@ -152,6 +152,15 @@ def prior_spread_loss(prior_means: torch.Tensor, delta: float, floor: float = RG
     return spread + (floor * delta - d).clamp(min=0.0).pow(2).sum()
 
 
+def _check_factor_mapping(key: str, value, what: str) -> None:
+    """``LossConfig.<key>`` must be a mapping {factor: <what>} over known factors."""
+    if not isinstance(value, dict):
+        raise ValueError(f"LossConfig.{key} must be a mapping {{factor: {what}}}, got {value!r}")
+    bad = sorted(set(value) - set(FACTORS))
+    if bad:
+        raise ValueError(f"LossConfig.{key} has unknown factors {bad}; valid: {list(FACTORS)}")
+
+
 # ---------------------------------------------------------------------------------------------------
 @dataclass
 class LossConfig:
@@ -204,22 +213,12 @@ class LossConfig:
         if bad:
             raise ValueError(f"LossConfig.rc_detach has unknown factors {bad}; valid: {list(FACTORS)}")
         self.rc_detach = [f for f in FACTORS if f in set(self.rc_detach)]  # one order: resumes compare equal
-        if not isinstance(self.free_bits, dict):
-            raise ValueError(f"LossConfig.free_bits must be a mapping {{factor: nats per dimension}}, got "
-                             f"{self.free_bits!r}")
-        bad = sorted(set(self.free_bits) - set(FACTORS))
-        if bad:
-            raise ValueError(f"LossConfig.free_bits has unknown factors {bad}; valid: {list(FACTORS)}")
+        _check_factor_mapping("free_bits", self.free_bits, "nats per dimension")
         for f, v in self.free_bits.items():
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"LossConfig.free_bits[{f!r}] must be a finite number >= 0, got {v!r}")
         self.free_bits = {f: float(v) for f, v in self.free_bits.items()}
-        if not isinstance(self.rg_mode, dict):
-            raise ValueError(f"LossConfig.rg_mode must be a mapping {{factor: 'hinge' | 'spread'}}, got "
-                             f"{self.rg_mode!r}")
-        bad = sorted(set(self.rg_mode) - set(FACTORS))
-        if bad:
-            raise ValueError(f"LossConfig.rg_mode has unknown factors {bad}; valid: {list(FACTORS)}")
+        _check_factor_mapping("rg_mode", self.rg_mode, "'hinge' | 'spread'")
         for f, v in self.rg_mode.items():
             if v not in ("hinge", "spread"):
                 raise ValueError(f"LossConfig.rg_mode[{f!r}] must be 'hinge' or 'spread', got {v!r}")
