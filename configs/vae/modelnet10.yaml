@@ -15,6 +15,8 @@ loss:
   recon_logit_clip: 7.0
   rg_instance: batch
   free_bits: {instance: 2.0}  # nats per instance dimension free of KL cost (validation: docs/results/modelnet10_study.md)
+  # rg_mode: {class: spread}  # hold the mean class-prior distance at δ^c instead of every pair (not pinned;
+  #                           # the bundle kept the paper's hinge: docs/results/modelnet10_study.md)
 train:
   epochs: 12
   batch_size: 32          # per rank: under torchrun --nproc_per_node=2 the total batch is 64
