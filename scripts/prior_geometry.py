@@ -99,9 +99,6 @@ def main():
     data_cfg = cfg.get("data") or {}
     delta = float(loss_cfg.delta["class"]) if args.delta is None else args.delta
     floor = loss_cfg.rg_floor if args.floor is None else args.floor
-    own = (lambda m: loss_cfg.rg_weight * prior_spread_loss(m, delta, loss_cfg.rg_floor)) \
-        if loss_cfg.rg_mode.get("class") == "spread" else \
-        (lambda m: loss_cfg.rg_weight * prior_separation_loss(m, delta))
     split = {"val_fraction": float(data_cfg.get("val_fraction", VAL_FRACTION)),
              "val_seed": int(data_cfg.get("val_seed", VAL_SEED))}
     rng = np.random.default_rng(args.seed)
@@ -123,18 +120,18 @@ def main():
     C = len(ds.classes)
     learned = enc.prior_means("class").astype(np.float64)
     kw = {"kl_weight": loss_cfg.kl_weight}
-    sets = {
-        "checkpoint": learned,
-        # the checkpoint's own L^rg on the class factor (the probe's check: it should land near the above)
-        "own_regulariser": fit_priors(mu_tr, y_tr, C, learned, own, **kw),
-        "hinge": fit_priors(mu_tr, y_tr, C, learned,
-                            lambda m: loss_cfg.rg_weight * prior_separation_loss(m, delta), **kw),
-        "spread": fit_priors(mu_tr, y_tr, C, learned,
-                             lambda m: loss_cfg.rg_weight * prior_spread_loss(m, delta, floor), **kw),
-        "centroids": np.stack([mu_tr[y_tr == c].mean(0) for c in range(C)]),
-    }
+    regs = {"hinge": lambda m: loss_cfg.rg_weight * prior_separation_loss(m, delta),
+            "spread": lambda m: loss_cfg.rg_weight * prior_spread_loss(m, delta, floor)}
+    fits = {k: fit_priors(mu_tr, y_tr, C, learned, r, **kw) for k, r in regs.items()}
+    own_mode = loss_cfg.rg_mode.get("class", "hinge")
+    # the checkpoint's own class L^rg (the probe's check: it should land near the checkpoint's priors);
+    # it is one of the two fits above unless --floor differs from the checkpoint's rg_floor
+    own = fits[own_mode] if own_mode == "hinge" or floor == loss_cfg.rg_floor else fit_priors(
+        mu_tr, y_tr, C, learned, lambda m: loss_cfg.rg_weight * prior_spread_loss(m, delta, loss_cfg.rg_floor), **kw)
+    sets = {"checkpoint": learned, "own_regulariser": own, **fits,
+            "centroids": np.stack([mu_tr[y_tr == c].mean(0) for c in range(C)])}
     out = {"checkpoint": str(enc.source), "data": args.data, "delta_class": delta, "floor": floor,
-           "checkpoint_rg_mode_class": loss_cfg.rg_mode.get("class", "hinge"), **split,
+           "checkpoint_rg_mode_class": own_mode, **split,
            "train_views": int(len(tr)), "val_views": int(len(va)),
            "priors": {k: describe(v, mu_va, y_va, ds.classes, delta) for k, v in sets.items()}}
     if args.out:
