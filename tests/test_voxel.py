@@ -231,3 +231,90 @@ def test_parse_scale_and_footprint_diameter():
     pts = rng.random((300, 2)) * [2.0, 0.7]
     c, s = math.cos(0.7), math.sin(0.7)
     assert footprint_diameter(pts @ np.array([[c, -s], [s, c]])) == pytest.approx(footprint_diameter(pts))
+
+
+# -- sampling density: sub-pixel back-projection of sparse views ----------------------------------
+def test_subpixel_backprojection_factor_one_is_backproject(renderer):
+    from vfe.camera import backproject_subpixel
+
+    body = renderer.add(_chair_like())
+    try:
+        cam = Camera(48, 40, 60.0)
+        pose = look_at([1.8, 0.6, 1.0], [0.0, 0.0, 0.4])
+        depth, seg = renderer.render(cam, pose)
+    finally:
+        renderer.remove(body)
+    a = backproject(depth, cam, pose, seg == body)
+    b = backproject_subpixel(depth, cam, pose, seg == body, factor=1)
+    assert a.shape == b.shape and np.allclose(a, b)
+    c = backproject_subpixel(depth, cam, pose, seg == body, factor=3)
+    assert len(c) == 9 * len(a)
+    with pytest.raises(ValueError, match="factor"):
+        backproject_subpixel(depth, cam, pose, seg == body, factor=0)
+    with pytest.raises(ValueError, match="max_jump"):
+        backproject_subpixel(depth, cam, pose, seg == body, max_jump=float("nan"))
+
+
+def test_subpixel_points_stay_on_the_surface_and_do_not_bridge_depth_edges(renderer):
+    """A near and a far box side by side: the sub-samples of each lie on its own front face (no
+    point in the gap between the two depths), and they fill each face's pixels evenly."""
+    from vfe.camera import backproject_subpixel
+
+    near = trimesh.creation.box((0.2, 0.4, 0.4))
+    far = trimesh.creation.box((0.2, 0.4, 0.4))
+    b1 = renderer.add(near, position=(0.0, 0.2, 0.5))
+    b2 = renderer.add(far, position=(-0.6, -0.2, 0.5))
+    try:
+        cam = Camera(24, 24, 60.0)
+        pose = look_at([2.0, 0.0, 0.5], [0.0, 0.0, 0.5])
+        depth, seg = renderer.render(cam, pose)
+    finally:
+        renderer.remove(b1)
+        renderer.remove(b2)
+    mask = (seg == b1) | (seg == b2)
+    pts = backproject_subpixel(depth, cam, pose, mask, factor=4)
+    x = pts[:, 0]
+    on_near = np.abs(x - 0.1) < 0.01
+    on_far = np.abs(x - (-0.5)) < 0.01
+    assert on_near.sum() > 0 and on_far.sum() > 0
+    assert (on_near | on_far).all(), "sub-samples were interpolated across the depth edge"
+    # the near face's sub-samples spread over its pixels' cells: over the face, and at most half a
+    # pixel footprint (z / fx / 2) beyond its edges y = 0 and 0.4
+    half = 0.5 * 1.9 / cam.fx
+    y = pts[on_near, 1]
+    assert -half - 1e-3 < y.min() < 0.25 * half and 0.4 - 0.25 * half < y.max() < 0.4 + half + 1e-3
+    assert np.ptp(np.unique(np.round(y, 4))) > 0 and len(np.unique(np.round(y, 4))) > 4 * 2
+
+
+def test_single_view_densifies_sparse_views_only(renderer):
+    """At the dataset's density (64 × 64, object filling the image) single_view is unchanged; seen by
+    few pixels, the same object's grid holds a surface close to the dense one, not scattered dots."""
+    from vfe.voxel import pixel_spacing
+
+    mesh = _chair_like()
+    cfg = BuildConfig()
+    body = renderer.add(mesh)
+    try:
+        pose = view_poses(mesh, cfg)[1]
+        depth, seg = renderer.render(cfg.camera, pose)
+        dense = single_view(depth, seg == body, cfg.camera, pose)
+        plain = single_view(depth, seg == body, cfg.camera, pose, max_pixel_spacing=None)
+        pts = backproject(depth, cfg.camera, pose, seg == body)
+        assert pixel_spacing(pts, cfg.camera, pose, dense.frame.voxel_size) < 0.8
+        assert np.array_equal(dense.grid, plain.grid)
+        small = Camera(16, 16, cfg.fov_deg, near=0.02, far=50.0)
+        depth, seg = renderer.render(small, pose)
+        sparse_plain = single_view(depth, seg == body, small, pose, max_pixel_spacing=None)
+        sparse = single_view(depth, seg == body, small, pose)
+    finally:
+        renderer.remove(body)
+    assert sparse.n_points == sparse_plain.n_points  # the count of pixels, not of sub-samples
+    assert sparse.frame == sparse_plain.frame  # the frame comes from the pixels' own points
+    n_dense, n_plain, n_sparse = int(dense.grid.sum()), int(sparse_plain.grid.sum()), int(sparse.grid.sum())
+    assert n_plain < 0.5 * n_dense  # 16 px: dots
+    assert 0.6 * n_dense < n_sparse < 1.6 * n_dense
+    # every voxel of the densified sparse grid lies near the dense view's surface
+    near_dense = ndimage.binary_dilation(dense.grid, iterations=2)
+    assert (sparse.grid & ~near_dense).sum() < 0.1 * n_sparse
+    with pytest.raises(ValueError, match="max_pixel_spacing"):
+        single_view(depth, seg == body, small, pose, max_pixel_spacing=-1.0)

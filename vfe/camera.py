@@ -159,3 +159,64 @@ def backproject(depth: np.ndarray, camera: Camera, world_from_camera: np.ndarray
     if pose.shape != (4, 4):
         raise ValueError(f"world_from_camera has shape {pose.shape}, expected (4, 4)")
     return pts @ pose[:3, :3].T + pose[:3, 3]
+
+
+def backproject_subpixel(depth: np.ndarray, camera: Camera, world_from_camera: np.ndarray, mask=None,
+                         factor: int = 2, max_jump: float = 3.0) -> np.ndarray:
+    """Like :func:`backproject`, but ``factor`` × ``factor`` points per valid pixel, spread evenly over
+    the pixel's cell, each with its depth interpolated bilinearly from the neighbouring valid pixels.
+
+    This is depth-image upsampling restricted to the object's own pixels: the points cover the surface
+    each pixel sees without the gaps between pixel samples (a far object seen by few pixels voxelizes
+    to a surface with holes otherwise), and nothing spreads beyond the pixels of ``mask``. A neighbour
+    whose depth differs from the pixel's own by more than ``max_jump`` pixel footprints (z / fx) is a
+    depth edge and takes no part (the pixel's cell then keeps its own depth there), so points are not
+    smeared across a gap between an object's parts. ``factor=1`` gives :func:`backproject`'s points.
+    """
+    if isinstance(factor, bool) or not isinstance(factor, (int, np.integer)) or factor < 1:
+        raise ValueError(f"factor must be an integer >= 1, got {factor!r}")
+    if not (math.isfinite(max_jump) and max_jump > 0):
+        raise ValueError(f"max_jump must be a finite number > 0 (pixel footprints), got {max_jump!r}")
+    depth = np.asarray(depth)
+    if depth.shape != (camera.height, camera.width):
+        raise ValueError(f"depth image has shape {depth.shape}, expected (height, width) = "
+                         f"({camera.height}, {camera.width}) of the camera")
+    valid = np.isfinite(depth) & (depth > camera.near) & (depth < camera.far)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != depth.shape:
+            raise ValueError(f"mask has shape {mask.shape}, expected the depth image's {depth.shape}")
+        valid &= mask
+    pose = np.asarray(world_from_camera, dtype=np.float64)
+    if pose.shape != (4, 4):
+        raise ValueError(f"world_from_camera has shape {pose.shape}, expected (4, 4)")
+    rows, cols = np.nonzero(valid)
+    # one pixel of padding so that every neighbour index is in range; padded pixels are invalid
+    d_pad = np.zeros((depth.shape[0] + 2, depth.shape[1] + 2))
+    v_pad = np.zeros(d_pad.shape, dtype=bool)
+    d_pad[1:-1, 1:-1] = np.where(valid, depth, 0.0)
+    v_pad[1:-1, 1:-1] = valid
+    z0 = d_pad[rows + 1, cols + 1]
+    offs = (np.arange(factor) + 0.5) / factor - 0.5  # sub-sample positions in the cell, in (-0.5, 0.5)
+    dr, dc = (a.ravel() for a in np.meshgrid(offs, offs, indexing="ij"))
+    r = rows[:, None] + dr[None, :]  # (n, factor²) sub-sample positions, pixel units
+    c = cols[:, None] + dc[None, :]
+    r0, c0 = np.floor(r).astype(np.int64), np.floor(c).astype(np.int64)
+    fr, fc = r - r0, c - c0
+    jump = (max_jump / camera.fx) * z0[:, None]
+    num = np.zeros_like(r)
+    den = np.zeros_like(r)
+    for ar, ac, w in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+        nr, nc = r0 + ar + 1, c0 + ac + 1
+        dn = d_pad[nr, nc]
+        ok = v_pad[nr, nc] & (np.abs(dn - z0[:, None]) <= jump)
+        w = np.where(ok, w, 0.0)
+        num += w * dn
+        den += w
+    # the pixel itself is always one of the four corners, with weight >= 1/2, so den > 0
+    z = (num / den).ravel()
+    ox, oy = camera.pixel_offset
+    x = (c.ravel() + ox - camera.cx) / camera.fx * z
+    y = (r.ravel() + oy - camera.cy) / camera.fy * z
+    pts = np.stack([x, y, z], axis=1)
+    return pts @ pose[:3, :3].T + pose[:3, 3]

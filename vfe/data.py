@@ -70,7 +70,7 @@ from vfe.voxel import (
 log = logging.getLogger("vfe.data")
 
 #: Bump when the samples a given configuration produces change (invalidates the cache).
-BUILD_VERSION = 1
+BUILD_VERSION = 2  # 2: sub-pixel back-projection of sparse views (vfe.voxel, "The sampling density")
 
 
 class BuildConfigError(ValueError):

@@ -35,6 +35,21 @@ height, seen from every side, then holds the scale: A = √2 makes a cube's E th
 azimuth. The price is a coarser grid for tall or long, thin objects. ``scale="extent"`` (the above)
 is the default and the frame of the bundled checkpoints; a dataset records its scale.
 
+The sampling density
+--------------------
+A depth pixel samples the surface at one point; neighbouring pixels of an object at distance z are
+z / f_x apart (f_x the focal length in pixels). The dataset renders every object to fill its 64 × 64
+image, so its samples lie 0.3–0.8 voxels apart (median 0.47, 99th percentile 0.75, 3 of 3,600 views
+of 300 train models above 0.8) and its grids are closed surfaces. An object seen from afar by the
+environment's camera can be 1.5–3 voxels between samples, and its grid is a sparse pattern of dots
+the encoder never saw in training (the bundled encoder's MLE on validation views rendered at 16 × 16
+pixels: 44 %; ``scripts/density_study.py``). So where the sample spacing at the object's median depth
+exceeds ``max_pixel_spacing`` voxels (0.8, the dataset's own largest), :func:`single_view` takes
+k × k sub-pixel samples per pixel with bilinearly interpolated depth
+(:func:`vfe.camera.backproject_subpixel`, k = ⌈spacing / max_pixel_spacing⌉ ≤ 8), which brings the
+same 16 × 16 views back to 81 %. The frame (its scale) is computed from the pixels' own points either
+way, and the dataset's views are left as they are.
+
 The environment calls :func:`single_view` on its segmented depth with the same settings as the
 encoder's training data, which is what makes its encodings comparable with them.
 
@@ -52,11 +67,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vfe.camera import Camera, backproject
+from vfe.camera import Camera, backproject, backproject_subpixel
 
 DEFAULT_GRID = 32
 DEFAULT_PAD = 3
 DEFAULT_MIN_POINTS = 20
+#: The largest distance between neighbouring depth samples, in voxels, that :func:`single_view`
+#: voxelizes as they are; a sparser view is back-projected with sub-pixel samples
+#: (:func:`vfe.camera.backproject_subpixel`) until it is this dense (module docstring).
+DEFAULT_MAX_PIXEL_SPACING = 0.8
+#: The most sub-samples per pixel side :func:`single_view` takes (a view 8× sparser than
+#: DEFAULT_MAX_PIXEL_SPACING is left that much sparser).
+MAX_SUBPIXEL_FACTOR = 8
 #: How :func:`frame_from_points` sets the voxel size (module docstring): "extent", or "footprint" with
 #: an optional height factor, "footprint:A".
 FRAME_SCALES = ("extent", "footprint")
@@ -227,7 +249,8 @@ def canonical_frame(surface_points: np.ndarray, camera_position, grid: int = DEF
 
 def single_view(depth: np.ndarray, mask: np.ndarray, camera: Camera, world_from_camera: np.ndarray,
                 grid: int = DEFAULT_GRID, pad: int = DEFAULT_PAD,
-                min_points: int = DEFAULT_MIN_POINTS, scale: str = DEFAULT_SCALE) -> SingleView:
+                min_points: int = DEFAULT_MIN_POINTS, scale: str = DEFAULT_SCALE,
+                max_pixel_spacing: float | None = DEFAULT_MAX_PIXEL_SPACING) -> SingleView:
     """Single-view grid s° of one object from a depth image, its mask and the camera.
 
     This is THE function that makes single views, both for the dataset and for the environment's
@@ -241,16 +264,47 @@ def single_view(depth: np.ndarray, mask: np.ndarray, camera: Camera, world_from_
         grid, pad: grid size and margin (module docstring).
         scale: "extent", "footprint" or "footprint:A": how the voxel size is set (module docstring).
         min_points: fewer valid pixels raise :class:`EmptyViewError`.
+        max_pixel_spacing: views whose depth samples lie further apart than this (voxels, at the
+            object's median depth) are back-projected with sub-pixel samples (module docstring,
+            "The sampling density"); None voxelizes the pixels' points as they are.
 
     Returns:
         :class:`SingleView` with the (G, G, G) bool grid and its :class:`GridFrame`.
     """
     pts = backproject(depth, camera, world_from_camera, mask)
+    n_points = len(pts)
     if len(pts) < min_points:
         raise EmptyViewError(f"only {len(pts)} valid object pixels (need {min_points})")
-    frame = frame_from_points(pts, np.asarray(world_from_camera)[:3, 3], grid=grid, pad=pad, scale=scale)
-    return SingleView(grid=occupancy(frame.world_to_grid(pts), grid), frame=frame, n_points=len(pts),
-                      centroid=tuple(float(v) for v in pts.mean(axis=0)))
+    pose = np.asarray(world_from_camera, dtype=np.float64)
+    frame = frame_from_points(pts, pose[:3, 3], grid=grid, pad=pad, scale=scale)
+    centroid = tuple(float(v) for v in pts.mean(axis=0))
+    factor = subpixel_factor(pts, camera, pose, frame.voxel_size, max_pixel_spacing)
+    if factor > 1:
+        pts = backproject_subpixel(depth, camera, pose, mask, factor=factor)
+    return SingleView(grid=occupancy(frame.world_to_grid(pts), grid), frame=frame, n_points=n_points,
+                      centroid=centroid)
+
+
+def pixel_spacing(points: np.ndarray, camera: Camera, world_from_camera: np.ndarray, voxel_size: float) -> float:
+    """Distance between neighbouring depth samples of ``points`` (n, 3, world) at their median depth,
+    in voxels of ``voxel_size`` metres: median z / f_x / voxel_size."""
+    pose = np.asarray(world_from_camera, dtype=np.float64)
+    z = (np.asarray(points, dtype=np.float64) - pose[:3, 3]) @ pose[:3, 2]
+    return float(np.median(z)) / camera.fx / float(voxel_size)
+
+
+def subpixel_factor(points: np.ndarray, camera: Camera, world_from_camera: np.ndarray, voxel_size: float,
+                    max_pixel_spacing: float | None = DEFAULT_MAX_PIXEL_SPACING) -> int:
+    """Sub-samples per pixel side that bring a view's sample spacing to ``max_pixel_spacing`` voxels
+    (1: dense enough already, or ``max_pixel_spacing`` None); at most :data:`MAX_SUBPIXEL_FACTOR`."""
+    if max_pixel_spacing is None:
+        return 1
+    if not (isinstance(max_pixel_spacing, (int, float)) and math.isfinite(max_pixel_spacing) and max_pixel_spacing > 0):
+        raise ValueError(f"max_pixel_spacing must be a number > 0 (voxels) or None, got {max_pixel_spacing!r}")
+    spacing = pixel_spacing(points, camera, world_from_camera, voxel_size)
+    if spacing <= max_pixel_spacing:
+        return 1
+    return min(MAX_SUBPIXEL_FACTOR, math.ceil(spacing / max_pixel_spacing))
 
 
 def sample_surface(mesh, count: int = 100_000, seed: int = 0) -> np.ndarray:
