@@ -9,6 +9,7 @@ the observation space, returning a ``(B, features_dim)`` tensor.
     pooling:      masked mean, masked max, belief-weighted mean over slots   # (B, K, H) -> (B, 3H)
     context:      MLP([target, pose (, last_action, collided)])              # (B, C + 4 (+ 5)) -> (B, E)
     depth (opt.): small CNN                                                  # (B, 1, h, w) -> (B, G)
+    map (opt.):   CNN of the egocentric map memory, spatial layout kept     # (B, 3, M, M) -> (B, Q)
     head:         Linear + ReLU of the concatenation                         # -> (B, features_dim)
 
 The pooled set code is invariant to permutations of the slots, and slots with ``landmark_mask`` 0 never
@@ -64,12 +65,14 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
 
     Args:
         observation_space: the env's ``Dict`` space (keys of :data:`SET_KEYS`, ``target``, ``pose``,
-            optionally ``depth`` (1, h, w)).
+            optionally ``depth`` (1, h, w) and ``map`` (3, M, M), the env's map memory).
         features_dim: output size.
         phi_hidden: hidden sizes of the per-slot MLP φ; its last entry is the slot code size H.
         context_hidden: hidden sizes of the [target, pose] MLP; last entry is its output size E.
         cnn_channels: channels of the two depth conv layers (used only when ``depth`` is observed).
         cnn_dim: depth code size G.
+        map_channels: channels of the three map conv layers (used only when ``map`` is observed).
+        map_dim: map code size Q.
         target_pool: add the belief-weighted mean to the masked mean/max pooling.
         position_scale, feature_scale: fixed divisors of metres and of the latent features.
     """
@@ -77,7 +80,8 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
     def __init__(self, observation_space: spaces.Dict, features_dim: int = 128,
                  phi_hidden: tuple[int, ...] = (64, 64), context_hidden: tuple[int, ...] = (32,),
                  cnn_channels: tuple[int, int] = (8, 16), cnn_dim: int = 32, target_pool: bool = True,
-                 position_scale: float = 3.0, feature_scale: float = 5.0):
+                 position_scale: float = 3.0, feature_scale: float = 5.0,
+                 map_channels: tuple[int, int, int] = (16, 32, 32), map_dim: int = 64):
         super().__init__(observation_space, features_dim)
         missing = [k for k in (*SET_KEYS, "target", "pose") if k not in observation_space.spaces]
         if missing:
@@ -109,6 +113,17 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
                 nn.Conv2d(c1, c2, 3, stride=2, padding=1), nn.ReLU(),
                 nn.AdaptiveAvgPool2d((2, 2)), nn.Flatten(), nn.Linear(4 * c2, cnn_dim), nn.ReLU())
             n_cat += cnn_dim
+        self.map_cnn = None
+        if "map" in sp:
+            m1, m2, m3 = map_channels
+            # strided convs, then a 4 × 4 pooled grid that keeps *where* (ahead, left, behind) free space,
+            # walls and the trail are; a global pool would keep only how much of each there is
+            self.map_cnn = nn.Sequential(  # (B, 3, M, M) -> (B, Q)
+                nn.Conv2d(sp["map"].shape[0], m1, 5, stride=2, padding=2), nn.ReLU(),
+                nn.Conv2d(m1, m2, 3, stride=2, padding=1), nn.ReLU(),
+                nn.Conv2d(m2, m3, 3, stride=2, padding=1), nn.ReLU(),
+                nn.AdaptiveAvgPool2d((4, 4)), nn.Flatten(), nn.Linear(16 * m3, map_dim), nn.ReLU())
+            n_cat += map_dim
         self.head = nn.Sequential(nn.Linear(n_cat, features_dim), nn.ReLU())
 
     def slot_inputs(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -132,4 +147,6 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
         parts = [pooled, self.context(torch.cat(ctx, dim=-1))]  # (B, C + 4 (+ 5)) -> (B, E)
         if self.cnn is not None:
             parts.append(self.cnn(obs["depth"]))  # (B, 1, h, w) -> (B, G)
+        if self.map_cnn is not None:
+            parts.append(self.map_cnn(obs["map"]))  # (B, 3, M, M) -> (B, Q)
         return self.head(torch.cat(parts, dim=-1))  # (B, features_dim)

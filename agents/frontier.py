@@ -2,11 +2,10 @@
 
 :class:`FrontierAgent` keeps, per environment, a 2D occupancy grid in the frame of the pose
 estimate (``obs["pose"]``, the start frame of the env's mapper), built from the **depth
-observation** (``include_depth=True``): every depth pixel is back-projected with the robot's camera
-model (:class:`vfe_env.robot.RobotConfig`); points on the floor (below ``floor_height``) and the
-ground line from the robot to them are free, points between ``floor_height`` and
-``obstacle_height`` are obstacles (furniture, walls). A blocked MOVE_FORWARD (``obs["collided"]``
-or a pose that did not move) marks the cells ahead as occupied. Then each step:
+observation** (``include_depth=True``) by :class:`vfe_env.occupancy.OccupancyMapper`: floor points
+and the ground line to them are free, points between ``floor_height`` and ``obstacle_height`` are
+obstacles (furniture, walls), and a blocked MOVE_FORWARD (``obs["collided"]`` or a pose that did not
+move) marks the cells ahead as occupied. Then each step:
 
 1. if a landmark's target belief ``landmark_target`` exceeds ``belief_threshold``, the goal is the
    most likely one: STOP within ``stop_distance`` of it (or within ``blocked_stop_distance`` once
@@ -32,8 +31,8 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from vfe.camera import pose_from_xyz_yaw_pitch
 from vfe.config import ConfigError
+from vfe_env.occupancy import OccupancyMapper
 from vfe_env.robot import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, RobotConfig
 
 _NEIGHBOURS = [(1, 0, 1.0), (0, 1, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2))]
@@ -66,16 +65,15 @@ class FrontierAgent:
                  free_range: float = 4.0, lookahead: float = 0.5, min_frontier_distance: float = 0.6,
                  scan_turns: int = 12, seed: int | None = 0):
         self.robot = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
-        self.cell = float(cell)
-        self.n = int(math.ceil(2 * extent / self.cell))
-        self.origin = -0.5 * self.n * self.cell
+        self.mapper = OccupancyMapper(self.robot, cell=cell, extent=extent, floor_height=floor_height,
+                                      obstacle_height=obstacle_height, free_range=free_range)
+        self.cell = self.mapper.cell
+        self.n = self.mapper.n
+        self.origin = self.mapper.origin
         self.belief_threshold = belief_threshold
         self.stop_distance = stop_distance
         self.blocked_stop_distance = blocked_stop_distance
         self.inflate_cells = int(math.ceil((self.robot.radius + inflation) / self.cell))
-        self.floor_height = floor_height
-        self.obstacle_height = obstacle_height
-        self.free_range = free_range
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
         self.scan_turns = int(scan_turns)
@@ -109,73 +107,15 @@ class FrontierAgent:
         return (actions[0] if single else actions), state
 
     def _new_memory(self) -> dict:
-        return {"occ": np.zeros((self.n, self.n), bool), "free": np.zeros((self.n, self.n), bool),
-                "visited": np.zeros((self.n, self.n), bool), "scanned": 0, "goal": None,
-                "last_action": None, "last_pose": None}
+        mem = self.mapper.new_memory()
+        mem.update(scanned=0, goal=None, last_action=None, last_pose=None)
+        return mem
 
-    # -- mapping -------------------------------------------------------------------------------------
     def _to_cell(self, xy: np.ndarray) -> np.ndarray:
-        return np.clip(np.floor((np.asarray(xy) - self.origin) / self.cell).astype(int), 0, self.n - 1)
+        return self.mapper.to_cell(xy)
 
     def _to_xy(self, ij: np.ndarray) -> np.ndarray:
-        return (np.asarray(ij) + 0.5) * self.cell + self.origin
-
-    def _integrate_depth(self, depth: np.ndarray, pose: np.ndarray, mem: dict) -> None:
-        """Back-project the (h, w) depth observation (depth / depth_max) into the grid."""
-        cfg, cam = self.robot, self.robot.camera
-        h, w = depth.shape
-        rows = ((np.arange(h) + 0.5) * cam.height / h).astype(int)  # the env's nearest-pixel downsampling
-        cols = ((np.arange(w) + 0.5) * cam.width / w).astype(int)
-        z = depth.astype(np.float64) * cfg.depth_max
-        valid = (z > cfg.depth_min) & (z < 0.999 * cfg.depth_max)
-        r, c = np.nonzero(valid)
-        if len(r) == 0:
-            return
-        zz = z[r, c]
-        ox, oy = cam.pixel_offset
-        pts = np.stack([(cols[c] + ox - cam.cx) / cam.fx * zz, (rows[r] + oy - cam.cy) / cam.fy * zz, zz,
-                        np.ones_like(zz)], axis=1)
-        x, y, yaw = pose
-        world = (pose_from_xyz_yaw_pitch((x, y, cfg.camera_height), yaw, math.radians(cfg.camera_pitch)) @ pts.T).T
-        height = world[:, 2]
-        obst = (height >= self.floor_height) & (height <= self.obstacle_height)
-        floor = height < self.floor_height
-        fpts = world[floor, :2]
-        if len(fpts):
-            rel = fpts - pose[:2]
-            dist = np.hypot(rel[:, 0], rel[:, 1])
-            keep = dist <= self.free_range
-            rel, dist = rel[keep], dist[keep]
-            steps = np.arange(0.0, self.free_range + 1e-9, 0.5 * self.cell)
-            for k in range(0, len(rel), 256):  # sample every ray at half-cell spacing up to its floor point
-                rr, dd = rel[k:k + 256], dist[k:k + 256]
-                t = steps[None, :] / np.maximum(dd[:, None], 1e-9)
-                ok = t <= 1.0
-                samples = pose[:2] + rr[:, None, :] * t[..., None]
-                ij = self._to_cell(samples[ok])
-                mem["free"][ij[:, 0], ij[:, 1]] = True
-        if obst.any():
-            ij = self._to_cell(world[obst, :2])
-            mem["occ"][ij[:, 0], ij[:, 1]] = True
-
-    def _mark_robot(self, pose: np.ndarray, mem: dict) -> None:
-        """The cells under the robot's disc are free (it stands there)."""
-        i, j = self._to_cell(pose[:2])
-        r = max(1, int(self.robot.radius / self.cell))
-        sl = (slice(max(0, i - r), i + r + 1), slice(max(0, j - r), j + r + 1))
-        mem["occ"][sl] = False
-        mem["free"][sl] = True
-
-    def _mark_blocked(self, pose: np.ndarray, mem: dict) -> None:
-        """A blocked forward move: the cells just beyond the robot's front are occupied."""
-        x, y, yaw = pose
-        for d in (self.robot.radius + 0.05, self.robot.radius + 0.15):
-            for off in (-0.1, 0.0, 0.1):
-                px = x + d * math.cos(yaw) - off * math.sin(yaw)
-                py = y + d * math.sin(yaw) + off * math.cos(yaw)
-                i, j = self._to_cell([px, py])
-                mem["occ"][i, j] = True
-                mem["free"][i, j] = False
+        return self.mapper.to_xy(ij)
 
     # -- planning ------------------------------------------------------------------------------------
     def _plan(self, mem: dict, start: np.ndarray):
@@ -268,10 +208,7 @@ class FrontierAgent:
         moved = mem["last_pose"] is None or np.hypot(*(pose[:2] - mem["last_pose"][:2])) >= 0.05
         blocked = mem["last_action"] == MOVE_FORWARD and (
             bool(o["collided"][0] > 0.5) if "collided" in o else not moved)
-        if blocked:
-            self._mark_blocked(pose, mem)
-        self._integrate_depth(np.asarray(o["depth"])[0], pose, mem)
-        self._mark_robot(pose, mem)
+        self.mapper.update(mem, np.asarray(o["depth"])[0], pose, blocked)
         action = self._choose(o, pose, mem, blocked)
         mem["last_action"], mem["last_pose"] = action, pose
         return action

@@ -171,16 +171,41 @@ def last_checkpoint(folder: Path) -> tuple[Path | None, int]:
     return p, steps
 
 
+#: ``bc.teacher_agent`` values: the scripted agents a policy can be cloned from
+TEACHERS = ("heuristic", "frontier")
+
+
+def make_teacher(bc: dict, cfg: dict, train_kw: dict):
+    """The ``bc.teacher_agent`` (:data:`TEACHERS`; default "heuristic") with ``bc.teacher`` as its keyword
+    arguments: :class:`agents.baselines.HeuristicAgent` or :class:`agents.frontier.FrontierAgent` (which
+    maps from the depth observation, so the env needs ``include_depth: true``, and gets the env's robot)."""
+    from vfe.config import ConfigError
+
+    name = bc.get("teacher_agent", "heuristic")
+    kwargs = dict(bc.get("teacher") or {})
+    if name == "heuristic":
+        from agents.baselines import HeuristicAgent
+
+        return HeuristicAgent(seed=int(cfg["seed"]), **kwargs)
+    if name == "frontier":
+        if not train_kw.get("include_depth", False):
+            raise ConfigError("bc.teacher_agent=frontier builds its map from the depth observation: set "
+                              "env.include_depth: true")
+        from agents.frontier import FrontierAgent
+
+        return FrontierAgent(robot=train_kw.get("robot"), seed=int(cfg["seed"]), **kwargs)
+    raise ConfigError(f"bc.teacher_agent must be one of {TEACHERS}, got {name!r}")
+
+
 def bc_warm_start(model, cfg: dict, train_kw: dict, out: Path) -> dict:
     """Behaviour-cloning warm start (config section ``bc``, see :mod:`agents.imitation`):
     ``bc.episodes`` teacher episodes on the training split (seeds ``bc.seed + i``, disjoint from the
     eval seeds), then ``bc.epochs`` of supervised pre-training of actor and critic. Writes bc.json."""
-    from agents.baselines import HeuristicAgent
     from agents.imitation import collect_demonstrations, pretrain_policy
 
     bc = cfg["bc"]
     t0 = time.perf_counter()
-    teacher = HeuristicAgent(seed=int(cfg["seed"]), **dict(bc.get("teacher") or {}))
+    teacher = make_teacher(bc, cfg, train_kw)
     env = make_env(train_kw)
     try:
         demos = collect_demonstrations(env, teacher, episode_seeds(int(bc["episodes"]), int(bc.get("seed", 50_000))),
@@ -195,7 +220,7 @@ def bc_warm_start(model, cfg: dict, train_kw: dict, out: Path) -> dict:
     hist = pretrain_policy(model.policy, demos, epochs=int(bc.get("epochs", 10)),
                            batch_size=int(bc.get("batch_size", 256)), lr=float(bc.get("learning_rate", 1e-3)),
                            vf_coef=float(bc.get("vf_coef", 0.5)), seed=int(cfg["seed"]))
-    report = {"teacher": "heuristic", "teacher_kwargs": dict(bc.get("teacher") or {}),
+    report = {"teacher": bc.get("teacher_agent", "heuristic"), "teacher_kwargs": dict(bc.get("teacher") or {}),
               "episodes": len(eps), "steps": int(len(demos["actions"])),
               "teacher_success": float(np.mean([e["success"] for e in eps])),
               "teacher_spl": float(np.mean([e["spl"] for e in eps])),
@@ -238,7 +263,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     # PPO with the landmark-set extractor
     pol = cfg["policy"]
     ext = dict(pol.get("extractor", {}))
-    for k in ("phi_hidden", "context_hidden", "cnn_channels"):
+    for k in ("phi_hidden", "context_hidden", "cnn_channels", "map_channels"):
         if k in ext:
             ext[k] = tuple(ext[k])
     policy_kwargs = {"features_extractor_class": LandmarkSetExtractor, "features_extractor_kwargs": ext,

@@ -10,7 +10,8 @@ over the wall time of the slowest, all starting together once every env is built
 ``steps_per_s_excluding_resets`` the same from the per-step timings. The per-step breakdown (mean
 over workers) of the env's own timings: render (PyBullet TinyRenderer depth + segmentation),
 voxelize (single views of the visible objects), encode (one batched encoder call), associate (EM
-data association + sliding-window optimisation), rest (motion, reward, observation). On a machine
+data association + sliding-window optimisation), map (the map memory's occupancy update, with
+``--include-map``), rest (motion, reward, observation). On a machine
 with C cores, N > C only measures contention.
 """
 
@@ -24,7 +25,7 @@ import time
 
 import numpy as np
 
-STAGES = ("render", "voxelize", "encode", "associate", "rest", "total")
+STAGES = ("render", "voxelize", "encode", "associate", "map", "rest", "total")
 _BARRIER = None  # set in each pool worker: every worker starts its clock together
 
 
@@ -80,7 +81,7 @@ def bench(task: str, kw: dict, steps: int, workers: int, seed: int) -> dict:
             res = pool.map(_worker, jobs, chunksize=1)
     wall = max(r["wall_s"] for r in res)
     ms = {k: round(float(np.mean([r["ms"][k] for r in res])), 3) for k in STAGES}
-    pm = ms["voxelize"] + ms["encode"] + ms["associate"]
+    pm = ms["voxelize"] + ms["encode"] + ms["associate"] + ms["map"]
     return {
         "workers": workers, "steps_per_worker": steps, "episodes": sum(r["episodes"] for r in res),
         "steps_per_s": round(workers * steps / wall, 1),
@@ -103,6 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--features", default="vfe")
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--include-map", action="store_true", help="with the map memory observation (include_map=True)")
     ap.add_argument("--out", default=None, help="also write the JSON here (atomically)")
     args = ap.parse_args(argv)
     if any(n < 1 for n in args.workers) or args.steps < 1:
@@ -110,6 +112,8 @@ def main(argv: list[str] | None = None) -> dict:
     kw = {"features": args.features}
     if args.checkpoint:
         kw["checkpoint"] = args.checkpoint
+    if args.include_map:
+        kw["include_map"] = True
     import vfe_env
 
     for task in args.task or ["default"]:  # a bad task: one line here, not a child's traceback
@@ -117,7 +121,7 @@ def main(argv: list[str] | None = None) -> dict:
             vfe_env.load_task(task, **kw)
         except (FileNotFoundError, ValueError) as err:
             ap.error(f"--task {task}: {err}")
-    out = {"features": args.features, "cpu_count": os.cpu_count(), "tasks": {}}
+    out = {"features": args.features, "include_map": args.include_map, "cpu_count": os.cpu_count(), "tasks": {}}
     for task in args.task or ["default"]:
         out["tasks"][task] = [bench(task, kw, args.steps, n, args.seed) for n in args.workers]
     print(json.dumps(out, indent=2))

@@ -36,9 +36,9 @@ def _random_obs(space, n, rng):
     return obs
 
 
-@pytest.mark.parametrize("depth", [False, True])
-def test_extractor_permutation_invariant_and_masked(depth):
-    space = _space(include_depth=depth)
+@pytest.mark.parametrize("depth,map_memory", [(False, False), (True, False), (True, True)])
+def test_extractor_permutation_invariant_and_masked(depth, map_memory):
+    space = _space(include_depth=depth, include_map=map_memory)
     torch.manual_seed(0)
     ext = LandmarkSetExtractor(space, features_dim=32).eval()
     obs = _random_obs(space, 6, np.random.default_rng(0))
@@ -60,6 +60,16 @@ def test_extractor_permutation_invariant_and_masked(depth):
         more = {k: v.clone() for k, v in obs.items()}
         more["landmark_mask"][0, 0] = 1.0
         assert not torch.allclose(ext(more)[0], y[0])
+        if map_memory:  # the map's layout is seen: a wall moved from ahead to behind changes the code
+            assert ext.map_cnn is not None
+            a = {k: v.clone() for k, v in obs.items()}
+            a["map"].zero_()
+            b = {k: v.clone() for k, v in a.items()}
+            a["map"][:, 0, 2:10, :] = 1.0
+            b["map"][:, 0, -10:-2, :] = 1.0
+            assert not torch.allclose(ext(a), ext(b))
+        else:
+            assert ext.map_cnn is None
 
 
 def test_masked_pool_empty_set_is_zero_not_nan():
@@ -237,6 +247,40 @@ def test_demonstrations_and_bc_pretraining(tiny_checkpoint):
     env.close()
     with pytest.raises(ValueError, match="no seeds"):
         collect_demonstrations(env, HeuristicAgent(seed=0), [], gamma=0.9)
+
+
+def test_frontier_teacher_for_bc_and_the_multiroom_config(tiny_checkpoint):
+    """bc.teacher_agent=frontier clones the frontier baseline (it needs the depth observation); the
+    shipped multiroom PPO config holds the multiroom task's env values and the map memory."""
+    import yaml
+
+    from agents.frontier import FrontierAgent
+    from agents.imitation import collect_demonstrations
+    from agents.train_ppo import load_config, make_teacher
+    from vfe.config import ConfigError
+
+    cfg = load_config(REPO / "configs/ppo/multiroom.yaml")
+    task = vfe_env.load_task("multiroom")
+    for key, value in task.items():
+        if key != "robot":
+            got = cfg["env"][key]
+            assert (tuple(got) if isinstance(got, list) else got) == value, key
+    assert cfg["env"]["include_map"] and cfg["bc"]["teacher_agent"] == "frontier"
+    kw = dict(checkpoint=str(tiny_checkpoint), room_size=(3.0, 3.0), n_objects=2, max_steps=12,
+              robot={"image_width": 64, "image_height": 48}, include_depth=True, include_map=True)
+    teacher = make_teacher({"teacher_agent": "frontier", "teacher": {"scan_turns": 2}}, {"seed": 0}, kw)
+    assert isinstance(teacher, FrontierAgent) and teacher.robot.image_width == 64
+    env = gym.make(vfe_env.ENV_ID, **kw)
+    try:
+        demos = collect_demonstrations(env, teacher, [0, 1], gamma=0.9)
+    finally:
+        env.close()
+    assert demos["obs"]["map"].shape[1:] == (3, 48, 48) and len(demos["actions"]) >= 2
+    with pytest.raises(ConfigError, match="include_depth"):
+        make_teacher({"teacher_agent": "frontier"}, {"seed": 0}, {})
+    with pytest.raises(ConfigError, match="teacher_agent must be one of"):
+        make_teacher({"teacher_agent": "oracle"}, {"seed": 0}, kw)
+    assert yaml.safe_load((REPO / "configs/ppo/multiroom.yaml").read_text())["env"]["include_depth"] is True
 
 
 def test_policy_without_new_observation_keys_still_plays(tiny_checkpoint):

@@ -18,6 +18,7 @@ from vfe.catalogue import MODELNET10_CLASSES
 from vfe.render import render_rgbd
 from vfe.slam import EMConfig, SemanticEMMapper
 from vfe.slam.geometry import world_to_robot
+from vfe_env.occupancy import MAP_CHANNELS, OccupancyMapper
 from vfe_env.perception import FEATURE_MODES, Perception
 from vfe_env.robot import (
     ACTION_NAMES,
@@ -148,6 +149,12 @@ class EnvConfig:
     # MOVE_FORWARD (which the scripted heuristic detects from its own memory) from a free one
     include_action_history: bool = True
     depth_obs_size: tuple[int, int] = (24, 32)
+    # the map memory (vfe_env.occupancy): a robot-centred, heading-up occupancy crop of map_size ×
+    # map_size cells of map_cell m (obstacle / free / trail), built from the depth_obs_size depth and
+    # the pose estimate, as obs["map"]; what a feed-forward policy cannot remember itself
+    include_map: bool = False
+    map_size: int = 48
+    map_cell: float = 0.25
     min_pixels: int = 60
     semantic_views: str = "complete"  # "complete": class evidence only from whole, unoccluded views; "all"
     loglik_clip: float = 30.0
@@ -196,7 +203,7 @@ class EnvConfig:
             raise ValueError(f"mesh_check must be one of {MESH_CHECKS}, got {self.mesh_check!r}")
         if self.layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
-        for name in ("include_depth", "include_action_history", "skip_bad_meshes", "target_hidden"):
+        for name in ("include_depth", "include_action_history", "include_map", "skip_bad_meshes", "target_hidden"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if isinstance(self.classes, str) or not self.classes or len(set(self.classes)) != len(self.classes):
@@ -229,6 +236,8 @@ class EnvConfig:
         if self.torch_threads is not None:
             check_int("torch_threads", self.torch_threads, 1, 1024)
         check_int("n_slots", self.n_slots, 1, 256)
+        check_int("map_size", self.map_size, 4, 256)
+        check_real("map_cell", self.map_cell, 0.0, 5.0, lo_open=True)
         check_int("max_steps", self.max_steps, 1, 10**7)
         check_int("min_pixels", self.min_pixels, 1, 10**7)
         check_real("success_distance", self.success_distance, 0.0, max(self.room_size), lo_open=True)
@@ -291,6 +300,8 @@ class VFEObjectSearchEnv(gym.Env):
     | ``last_action``       | (4,)       | {0, 1}         | one-hot of the previous action (zeros after reset)        |
     | ``collided``          | (1,)       | {0, 1}         | 1 if the previous MOVE_FORWARD was blocked                |
     | ``depth`` (optional)  | (1, h, w)  | [0, 1]         | depth / depth_max, downsampled (``include_depth=True``)  |
+    | ``map`` (optional)    | (3, M, M)  | {0, 1}         | obstacle / free / trail around the robot, heading up     |
+    |                       |            |                | (``include_map=True``; :mod:`vfe_env.occupancy`)          |
 
     By default (``semantic_views="complete"``) only views of a whole object — not cut by the image
     border, not hidden behind a nearer object — carry class evidence, because the VAE was trained on
@@ -409,6 +420,10 @@ class VFEObjectSearchEnv(gym.Env):
                              sensor_range=cfg.mapper.sensor_range or cfg.robot.depth_max,
                              sensor_fov=cfg.mapper.sensor_fov or math.radians(self.camera.fov_x))
         self.mapper = SemanticEMMapper(mapper_cfg)
+        # the map memory: cells of 0.1 m (the frontier baseline's), pooled into map_cell m cells
+        self.occupancy = OccupancyMapper(cfg.robot, cell=min(0.1, cfg.map_cell), extent=max(cfg.room_size) + 1.0) \
+            if cfg.include_map else None
+        self._occ = None
 
         self.client = None
         self._open()
@@ -430,6 +445,8 @@ class VFEObjectSearchEnv(gym.Env):
             obs["collided"] = box(0.0, 1.0, (1,))
         if cfg.include_depth:
             obs["depth"] = box(0.0, 1.0, (1, *cfg.depth_obs_size))
+        if cfg.include_map:
+            obs["map"] = box(0.0, 1.0, (len(MAP_CHANNELS), cfg.map_size, cfg.map_size))
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Discrete(4)
         self._rgb = None
@@ -548,6 +565,7 @@ class VFEObjectSearchEnv(gym.Env):
         self._d_prev = self._d0
         self._last_detections = []
         self._last_action, self._collided = None, False
+        self._occ = self.occupancy.new_memory() if self.occupancy is not None else None
         self._perceive(np.zeros(3))
         return self._observation(), self._info(reward_terms={}, collided=False)
 
@@ -701,7 +719,7 @@ class VFEObjectSearchEnv(gym.Env):
         true_delta = np.array([c * dxy[0] + s * dxy[1], -s * dxy[0] + c * dxy[1], wrap(self._pose[2] - old[2])])
         odom = noisy_odometry(true_delta, cfg.robot, self.np_random)
         self.timings = {}
-        self._perceive(odom)
+        self._perceive(odom, blocked=collided)
 
         terms = {"reward_step": -cfg.step_penalty, "reward_success": 0.0, "reward_shaping": 0.0,
                  "reward_collision": -cfg.collision_penalty if collided else 0.0}
@@ -718,13 +736,13 @@ class VFEObjectSearchEnv(gym.Env):
         self.timings["total"] = time.perf_counter() - t0
         # per-stage wall times live in ``env.unwrapped.timings`` (not in info: info must be deterministic)
         self.timings["rest"] = self.timings["total"] - sum(
-            self.timings.get(k, 0.0) for k in ("render", "voxelize", "encode", "associate"))
+            self.timings.get(k, 0.0) for k in ("render", "voxelize", "encode", "associate", "map"))
         info = self._info(terms, collided, done=terminated or truncated)
         self._last_action, self._collided = action, collided
         return self._observation(), reward, terminated, truncated, info
 
     # -- perception and mapping ------------------------------------------------------------------------
-    def _perceive(self, odom: np.ndarray) -> None:
+    def _perceive(self, odom: np.ndarray, blocked: bool = False) -> None:
         cfg = self.cfg
         t0 = time.perf_counter()
         rgb, depth, seg = render_rgbd(self.client, self.camera, camera_pose(self._pose, cfg.robot))
@@ -745,6 +763,18 @@ class VFEObjectSearchEnv(gym.Env):
         self._last_detections = det_bodies
         self.timings.update(render=t1 - t0, voxelize=self.perception.timings["voxelize"],
                             encode=self.perception.timings["encode"], associate=t3 - t2)
+        if self.occupancy is not None:  # the map memory, from what the agent could know: depth, pose estimate
+            self.occupancy.update(self._occ, self._depth_small(), np.asarray(self.mapper.pose, float), blocked)
+            self.timings["map"] = time.perf_counter() - t3
+
+    def _depth_small(self) -> np.ndarray:
+        """(h, w) depth / depth_max of the camera image, nearest-pixel downsampled to depth_obs_size."""
+        cfg = self.cfg
+        h, w = cfg.depth_obs_size
+        dep = np.where(np.isfinite(self._depth), self._depth, cfg.robot.depth_max) / cfg.robot.depth_max
+        rows = (np.arange(h) + 0.5) * dep.shape[0] / h
+        cols = (np.arange(w) + 0.5) * dep.shape[1] / w
+        return dep[rows.astype(int)][:, cols.astype(int)].astype(np.float32).clip(0, 1)
 
     def _observation(self) -> dict:
         cfg = self.cfg
@@ -785,11 +815,9 @@ class VFEObjectSearchEnv(gym.Env):
                 obs["last_action"][self._last_action] = 1.0
             obs["collided"] = np.array([float(self._collided)], np.float32)
         if cfg.include_depth:
-            h, w = cfg.depth_obs_size
-            dep = np.where(np.isfinite(self._depth), self._depth, cfg.robot.depth_max) / cfg.robot.depth_max
-            rows = (np.arange(h) + 0.5) * dep.shape[0] / h
-            cols = (np.arange(w) + 0.5) * dep.shape[1] / w
-            obs["depth"] = dep[rows.astype(int)][:, cols.astype(int)][None].astype(np.float32).clip(0, 1)
+            obs["depth"] = self._depth_small()[None]
+        if cfg.include_map:
+            obs["map"] = self.occupancy.egocentric(self._occ, np.asarray(pose, float), cfg.map_size, cfg.map_cell)
         return obs
 
     def _info(self, reward_terms: dict, collided: bool, done: bool = False) -> dict:
