@@ -25,6 +25,12 @@ Policies act deterministically (argmax) unless the run was evaluated stochastica
 (``eval.deterministic: false`` in its config) or ``--stochastic`` is given; sampled actions are seeded
 per episode, so every result is reproducible.
 
+``--add-results FILE`` (repeatable) adds the agents of an earlier run's ``results.json`` to the report,
+as if they had been evaluated in this run: the file must hold the same episodes (seed, count, split,
+task) in the same env (its ``meta.env``), so the paired differences stay paired. Evaluate the slow
+baselines once, then each new policy against them (``--policy P --add-results BASELINES/results.json``).
+With no ``--policy`` or ``--baseline`` it merges the files alone.
+
 ``--video PATH`` records the first episode of the first agent. It uses gymnasium's ``RecordVideo``
 (``render_mode="rgb_array"``) when moviepy is installed; without moviepy (RecordVideo needs it) it
 falls back to an animated GIF written with imageio (or PIL), at PATH with the suffix ``.gif``.
@@ -109,11 +115,13 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--stochastic", dest="deterministic", action="store_false", default=None,
                       help="sample policy actions")
     mode.add_argument("--deterministic", dest="deterministic", action="store_true", help="argmax actions")
+    ap.add_argument("--add-results", action="append", default=[], metavar="FILE",
+                    help="results.json of an earlier run on the same episodes: its agents join the report")
     ap.add_argument("--video", default=None, help="record the first episode of the first agent here")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    if not args.policy and not args.baseline:
-        ap.error("give at least one --policy or --baseline")
+    if not args.policy and not args.baseline and not args.add_results:
+        ap.error("give at least one --policy, --baseline or --add-results")
     from vfe.config import ConfigError
 
     try:
@@ -171,11 +179,26 @@ def _main(args) -> None:
                   file=sys.stderr)
     for b in args.baseline:
         agents[b] = make_agent(b, args.seed)
-    results = evaluate_agents(agents, kwargs, args.episodes, args.seed, deterministic=deterministic,
-                              agent_kwargs=agent_kwargs)
     meta = {"task": args.task, "split": kwargs["split"], "seed": args.seed, "episodes": args.episodes,
             "features": kwargs.get("features", "vfe"), "env": kwargs, "policies": args.policy,
             "baselines": args.baseline, "deterministic": deterministic, "agent_env": agent_kwargs}
+    earlier = [_load_results(f) for f in args.add_results]
+    if earlier and not agents:  # merge only: this run's episodes are those of the first file
+        m0 = earlier[0][1]["meta"]
+        meta = {**{k: m0.get(k) for k in ("task", "split", "seed", "episodes", "features", "env")},
+                "policies": [], "baselines": [], "deterministic": m0.get("deterministic"), "agent_env": {}}
+    results = evaluate_agents(agents, kwargs, args.episodes, args.seed, deterministic=deterministic,
+                              agent_kwargs=agent_kwargs) if agents else {}
+    for path, payload in earlier:
+        _check_same_episodes(path, payload["meta"], meta)
+        for name, res in payload["results"].items():
+            if name in results:
+                sys.exit(f"evaluate.py: error: --add-results {path}: agent {name!r} is already in the report")
+            results[name] = res
+        meta.setdefault("added_results", []).append(str(path))
+        meta["agent_env"] = {**(payload["meta"].get("agent_env") or {}), **meta["agent_env"]}
+    if earlier:
+        _check_paired(results)
     if args.video:
         first = next(iter(agents.values()))
         meta["video"] = str(record_video(first, kwargs, args.seed, args.video, deterministic))
@@ -184,6 +207,57 @@ def _main(args) -> None:
     print(markdown_table(results))
     print(paired_table(paired))
     print(f"wrote {jpath} and {mpath}" + (f" and {meta['video']}" if args.video else ""))
+
+
+def _load_results(path: str):
+    """(path, payload) of an earlier run's results.json; a missing or foreign file is a one-line error."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        payload = json.loads(p.read_text())
+    except OSError as err:
+        sys.exit(f"evaluate.py: error: --add-results {path}: cannot read it ({err.strerror or err})")
+    except json.JSONDecodeError as err:
+        sys.exit(f"evaluate.py: error: --add-results {path}: not JSON ({err})")
+    if not isinstance(payload, dict) or not isinstance(payload.get("results"), dict) or "meta" not in payload:
+        sys.exit(f"evaluate.py: error: --add-results {path}: not a results.json of agents/evaluate.py "
+                 f"(expected keys 'meta' and 'results')")
+    return path, payload
+
+
+def _check_same_episodes(path, theirs: dict, ours: dict) -> None:
+    """The earlier run's seed, episode count, split and task are this run's; env keys that differ are
+    printed (observation and reward keys may: a policy plays with the inputs it was trained on)."""
+    import json
+
+    for key in ("seed", "episodes", "split", "task"):
+        if theirs.get(key) != ours.get(key):
+            sys.exit(f"evaluate.py: error: --add-results {path}: its {key} is {theirs.get(key)!r}, this run's "
+                     f"{ours.get(key)!r}; the episodes must be the same")
+    norm = lambda env: json.loads(json.dumps(env, default=str))  # noqa: E731  (tuples vs lists)
+    a, b = norm(theirs.get("env") or {}), norm(ours.get("env") or {})
+    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if diff:
+        print(f"--add-results {path}: its env differs from this run's in {diff}", file=sys.stderr)
+
+
+def _episode_keys(res: dict) -> list[tuple]:
+    """What identifies each episode an agent played: seed, target class, geodesic start distance."""
+    return [(e["seed"], e.get("target_class"), round(float(e.get("geodesic_start_distance", 0.0)), 4))
+            for e in res["episodes"]]
+
+
+def _check_paired(results: dict) -> None:
+    """Every agent played the very same episodes (same rooms, targets and starts), not only the same
+    seeds: the check that makes merged results pairable."""
+    ref_name, ref = next(iter(results.items()))
+    want = _episode_keys(ref)
+    for name, res in results.items():
+        if _episode_keys(res) != want:
+            sys.exit(f"evaluate.py: error: agent {name!r} played other episodes than {ref_name!r} (seed, target "
+                     f"class or start distance differ): its env's task keys differ; results cannot be paired")
 
 
 if __name__ == "__main__":

@@ -503,3 +503,39 @@ def test_evaluate_task_sets_every_agents_env(tmp_path, capsys):
     with pytest.raises(SystemExit) as err:
         evaluate.main(["--baseline", "random", "--task", "no_such_task", "--out", str(tmp_path / "x")])
     assert "no_such_task" in str(err.value) and "multiroom" in str(err.value)
+
+
+def test_evaluate_add_results_merges_earlier_runs_on_the_same_episodes(tmp_path, capsys):
+    """``--add-results``: baselines evaluated once join a later run's report with paired differences;
+    other seeds, or episodes that are not the same rooms, are refused in one line."""
+    import json
+
+    from agents import evaluate
+
+    common = ["--task", "small_room", "--features", "oracle", "--env", "max_steps=4", "--episodes", "2"]
+    a, b, m = tmp_path / "a", tmp_path / "b", tmp_path / "m"
+    evaluate.main(["--baseline", "random", *common, "--out", str(a)])
+    evaluate.main(["--baseline", "heuristic", *common, "--add-results", str(a / "results.json"), "--out", str(b)])
+    rep = json.loads((b / "results.json").read_text())
+    assert list(rep["results"]) == ["heuristic", "random"] and "heuristic - random" in rep["paired"]
+    assert rep["results"]["random"] == json.loads((a / "results.json").read_text())["results"]["random"]
+    assert rep["meta"]["added_results"] == [str(a / "results.json")]
+    # merge only
+    evaluate.main(["--add-results", str(b / "results.json"), "--out", str(m)])
+    assert list(json.loads((m / "results.json").read_text())["results"]) == ["heuristic", "random"]
+    # refused: another seed; the same agent twice; episodes that differ; a file that is not a report
+    with pytest.raises(SystemExit, match="its seed is 0, this run's 5"):
+        evaluate.main(["--baseline", "heuristic", *common, "--seed", "5", "--add-results", str(a / "results.json"),
+                       "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="'random' is already in the report"):
+        evaluate.main(["--baseline", "random", *common, "--add-results", str(a / "results.json"),
+                       "--out", str(tmp_path / "x")])
+    bad = json.loads((a / "results.json").read_text())
+    bad["results"]["random"]["episodes"][1]["geodesic_start_distance"] += 1.0
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    with pytest.raises(SystemExit, match="played other episodes"):
+        evaluate.main(["--baseline", "heuristic", *common, "--add-results", str(tmp_path / "bad.json"),
+                       "--out", str(tmp_path / "x")])
+    (tmp_path / "junk.json").write_text("[1, 2]")
+    with pytest.raises(SystemExit, match="not a results.json"):
+        evaluate.main(["--add-results", str(tmp_path / "junk.json"), "--out", str(tmp_path / "x")])
