@@ -234,16 +234,23 @@ def test_parse_scale_and_footprint_diameter():
 
 
 # -- sampling density: sub-pixel back-projection of sparse views ----------------------------------
+def _render_once(renderer, placed: list, cam: Camera, pose: np.ndarray):
+    """Depth, segmentation and body ids of the (mesh, position) pairs ``placed``, rendered once."""
+    bodies = [renderer.add(mesh, position=pos) for mesh, pos in placed]
+    try:
+        depth, seg = renderer.render(cam, pose)
+    finally:
+        for b in bodies:
+            renderer.remove(b)
+    return depth, seg, bodies
+
+
 def test_subpixel_backprojection_factor_one_is_backproject(renderer):
     from vfe.camera import backproject_subpixel
 
-    body = renderer.add(_chair_like())
-    try:
-        cam = Camera(48, 40, 60.0)
-        pose = look_at([1.8, 0.6, 1.0], [0.0, 0.0, 0.4])
-        depth, seg = renderer.render(cam, pose)
-    finally:
-        renderer.remove(body)
+    cam = Camera(48, 40, 60.0)
+    pose = look_at([1.8, 0.6, 1.0], [0.0, 0.0, 0.4])
+    depth, seg, (body,) = _render_once(renderer, [(_chair_like(), (0.0, 0.0, 0.0))], cam, pose)
     a = backproject(depth, cam, pose, seg == body)
     b = backproject_subpixel(depth, cam, pose, seg == body, factor=1)
     assert a.shape == b.shape and np.allclose(a, b)
@@ -260,17 +267,10 @@ def test_subpixel_points_stay_on_the_surface_and_do_not_bridge_depth_edges(rende
     point in the gap between the two depths), and they fill each face's pixels evenly."""
     from vfe.camera import backproject_subpixel
 
-    near = trimesh.creation.box((0.2, 0.4, 0.4))
-    far = trimesh.creation.box((0.2, 0.4, 0.4))
-    b1 = renderer.add(near, position=(0.0, 0.2, 0.5))
-    b2 = renderer.add(far, position=(-0.6, -0.2, 0.5))
-    try:
-        cam = Camera(24, 24, 60.0)
-        pose = look_at([2.0, 0.0, 0.5], [0.0, 0.0, 0.5])
-        depth, seg = renderer.render(cam, pose)
-    finally:
-        renderer.remove(b1)
-        renderer.remove(b2)
+    box = trimesh.creation.box((0.2, 0.4, 0.4))
+    cam = Camera(24, 24, 60.0)
+    pose = look_at([2.0, 0.0, 0.5], [0.0, 0.0, 0.5])
+    depth, seg, (b1, b2) = _render_once(renderer, [(box, (0.0, 0.2, 0.5)), (box, (-0.6, -0.2, 0.5))], cam, pose)
     mask = (seg == b1) | (seg == b2)
     pts = backproject_subpixel(depth, cam, pose, mask, factor=4)
     x = pts[:, 0]

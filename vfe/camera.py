@@ -136,10 +136,9 @@ def pose_from_xyz_yaw_pitch(position, yaw: float, pitch: float = 0.0) -> np.ndar
     return look_at(position, np.asarray(position, dtype=np.float64) + fwd)
 
 
-def backproject(depth: np.ndarray, camera: Camera, world_from_camera: np.ndarray, mask=None) -> np.ndarray:
-    """Pixels of ``depth`` (H, W) where ``mask`` is true and depth is finite and inside
-    (near, far) -> (n, 3) world points."""
-    depth = np.asarray(depth)
+def _valid_pixels(depth: np.ndarray, camera: Camera, mask=None) -> np.ndarray:
+    """(H, W) bool: pixels of ``mask`` (all when None) with finite depth inside (near, far); the depth
+    image and mask are checked against the camera's size."""
     if depth.shape != (camera.height, camera.width):
         raise ValueError(f"depth image has shape {depth.shape}, expected (height, width) = "
                          f"({camera.height}, {camera.width}) of the camera")
@@ -149,6 +148,14 @@ def backproject(depth: np.ndarray, camera: Camera, world_from_camera: np.ndarray
         if mask.shape != depth.shape:
             raise ValueError(f"mask has shape {mask.shape}, expected the depth image's {depth.shape}")
         valid &= mask
+    return valid
+
+
+def backproject(depth: np.ndarray, camera: Camera, world_from_camera: np.ndarray, mask=None) -> np.ndarray:
+    """Pixels of ``depth`` (H, W) where ``mask`` is true and depth is finite and inside
+    (near, far) -> (n, 3) world points."""
+    depth = np.asarray(depth)
+    valid = _valid_pixels(depth, camera, mask)
     rows, cols = np.nonzero(valid)
     z = depth[rows, cols].astype(np.float64)
     ox, oy = camera.pixel_offset
@@ -178,15 +185,7 @@ def backproject_subpixel(depth: np.ndarray, camera: Camera, world_from_camera: n
     if not (math.isfinite(max_jump) and max_jump > 0):
         raise ValueError(f"max_jump must be a finite number > 0 (pixel footprints), got {max_jump!r}")
     depth = np.asarray(depth)
-    if depth.shape != (camera.height, camera.width):
-        raise ValueError(f"depth image has shape {depth.shape}, expected (height, width) = "
-                         f"({camera.height}, {camera.width}) of the camera")
-    valid = np.isfinite(depth) & (depth > camera.near) & (depth < camera.far)
-    if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != depth.shape:
-            raise ValueError(f"mask has shape {mask.shape}, expected the depth image's {depth.shape}")
-        valid &= mask
+    valid = _valid_pixels(depth, camera, mask)
     pose = np.asarray(world_from_camera, dtype=np.float64)
     if pose.shape != (4, 4):
         raise ValueError(f"world_from_camera has shape {pose.shape}, expected (4, 4)")
