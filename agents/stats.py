@@ -111,3 +111,69 @@ def paired_differences(results: dict, reference: str | None = None, level: float
             row[m] = {"mean": mean, "ci_low": lo, "ci_high": hi, "p_value": p}
         out[f"{ref} - {name}"] = row
     return out
+
+
+# -- across training runs: rliable's aggregates --------------------------------------------------
+# The interquartile mean and the stratified bootstrap of Agarwal et al. (2021), "Deep RL at the edge
+# of the statistical precipice", as its library rliable computes them (rliable.metrics.aggregate_iqm
+# = scipy.stats.trim_mean(x, 0.25) over all runs × tasks; rliable.library.StratifiedBootstrap
+# resamples the runs of each task independently; percentile intervals). Written here on NumPy/SciPy
+# because rliable 1.2.0 pins arch < 8, and arch 7.2 no longer imports with pandas 3 (measured here:
+# TypeError in arch.univariate.base, pandas 3.1.2), so it cannot be installed beside this stack.
+# The "tasks" are the evaluation episodes: every run plays the same seeded episodes.
+def _check_scores(scores, name: str = "scores") -> np.ndarray:
+    x = np.asarray(scores, dtype=np.float64)
+    if x.ndim != 2 or x.shape[0] < 1 or x.shape[1] < 1:
+        raise ValueError(f"{name} must be a (runs, episodes) array, got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError(f"{name} holds non-finite values")
+    return x
+
+
+def iqm(scores) -> float:
+    """Interquartile mean of all run × episode scores (rliable.metrics.aggregate_iqm)."""
+    from scipy import stats
+
+    return float(stats.trim_mean(_check_scores(scores).ravel(), 0.25))
+
+
+def _stratified_resamples(x: np.ndarray, rng: np.random.Generator, reps: int) -> np.ndarray:
+    """(reps, runs, episodes): each episode's runs drawn with replacement, independently per episode."""
+    n_runs, n_eps = x.shape
+    idx = rng.integers(0, n_runs, size=(reps, n_runs, n_eps))
+    return x[idx, np.arange(n_eps)[None, None, :]]
+
+
+def aggregate_across_runs(scores, reps: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
+    """IQM and mean of a (runs, episodes) score matrix, each with its stratified-bootstrap percentile
+    interval: ``{"iqm": {"mean", "ci_low", "ci_high"}, "mean": {...}, "runs": R, "episodes": E}``."""
+    from scipy import stats
+
+    x = _check_scores(scores)
+    boot = _stratified_resamples(x, np.random.default_rng(seed), reps).reshape(reps, -1)
+    q = [100 * (1 - level) / 2, 100 * (1 + level) / 2]
+    out = {"runs": int(x.shape[0]), "episodes": int(x.shape[1])}
+    for name, point, dist in (("iqm", iqm(x), stats.trim_mean(boot, 0.25, axis=1)),
+                              ("mean", float(x.mean()), boot.mean(axis=1))):
+        lo, hi = np.percentile(dist, q)
+        out[name] = {"mean": point, "ci_low": float(lo), "ci_high": float(hi)}
+    return out
+
+
+def probability_of_improvement(scores_x, scores_y, reps: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
+    """P(X > Y) of rliable.metrics.probability_of_improvement: per episode, the Mann–Whitney
+    probability that a run of X scores above a run of Y (ties count ½), averaged over episodes; with
+    its stratified-bootstrap percentile interval (X's and Y's runs resampled independently)."""
+    x, y = _check_scores(scores_x, "scores_x"), _check_scores(scores_y, "scores_y")
+    if x.shape[1] != y.shape[1]:
+        raise ValueError(f"X and Y must score the same episodes, got {x.shape[1]} and {y.shape[1]}")
+
+    def p_improve(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # (..., runs, episodes) -> (...)
+        gt = (a[..., :, None, :] > b[..., None, :, :]).mean(axis=(-3, -2))
+        eq = (a[..., :, None, :] == b[..., None, :, :]).mean(axis=(-3, -2))
+        return (gt + 0.5 * eq).mean(axis=-1)
+
+    rng = np.random.default_rng(seed)
+    dist = p_improve(_stratified_resamples(x, rng, reps), _stratified_resamples(y, rng, reps))
+    lo, hi = np.percentile(dist, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
+    return {"mean": float(p_improve(x, y)), "ci_low": float(lo), "ci_high": float(hi)}

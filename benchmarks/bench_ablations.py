@@ -15,7 +15,11 @@ success, Student-t for the others) and the per-seed success rates with their acr
 ``landmark_target``, so it can only explore with ``geometry``). Because every run plays the same
 episodes, it also reports the paired differences ``ppo (vfe)`` − every other row
 (``agents.stats.paired_differences``) and the fraction of the oracle − geometry gap in success and
-SPL that vfe closes. Writes ``OUT/ablations.json`` and ``OUT/ablations.md``. Slow (minutes per run):
+SPL that vfe closes. Across training runs it reports, per features mode and for success and SPL, the
+interquartile mean (IQM) and the mean of the runs × episodes score matrix with stratified-bootstrap
+95 % intervals, and the probability that vfe improves on geometry and on oracle (the aggregates of
+rliable, :func:`agents.stats.aggregate_across_runs` / :func:`~agents.stats.probability_of_improvement`).
+Writes ``OUT/ablations.json`` and ``OUT/ablations.md``. Slow (minutes per run):
 not run in CI.
 """
 
@@ -29,7 +33,14 @@ from pathlib import Path
 
 from agents.report import markdown_table, paired_table
 from agents.rollout import env_kwargs, evaluate_agents, load_policy, make_agent
-from agents.stats import CI_DESCRIPTION, confidence_interval, paired_differences, summarise
+from agents.stats import (
+    CI_DESCRIPTION,
+    aggregate_across_runs,
+    confidence_interval,
+    paired_differences,
+    probability_of_improvement,
+    summarise,
+)
 from agents.train_ppo import DEFAULT_CONFIG, load_config, train
 from vfe.fileio import atomic_write_text
 
@@ -91,7 +102,7 @@ def main(argv=None):
     if reuse and len(args.seeds) != 1:
         ap.error("--reuse needs a single --seeds value")
     out = Path(args.out)
-    rows, runs = {}, {}
+    rows, runs, run_scores = {}, {}, {}
     t_start = time.perf_counter()
     for feat in args.features:
         pooled, per_seed = [], []
@@ -121,6 +132,8 @@ def main(argv=None):
                                  args.eval_seed, deterministic=det)
             eps = next(iter(ev.values()))["episodes"]
             pooled += eps
+            for m in ("success", "spl"):
+                run_scores.setdefault(m, {}).setdefault(feat, []).append([float(e[m]) for e in eps])
             s = summarise(eps)
             per_seed.append(s["success"]["mean"])
             runs[f"{feat}/seed{seed}"] = {"summary": s, "train": res["summary"],
@@ -151,7 +164,9 @@ def main(argv=None):
                 span = paired[geo][m]["mean"] - paired[orc][m]["mean"]  # oracle − geometry
                 gap[m] = {"oracle_minus_geometry": span,
                           "fraction_closed_by_vfe": paired[geo][m]["mean"] / span if span > 0 else None}
-    payload = {"meta": meta, "runs": runs, "paired": paired, "gap_closed": gap,
+    across, improve = across_runs(run_scores)
+    payload = {"meta": meta, "runs": runs, "paired": paired, "gap_closed": gap, "across_runs": across,
+               "probability_of_improvement": improve,
                "results": {k: {kk: vv for kk, vv in v.items() if kk != "episodes"} for k, v in rows.items()}}
     atomic_write_text(out / "ablations.json", json.dumps(payload, indent=2))
     seeds_md = "\n".join(f"- {k}: success per seed {v['success_across_seeds']['per_seed']} -> "
@@ -169,8 +184,39 @@ def main(argv=None):
         frac = g["fraction_closed_by_vfe"]
         md += (f"\n{m}: oracle − geometry = {g['oracle_minus_geometry']:+.3f}; fraction of it closed by vfe: "
                + ("n/a (oracle not above geometry)" if frac is None else f"{frac:.2f}") + "\n")
+    md += across_runs_markdown(across, improve)
     atomic_write_text(out / "ablations.md", md)
     print(json.dumps(payload["results"], indent=2))
+
+
+def across_runs(run_scores: dict) -> tuple[dict, dict]:
+    """{metric: {features: [per-run episode scores]}} -> (IQM / mean with stratified-bootstrap intervals
+    per metric and features mode, P(vfe > other) per metric)."""
+    across, improve = {}, {}
+    for m, by_feat in run_scores.items():
+        across[m] = {f: aggregate_across_runs(v) for f, v in by_feat.items()}
+        if "vfe" in by_feat:
+            for other in by_feat:
+                if other != "vfe":
+                    improve.setdefault(f"vfe > {other}", {})[m] = probability_of_improvement(by_feat["vfe"],
+                                                                                           by_feat[other])
+    return across, improve
+
+
+def across_runs_markdown(across: dict, improve: dict) -> str:
+    if not across:
+        return ""
+    fmt = lambda d: f"{d['mean']:.3f} [{d['ci_low']:.3f}, {d['ci_high']:.3f}]"  # noqa: E731
+    md = ("\nAcross training runs (rliable's aggregates over runs × episodes; stratified-bootstrap 95 % "
+          "intervals):\n\n| features | runs | success IQM | success mean | SPL IQM | SPL mean |\n"
+          "|---|---|---|---|---|---|\n")
+    for f in across.get("success", {}):
+        s, p = across["success"][f], across.get("spl", {}).get(f)
+        md += (f"| {f} | {s['runs']} | {fmt(s['iqm'])} | {fmt(s['mean'])} | "
+               + (f"{fmt(p['iqm'])} | {fmt(p['mean'])} |" if p else "| |") + "\n")
+    for pair, by_m in improve.items():
+        md += f"\nP({pair}): " + ", ".join(f"{m} {fmt(v)}" for m, v in by_m.items()) + "\n"
+    return md
 
 
 if __name__ == "__main__":

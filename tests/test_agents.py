@@ -539,3 +539,29 @@ def test_evaluate_add_results_merges_earlier_runs_on_the_same_episodes(tmp_path,
     (tmp_path / "junk.json").write_text("[1, 2]")
     with pytest.raises(SystemExit, match="not a results.json"):
         evaluate.main(["--add-results", str(tmp_path / "junk.json"), "--out", str(tmp_path / "x")])
+
+
+def test_across_run_aggregates_iqm_stratified_bootstrap_and_probability_of_improvement():
+    """rliable's aggregates (agents.stats): IQM = 25 %-trimmed mean over runs × episodes; the bootstrap
+    resamples runs within each episode (identical runs -> a zero-width interval, which an i.i.d.
+    bootstrap over all cells would not give); P(X > Y) by Mann–Whitney with ties at ½."""
+    from agents.stats import aggregate_across_runs, iqm, probability_of_improvement
+
+    assert iqm(np.arange(1, 9).reshape(2, 4)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
+    same_runs = np.tile(np.random.default_rng(0).random(30), (3, 1))
+    agg = aggregate_across_runs(same_runs, reps=500, seed=1)
+    assert agg["runs"] == 3 and agg["episodes"] == 30
+    for k in ("iqm", "mean"):
+        assert agg[k]["ci_low"] == pytest.approx(agg[k]["mean"]) == pytest.approx(agg[k]["ci_high"])
+    x = np.random.default_rng(2).random((4, 50))
+    a, b = aggregate_across_runs(x, reps=500, seed=3), aggregate_across_runs(x, reps=500, seed=3)
+    assert a == b and a["mean"]["ci_low"] < a["mean"]["mean"] < a["mean"]["ci_high"]
+    assert a["mean"]["mean"] == pytest.approx(x.mean()) and a["iqm"]["ci_low"] < a["iqm"]["ci_high"]
+    assert probability_of_improvement([[1.0], [0.0]], [[0.0], [0.0]], reps=200)["mean"] == pytest.approx(0.75)
+    p = probability_of_improvement(x + 2.0, x, reps=200)
+    assert p["mean"] == p["ci_low"] == p["ci_high"] == 1.0
+    assert probability_of_improvement(x, x, reps=200)["mean"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="same episodes"):
+        probability_of_improvement(x, x[:, :10])
+    with pytest.raises(ValueError, match=r"\(runs, episodes\)"):
+        aggregate_across_runs(np.zeros(5))
