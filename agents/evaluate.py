@@ -184,19 +184,29 @@ def _main(args) -> None:
             "baselines": args.baseline, "deterministic": deterministic, "agent_env": agent_kwargs}
     earlier = [_load_results(f) for f in args.add_results]
     if earlier and not agents:  # merge only: this run's episodes are those of the first file
+        if args.video:
+            sys.exit("evaluate.py: error: --video needs an agent to play (a --policy or --baseline)")
         m0 = earlier[0][1]["meta"]
         meta = {**{k: m0.get(k) for k in ("task", "split", "seed", "episodes", "features", "env")},
                 "policies": [], "baselines": [], "deterministic": m0.get("deterministic"), "agent_env": {}}
+    names = set(agents)
+    for path, payload in earlier:  # checked before the (slow) evaluation
+        _check_same_episodes(path, payload["meta"], meta)
+        for name in payload["results"]:
+            if name in names:
+                sys.exit(f"evaluate.py: error: --add-results {path}: agent {name!r} is already in the report")
+            names.add(name)
     results = evaluate_agents(agents, kwargs, args.episodes, args.seed, deterministic=deterministic,
                               agent_kwargs=agent_kwargs) if agents else {}
     for path, payload in earlier:
-        _check_same_episodes(path, payload["meta"], meta)
+        theirs = payload["meta"]
         for name, res in payload["results"].items():
-            if name in results:
-                sys.exit(f"evaluate.py: error: --add-results {path}: agent {name!r} is already in the report")
             results[name] = res
+            # the env each added agent played in: its own, else its file's (when that is not this run's)
+            env = (theirs.get("agent_env") or {}).get(name) or theirs.get("env")
+            if env is not None and _json_norm(env) != _json_norm(meta["env"]):
+                meta["agent_env"][name] = env
         meta.setdefault("added_results", []).append(str(path))
-        meta["agent_env"] = {**(payload["meta"].get("agent_env") or {}), **meta["agent_env"]}
     if earlier:
         _check_paired(results)
     if args.video:
@@ -227,17 +237,22 @@ def _load_results(path: str):
     return path, payload
 
 
+def _json_norm(obj):
+    """``obj`` as it reads back from JSON (tuples become lists), for comparing env kwargs with a file's."""
+    import json
+
+    return json.loads(json.dumps(obj, default=str))
+
+
 def _check_same_episodes(path, theirs: dict, ours: dict) -> None:
     """The earlier run's seed, episode count, split and task are this run's; env keys that differ are
     printed (observation and reward keys may: a policy plays with the inputs it was trained on)."""
-    import json
 
     for key in ("seed", "episodes", "split", "task"):
         if theirs.get(key) != ours.get(key):
             sys.exit(f"evaluate.py: error: --add-results {path}: its {key} is {theirs.get(key)!r}, this run's "
                      f"{ours.get(key)!r}; the episodes must be the same")
-    norm = lambda env: json.loads(json.dumps(env, default=str))  # noqa: E731  (tuples vs lists)
-    a, b = norm(theirs.get("env") or {}), norm(ours.get("env") or {})
+    a, b = _json_norm(theirs.get("env") or {}), _json_norm(ours.get("env") or {})
     diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     if diff:
         print(f"--add-results {path}: its env differs from this run's in {diff}", file=sys.stderr)

@@ -253,6 +253,8 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     # each env in Monitor (info["episode"] at episode ends), so no VecMonitor on top (it would only
     # overwrite the same statistics).
     train_kw = env_kwargs(cfg["env"], split="train")
+    if int((cfg.get("bc") or {}).get("episodes", 0)) > 0 and not resume:
+        make_teacher(cfg["bc"], cfg, train_kw)  # a bad teacher fails here, before any env process starts
     vec_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
     vec_kwargs = {"start_method": "spawn"} if n_envs > 1 else None
     venv = make_vec_env(ENV_ENTRY, n_envs=n_envs, seed=seed, env_kwargs=train_kw, vec_env_cls=vec_cls,

@@ -194,6 +194,8 @@ def across_runs(run_scores: dict) -> tuple[dict, dict]:
     per metric and features mode, P(vfe > other) per metric)."""
     across, improve = {}, {}
     for m, by_feat in run_scores.items():
+        if any(len(v) < 2 for v in by_feat.values()):  # one run: a bootstrap over runs has nothing to draw
+            continue
         across[m] = {f: aggregate_across_runs(v) for f, v in by_feat.items()}
         if "vfe" in by_feat:
             for other in by_feat:
@@ -205,7 +207,7 @@ def across_runs(run_scores: dict) -> tuple[dict, dict]:
 
 def across_runs_markdown(across: dict, improve: dict) -> str:
     if not across:
-        return ""
+        return "\nAcross training runs: n/a (the IQM and its bootstrap need at least 2 runs per features mode).\n"
     fmt = lambda d: f"{d['mean']:.3f} [{d['ci_low']:.3f}, {d['ci_high']:.3f}]"  # noqa: E731
     md = ("\nAcross training runs (rliable's aggregates over runs × episodes; stratified-bootstrap 95 % "
           "intervals):\n\n| features | runs | success IQM | success mean | SPL IQM | SPL mean |\n"

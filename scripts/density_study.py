@@ -82,7 +82,8 @@ def main(argv=None) -> int:
 
     enc = load_encoder(args.checkpoint)
     classes = list(enc.classes)
-    cfg = BuildConfig()
+    built = {k: v for k, v in (ds.meta.get("build_config") or {}).items() if k in BuildConfig.__dataclass_fields__}
+    cfg = BuildConfig(**built)  # the dataset's own viewpoints, camera and distance
     variants = [None, *args.spacing]
     grids: dict[tuple, list] = {}
     spacing: dict[int, list[float]] = {s: [] for s in args.sizes}

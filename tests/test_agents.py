@@ -536,6 +536,9 @@ def test_evaluate_add_results_merges_earlier_runs_on_the_same_episodes(tmp_path,
     with pytest.raises(SystemExit, match="played other episodes"):
         evaluate.main(["--baseline", "heuristic", *common, "--add-results", str(tmp_path / "bad.json"),
                        "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="--video needs an agent"):
+        evaluate.main(["--add-results", str(a / "results.json"), "--video", str(tmp_path / "v.gif"),
+                       "--out", str(tmp_path / "x")])
     (tmp_path / "junk.json").write_text("[1, 2]")
     with pytest.raises(SystemExit, match="not a results.json"):
         evaluate.main(["--add-results", str(tmp_path / "junk.json"), "--out", str(tmp_path / "x")])

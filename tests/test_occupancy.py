@@ -48,6 +48,16 @@ def test_egocentric_pools_a_thin_wall_and_leaves_outside_unknown():
     assert not e[:, :, 0].any() and not e[:, 0, :].any()
 
 
+def test_points_outside_the_grid_are_dropped_not_piled_on_its_border():
+    m = OccupancyMapper(cell=0.1, extent=2.0)
+    mem = m.new_memory()
+    m.mark_robot(np.array([9.0, 0.0, 0.0]), mem)  # far outside the ±2 m grid
+    m.mark_blocked(np.array([9.0, 0.0, 0.0]), mem)
+    assert not any(mem[k].any() for k in ("occ", "free", "trail"))
+    m.mark_robot(np.array([0.0, 0.0, 0.0]), mem)
+    assert mem["trail"].sum() > 0 and not mem["trail"][[0, -1]].any() and not mem["trail"][:, [0, -1]].any()
+
+
 def test_mapper_rejects_bad_arguments():
     with pytest.raises(ValueError, match="cell"):
         OccupancyMapper(cell=0.0)

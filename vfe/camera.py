@@ -212,7 +212,8 @@ def backproject_subpixel(depth: np.ndarray, camera: Camera, world_from_camera: n
         w = np.where(ok, w, 0.0)
         num += w * dn
         den += w
-    # the pixel itself is always one of the four corners, with weight >= 1/2, so den > 0
+    # the pixel itself is always one of the four corners (valid, and within its own jump), with weight
+    # (1 - |dr|)(1 - |dc|) > 1/4, so den > 0
     z = (num / den).ravel()
     ox, oy = camera.pixel_offset
     x = (c.ravel() + ox - camera.cx) / camera.fx * z

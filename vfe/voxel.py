@@ -299,7 +299,8 @@ def subpixel_factor(points: np.ndarray, camera: Camera, world_from_camera: np.nd
     (1: dense enough already, or ``max_pixel_spacing`` None); at most :data:`MAX_SUBPIXEL_FACTOR`."""
     if max_pixel_spacing is None:
         return 1
-    if not (isinstance(max_pixel_spacing, (int, float)) and math.isfinite(max_pixel_spacing) and max_pixel_spacing > 0):
+    if isinstance(max_pixel_spacing, (bool, np.bool_)) or not isinstance(max_pixel_spacing, (int, float, np.number)) \
+            or not (math.isfinite(max_pixel_spacing) and max_pixel_spacing > 0):
         raise ValueError(f"max_pixel_spacing must be a number > 0 (voxels) or None, got {max_pixel_spacing!r}")
     spacing = pixel_spacing(points, camera, world_from_camera, voxel_size)
     if spacing <= max_pixel_spacing:

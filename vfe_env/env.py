@@ -420,9 +420,10 @@ class VFEObjectSearchEnv(gym.Env):
                              sensor_range=cfg.mapper.sensor_range or cfg.robot.depth_max,
                              sensor_fov=cfg.mapper.sensor_fov or math.radians(self.camera.fov_x))
         self.mapper = SemanticEMMapper(mapper_cfg)
-        # the map memory: cells of 0.1 m (the frontier baseline's), pooled into map_cell m cells
-        self.occupancy = OccupancyMapper(cfg.robot, cell=min(0.1, cfg.map_cell), extent=max(cfg.room_size) + 1.0) \
-            if cfg.include_map else None
+        # the map memory: cells of 0.1 m (the frontier baseline's), pooled into map_cell m cells; it lives
+        # in the start frame, whose yaw is arbitrary, so it spans the room's diagonal in every direction
+        self.occupancy = OccupancyMapper(cfg.robot, cell=min(0.1, cfg.map_cell),
+                                         extent=math.hypot(*cfg.room_size) + 1.0) if cfg.include_map else None
         self._occ = None
 
         self.client = None
@@ -733,13 +734,14 @@ class VFEObjectSearchEnv(gym.Env):
             terms["reward_success"] = cfg.success_reward
         truncated = self._steps >= cfg.max_steps  # as gymnasium's TimeLimit: also on a terminating step
         reward = float(sum(terms.values()))
+        info = self._info(terms, collided, done=terminated or truncated)
+        self._last_action, self._collided = action, collided
+        obs = self._observation()
         self.timings["total"] = time.perf_counter() - t0
         # per-stage wall times live in ``env.unwrapped.timings`` (not in info: info must be deterministic)
         self.timings["rest"] = self.timings["total"] - sum(
             self.timings.get(k, 0.0) for k in ("render", "voxelize", "encode", "associate", "map"))
-        info = self._info(terms, collided, done=terminated or truncated)
-        self._last_action, self._collided = action, collided
-        return self._observation(), reward, terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
     # -- perception and mapping ------------------------------------------------------------------------
     def _perceive(self, odom: np.ndarray, blocked: bool = False) -> None:
@@ -817,7 +819,9 @@ class VFEObjectSearchEnv(gym.Env):
         if cfg.include_depth:
             obs["depth"] = self._depth_small()[None]
         if cfg.include_map:
+            t0 = time.perf_counter()
             obs["map"] = self.occupancy.egocentric(self._occ, np.asarray(pose, float), cfg.map_size, cfg.map_cell)
+            self.timings["map"] = self.timings.get("map", 0.0) + time.perf_counter() - t0
         return obs
 
     def _info(self, reward_terms: dict, collided: bool, done: bool = False) -> dict:

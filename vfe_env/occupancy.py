@@ -68,7 +68,14 @@ class OccupancyMapper:
         return {"occ": z(), "free": z(), "visited": z(), "trail": z()}
 
     def to_cell(self, xy: np.ndarray) -> np.ndarray:
+        """Cell indices of points (..., 2), clipped to the grid (for planning from a pose)."""
         return np.clip(np.floor((np.asarray(xy) - self.origin) / self.cell).astype(int), 0, self.n - 1)
+
+    def _cells_inside(self, xy: np.ndarray) -> np.ndarray:
+        """Cell indices (n, 2) of the points (n, 2) that fall inside the grid; the others are dropped
+        (clipping them would pile them up on the border as false walls)."""
+        ij = np.floor((np.asarray(xy).reshape(-1, 2) - self.origin) / self.cell).astype(int)
+        return ij[np.all((ij >= 0) & (ij < self.n), axis=1)]
 
     def to_xy(self, ij: np.ndarray) -> np.ndarray:
         return (np.asarray(ij) + 0.5) * self.cell + self.origin
@@ -107,16 +114,19 @@ class OccupancyMapper:
                 t = steps[None, :] / np.maximum(dd[:, None], 1e-9)
                 ok = t <= 1.0
                 samples = np.asarray(pose[:2]) + rr[:, None, :] * t[..., None]
-                ij = self.to_cell(samples[ok])
+                ij = self._cells_inside(samples[ok])
                 mem["free"][ij[:, 0], ij[:, 1]] = True
         if obst.any():
-            ij = self.to_cell(world[obst, :2])
+            ij = self._cells_inside(world[obst, :2])
             mem["occ"][ij[:, 0], ij[:, 1]] = True
 
     def mark_robot(self, pose: np.ndarray, mem: dict) -> None:
-        """The cells under the robot's disc are free (it stands there) and on its trail."""
-        i, j = self.to_cell(pose[:2])
+        """The cells under the robot's disc are free (it stands there) and on its trail (nothing
+        outside the grid)."""
+        i, j = np.floor((np.asarray(pose[:2], float) - self.origin) / self.cell).astype(int)
         r = max(1, int(self.robot.radius / self.cell))
+        if not (-r <= i < self.n + r and -r <= j < self.n + r):
+            return
         sl = (slice(max(0, i - r), i + r + 1), slice(max(0, j - r), j + r + 1))
         mem["occ"][sl] = False
         mem["free"][sl] = True
@@ -129,9 +139,9 @@ class OccupancyMapper:
             for off in (-0.1, 0.0, 0.1):
                 px = x + d * math.cos(yaw) - off * math.sin(yaw)
                 py = y + d * math.sin(yaw) + off * math.cos(yaw)
-                i, j = self.to_cell([px, py])
-                mem["occ"][i, j] = True
-                mem["free"][i, j] = False
+                for i, j in self._cells_inside(np.array([px, py])):
+                    mem["occ"][i, j] = True
+                    mem["free"][i, j] = False
 
     def update(self, mem: dict, depth: np.ndarray, pose: np.ndarray, blocked: bool) -> None:
         """One step of mapping: the blocked move (if any), the depth image, the robot's cells."""
