@@ -148,7 +148,7 @@ def _with_task(run_env: dict | None, task_env: dict | None, policy: str | None) 
     if task_env is None:
         return run_env
     run_env = dict(run_env or {})
-    changed = sorted(k for k, v in task_env.items() if k in run_env and run_env[k] != v)
+    changed = sorted(k for k, v in task_env.items() if k in run_env and _json_norm(run_env[k]) != _json_norm(v))
     if policy is not None and changed:
         print(f"{policy}: --task replaces its run's env keys {changed}", file=sys.stderr)
     return {**run_env, **task_env}
