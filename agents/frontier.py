@@ -67,9 +67,6 @@ class FrontierAgent:
         self.robot = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         self.mapper = OccupancyMapper(self.robot, cell=cell, extent=extent, floor_height=floor_height,
                                       obstacle_height=obstacle_height, free_range=free_range)
-        self.cell = self.mapper.cell
-        self.n = self.mapper.n
-        self.origin = self.mapper.origin
         self.belief_threshold = belief_threshold
         self.stop_distance = stop_distance
         self.blocked_stop_distance = blocked_stop_distance
@@ -81,6 +78,11 @@ class FrontierAgent:
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self._memory: list[dict] = []
+
+    # the grid's geometry is the mapper's (one source of truth)
+    cell = property(lambda self: self.mapper.cell)
+    n = property(lambda self: self.mapper.n)
+    origin = property(lambda self: self.mapper.origin)
 
     # -- SB3-style interface -------------------------------------------------------------------------
     def reset(self, seed: int | None = None):

@@ -24,10 +24,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import binomtest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from agents.stats import proportion_interval  # noqa: E402
 from vfe.api import load_encoder  # noqa: E402
 from vfe.camera import Camera, backproject  # noqa: E402
 from vfe.data import BuildConfig, view_poses  # noqa: E402
@@ -37,12 +37,6 @@ from vfe.meshes.modelnet import modelnet_items  # noqa: E402
 from vfe.render import DepthRenderer  # noqa: E402
 from vfe.splits import split_indices  # noqa: E402
 from vfe.voxel import EmptyViewError, pixel_spacing, single_view  # noqa: E402
-
-
-def wilson(k: int, n: int) -> list[float]:
-    """95 % Wilson score interval of k successes in n (scipy's binomtest, as agents/stats.py)."""
-    ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
-    return [round(float(ci.low), 4), round(float(ci.high), 4)]
 
 
 def main(argv=None) -> int:
@@ -125,9 +119,9 @@ def main(argv=None) -> int:
                 continue
             g = np.stack([a for a, _ in lst])
             y = np.array([b for _, b in lst])
-            k = int((enc.classify(g) == y).sum())
+            acc, lo, hi = proportion_interval((enc.classify(g) == y).astype(float))  # Wilson, as agents/evaluate.py
             row["plain" if v is None else f"subpixel_{v:g}"] = {
-                "accuracy": round(k / len(y), 4), "ci95": wilson(k, len(y)), "views": len(y),
+                "accuracy": round(acc, 4), "ci95": [round(lo, 4), round(hi, 4)], "views": len(y),
                 "occupied_mean": round(float(g.reshape(len(g), -1).sum(1).mean()), 1)}
         out["sizes"][str(size)] = row
     text = json.dumps(out, indent=2)

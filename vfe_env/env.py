@@ -753,6 +753,8 @@ class VFEObjectSearchEnv(gym.Env):
             noise = self.np_random.standard_normal(depth.shape)
             depth = depth * (1.0 + cfg.robot.depth_noise * noise).astype(np.float32)
         self._depth = depth
+        # the downsampled depth, once per step: the depth observation and the map memory both read it
+        self._depth_obs = self._depth_small() if (cfg.include_depth or cfg.include_map) else None
         t1 = time.perf_counter()
         bodies = [o.body for o in self.room.objects]
         true_class = {o.body: o.class_id for o in self.room.objects}
@@ -766,17 +768,18 @@ class VFEObjectSearchEnv(gym.Env):
         self.timings.update(render=t1 - t0, voxelize=self.perception.timings["voxelize"],
                             encode=self.perception.timings["encode"], associate=t3 - t2)
         if self.occupancy is not None:  # the map memory, from what the agent could know: depth, pose estimate
-            self.occupancy.update(self._occ, self._depth_small(), np.asarray(self.mapper.pose, float), blocked)
+            self.occupancy.update(self._occ, self._depth_obs, np.asarray(self.mapper.pose, float), blocked)
             self.timings["map"] = time.perf_counter() - t3
 
     def _depth_small(self) -> np.ndarray:
         """(h, w) depth / depth_max of the camera image, nearest-pixel downsampled to depth_obs_size."""
         cfg = self.cfg
         h, w = cfg.depth_obs_size
-        dep = np.where(np.isfinite(self._depth), self._depth, cfg.robot.depth_max) / cfg.robot.depth_max
-        rows = (np.arange(h) + 0.5) * dep.shape[0] / h
-        cols = (np.arange(w) + 0.5) * dep.shape[1] / w
-        return dep[rows.astype(int)][:, cols.astype(int)].astype(np.float32).clip(0, 1)
+        rows = ((np.arange(h) + 0.5) * self._depth.shape[0] / h).astype(int)
+        cols = ((np.arange(w) + 0.5) * self._depth.shape[1] / w).astype(int)
+        dep = self._depth[rows][:, cols]  # pick the pixels first, then normalise only those
+        dep = np.where(np.isfinite(dep), dep, cfg.robot.depth_max) / cfg.robot.depth_max
+        return dep.astype(np.float32).clip(0, 1)
 
     def _observation(self) -> dict:
         cfg = self.cfg
@@ -817,7 +820,7 @@ class VFEObjectSearchEnv(gym.Env):
                 obs["last_action"][self._last_action] = 1.0
             obs["collided"] = np.array([float(self._collided)], np.float32)
         if cfg.include_depth:
-            obs["depth"] = self._depth_small()[None]
+            obs["depth"] = self._depth_obs[None]
         if cfg.include_map:
             t0 = time.perf_counter()
             obs["map"] = self.occupancy.egocentric(self._occ, np.asarray(pose, float), cfg.map_size, cfg.map_cell)

@@ -23,6 +23,7 @@ along.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -150,6 +151,20 @@ class OccupancyMapper:
         self.integrate_depth(depth, pose, mem)
         self.mark_robot(pose, mem)
 
+    @staticmethod
+    @functools.lru_cache(maxsize=8)
+    def _crop_offsets(size: int, cell: float, samples: int) -> tuple[np.ndarray, np.ndarray]:
+        """(forward, left) metres of every sub-sample of the crop, (size, size, samples, samples) each,
+        in the robot frame: built once per crop shape, not per step."""
+        half = 0.5 * size
+        a = np.arange(size)[:, None] + (np.arange(samples) + 0.5)[None, :] / samples  # output-cell units
+        along = (half - a) * cell  # row -> metres ahead; column -> metres to the left
+        shape = (size, size, samples, samples)
+        fw = np.ascontiguousarray(np.broadcast_to(along[:, None, :, None], shape))
+        lf = np.ascontiguousarray(np.broadcast_to(along[None, :, None, :], shape))
+        fw.flags.writeable = lf.flags.writeable = False
+        return fw, lf
+
     def egocentric(self, mem: dict, pose: np.ndarray, size: int, cell: float, samples: int = 3) -> np.ndarray:
         """(3, size, size) float32 crop of the grid around ``pose`` (x, y, yaw), heading up.
 
@@ -159,13 +174,7 @@ class OccupancyMapper:
         spread over it falls in a grid cell of that kind (max-pooling, so a thin wall of the finer
         grid is not lost); outside the grid it is 0 (unknown).
         """
-        half = 0.5 * size
-        sub = (np.arange(samples) + 0.5) / samples
-        a = np.arange(size)[:, None] + sub[None, :]  # (size, samples) positions, in output cells
-        forward = (half - a) * cell  # row -> metres ahead
-        left = (half - a) * cell  # column -> metres to the left
-        fw = np.broadcast_to(forward[:, None, :, None], (size, size, samples, samples))
-        lf = np.broadcast_to(left[None, :, None, :], (size, size, samples, samples))
+        fw, lf = self._crop_offsets(size, cell, samples)
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
         c, s = math.cos(yaw), math.sin(yaw)
         wx = x + c * fw - s * lf
