@@ -169,6 +169,10 @@ class FrontierAgent:
         if not np.isfinite(d).any():
             return None
         g = goal_cells[int(np.argmin(d))]
+        if field[g[0], g[1]] <= 0.0:
+            # the robot already stands on the nearest goal cell: no step brings it nearer (it used to
+            # steer at its own cell's centre and push into whatever blocked it until the time ran out)
+            return None
         # walk back from the goal to the robot; the waypoint is the path cell ``lookahead`` m from the robot
         node = int(idx[g[0], g[1]])
         inv = np.argwhere(idx >= 0)
@@ -222,24 +226,42 @@ class FrontierAgent:
             mem["scanned"] += 1
             return TURN_LEFT
         plan = self._plan(mem, start)
-        field, _, _, (i0, j0), trav = plan
         if target is not None:
-            dist = float(np.hypot(*(target - pose[:2])))
-            if dist <= self.stop_distance or (blocked and dist <= self.blocked_stop_distance):
-                return STOP
-            h, w = field.shape
-            xy = self._to_xy(np.stack(np.meshgrid(np.arange(h) + i0, np.arange(w) + j0, indexing="ij"), -1))
-            d_lm = np.hypot(xy[..., 0] - target[0], xy[..., 1] - target[1])
-            reach = np.isfinite(field)
-            if reach.any():
-                best = float(d_lm[reach].min())
-                goal = np.argwhere(reach & (d_lm <= max(self.stop_distance - 0.1, best + 0.1)))
-                si, sj = start[0] - i0, start[1] - j0
-                if any((gi == si and gj == sj) for gi, gj in goal) and dist <= self.blocked_stop_distance:
-                    return STOP
-                a = self._steer(pose, mem, plan, goal, blocked)
-                if a is not None:
-                    return a
+            a = self._approach(target, pose, mem, plan, start, blocked)
+            if a is not None:
+                return a
+        return self._explore(pose, mem, plan, blocked)
+
+    def _approach(self, target: np.ndarray, pose: np.ndarray, mem: dict, plan, start: np.ndarray,
+                  blocked: bool) -> int | None:
+        """Towards the map point ``target``: STOP once there (within ``stop_distance``, or within
+        ``blocked_stop_distance`` when blocked or at the nearest reachable cell), else the step along
+        the path to the reachable cells nearest to it; None when no cell is reachable."""
+        field, _, _, (i0, j0), _ = plan
+        dist = float(np.hypot(*(target - pose[:2])))
+        if dist <= self.stop_distance or (blocked and dist <= self.blocked_stop_distance):
+            return STOP
+        h, w = field.shape
+        xy = self._to_xy(np.stack(np.meshgrid(np.arange(h) + i0, np.arange(w) + j0, indexing="ij"), -1))
+        d_lm = np.hypot(xy[..., 0] - target[0], xy[..., 1] - target[1])
+        reach = np.isfinite(field)
+        if not reach.any():
+            return None
+        best = float(d_lm[reach].min())
+        goal = np.argwhere(reach & (d_lm <= max(self.stop_distance - 0.1, best + 0.1)))
+        si, sj = start[0] - i0, start[1] - j0
+        if any((gi == si and gj == sj) for gi, gj in goal) and dist <= self.blocked_stop_distance:
+            return STOP
+        if blocked and float(field[goal[:, 0], goal[:, 1]].min()) < self.robot.forward_step:
+            # pushed against something with the nearest reachable cell less than a step away: no move
+            # brings it nearer (steering on would repeat the blocked move until the time ran out)
+            return None
+        return self._steer(pose, mem, plan, goal, blocked)
+
+    def _explore(self, pose: np.ndarray, mem: dict, plan, blocked: bool) -> int:
+        """The step towards the current (else the nearest) frontier; with none left (or no path), move
+        forward and turn on collisions."""
+        field, _, _, (i0, j0), _ = plan
         goal = mem["goal"]
         if goal is not None:  # keep the current frontier while it is one and not reached
             gi, gj = goal[0] - i0, goal[1] - j0

@@ -82,8 +82,29 @@ def load_policy(path: str | os.PathLike, device: str = "cpu"):
     except Exception as err:  # SB3 raises assorted errors (AssertionError, KeyError, pickle errors)
         raise PolicyFileError(f"policy {str(path)!r} could not be loaded by stable_baselines3.PPO "
                               f"({type(err).__name__}: {err}); expected {expected}") from err
+    options = run_config_of(path).get("options")
+    if options is not None:  # a decision-level policy of agents/options.py: it picks options, a planner acts
+        return _option_agent(path, model, options)
     check_policy_spaces(path, model)
     return model
+
+
+def _option_agent(path, model, options: dict):
+    """The :class:`agents.options.OptionPolicyAgent` of a policy trained on option decisions (its run's
+    ``config.yaml`` has an ``options`` section), with the executor of that run's settings."""
+    from agents.options import OptionExecutor, OptionPolicyAgent, n_options
+
+    obs = getattr(model, "observation_space", None)
+    if not isinstance(obs, gym.spaces.Dict) or "landmark_mask" not in obs.spaces:
+        raise PolicyFileError(f"policy {str(path)!r} observes {obs}, VFEObjectSearch-v0 gives a Dict with "
+                              f"'landmark_mask', ...: is it a policy of another env?")
+    k = int(obs["landmark_mask"].shape[0])
+    if model.action_space != gym.spaces.Discrete(n_options(k)):
+        raise PolicyFileError(f"policy {str(path)!r} acts in {model.action_space}; its run config has an "
+                              f"'options' section, so it should pick one of {n_options(k)} options ({k} slots)")
+    robot = (run_config_of(path).get("env") or {}).get("robot")
+    return OptionPolicyAgent(model, OptionExecutor(n_slots=k, robot=robot, **options),
+                             obs_keys=tuple(obs.spaces))
 
 
 #: the action space of VFEObjectSearch-v0 (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT)
@@ -210,11 +231,14 @@ def check_observation_space(name: str, agent, env: gym.Env) -> None:
     """A clear error when a policy was trained on observations of other shapes than ``env`` gives
     (other features, slots or camera), or acts in another action space, instead of SB3's shape
     error deep inside ``predict``."""
+    options = hasattr(agent, "decider")  # agents.options.OptionPolicyAgent: its decider picks options
+    if options:
+        agent = agent.decider
     space = getattr(agent, "observation_space", None)
     if space is None or not hasattr(agent, "policy"):
         return
     env_space = env.observation_space
-    if getattr(agent, "action_space", env.action_space) != env.action_space:
+    if not options and getattr(agent, "action_space", env.action_space) != env.action_space:
         raise ValueError(f"policy {name!r} acts in {agent.action_space}, this env in {env.action_space}")
     if not hasattr(space, "spaces"):
         raise ValueError(f"policy {name!r} observes {space}, this env gives a Dict {sorted(env_space.spaces)}")

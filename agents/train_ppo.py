@@ -100,6 +100,7 @@ def config_schema() -> dict:
                    "activation": Key("Tanh", str, "torch.nn activation class name of the heads"),
                    "extractor": signature_schema(LandmarkSetExtractor, exclude=("observation_space",))},
         "bc": None,
+        "options": None,  # decision-level training (agents/options.py): OptionExecutor keyword arguments
         "eval": {"episodes": Key(20, int, "seeded eval-split episodes per evaluation", lo=1),
                  "seed": Key(10_000, int, "seed of the first eval episode", lo=0),
                  "freq": Key(10_000, int, "env steps between evaluations", lo=1),
@@ -118,8 +119,17 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
     path = Path(path or DEFAULT_CONFIG)
     cfg = load_config_file(path, overrides, config_schema(), ("env", "ppo", "policy", "eval", "checkpoint"),
                            "PPO config")
-    if cfg.get("bc") is not None and not isinstance(cfg["bc"], dict):
-        raise ConfigError(f"{path}: section 'bc' must be a mapping")
+    for sec in ("bc", "options"):
+        if cfg.get(sec) is not None and not isinstance(cfg[sec], dict):
+            raise ConfigError(f"{path}: section {sec!r} must be a mapping")
+    if cfg.get("options") is not None:
+        allowed = {"max_option_steps", "view_distance", "belief_threshold", "stop_distance",
+                   "blocked_stop_distance", "inflation", "lookahead", "min_frontier_distance", "scan_turns"}
+        bad = sorted(set(cfg["options"]) - allowed)
+        if bad:
+            raise ConfigError(f"{path}: options keys {bad} unknown; valid: {sorted(allowed)}")
+        if not (cfg.get("env") or {}).get("include_depth", False):
+            raise ConfigError(f"{path}: the options section plans on a map built from depth: set env.include_depth: true")
     return cfg
 
 
@@ -172,7 +182,7 @@ def last_checkpoint(folder: Path) -> tuple[Path | None, int]:
 
 
 #: ``bc.teacher_agent`` values: the scripted agents a policy can be cloned from
-TEACHERS = ("heuristic", "frontier")
+TEACHERS = ("heuristic", "frontier", "frontier_options")
 
 
 def make_teacher(bc: dict, cfg: dict, train_kw: dict):
@@ -183,6 +193,9 @@ def make_teacher(bc: dict, cfg: dict, train_kw: dict):
 
     name = bc.get("teacher_agent", "heuristic")
     kwargs = dict(bc.get("teacher") or {})
+    if cfg.get("options") is not None and name != "frontier_options":
+        raise ConfigError(f"with an 'options' section the policy picks options: bc.teacher_agent must be "
+                          f"frontier_options, got {name!r}")
     if name == "heuristic":
         from agents.baselines import HeuristicAgent
 
@@ -194,6 +207,12 @@ def make_teacher(bc: dict, cfg: dict, train_kw: dict):
         from agents.frontier import FrontierAgent
 
         return FrontierAgent(robot=train_kw.get("robot"), seed=int(cfg["seed"]), **kwargs)
+    if name == "frontier_options":
+        if cfg.get("options") is None:
+            raise ConfigError("bc.teacher_agent=frontier_options decides among options: add an 'options' section")
+        from agents.options import FrontierOptionTeacher
+
+        return FrontierOptionTeacher(**kwargs)
     raise ConfigError(f"bc.teacher_agent must be one of {TEACHERS}, got {name!r}")
 
 
@@ -206,7 +225,7 @@ def bc_warm_start(model, cfg: dict, train_kw: dict, out: Path) -> dict:
     bc = cfg["bc"]
     t0 = time.perf_counter()
     teacher = make_teacher(bc, cfg, train_kw)
-    env = make_env(train_kw)
+    env = make_train_env(train_kw, cfg)
     try:
         demos = collect_demonstrations(env, teacher, episode_seeds(int(bc["episodes"]), int(bc.get("seed", 50_000))),
                                        gamma=float(cfg["ppo"].get("gamma", 0.99)))
@@ -226,7 +245,20 @@ def bc_warm_start(model, cfg: dict, train_kw: dict, out: Path) -> dict:
               "teacher_spl": float(np.mean([e["spl"] for e in eps])),
               "collect_s": round(t_collect, 1), "epochs": hist, "wall_s": round(time.perf_counter() - t0, 1)}
     atomic_write_text(out / "bc.json", json.dumps(report, indent=2))
+    model.save(out / ".partial_bc_model.zip")  # the clone alone, to measure what the RL stage adds
+    os.replace(out / ".partial_bc_model.zip", out / "bc_model.zip")
     return report
+
+
+def make_train_env(kwargs: dict, cfg: dict):
+    """One env of the run: ``VFEObjectSearch-v0``, at the decision level (:class:`agents.options.OptionEnv`)
+    when the config has an ``options`` section."""
+    env = make_env(kwargs)
+    if cfg.get("options") is not None:
+        from agents.options import OptionEnv
+
+        env = OptionEnv(env, **cfg["options"])
+    return env
 
 
 def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str | None = None) -> dict:
@@ -257,9 +289,15 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
         make_teacher(cfg["bc"], cfg, train_kw)  # a bad teacher fails here, before any env process starts
     vec_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
     vec_kwargs = {"start_method": "spawn"} if n_envs > 1 else None
+    wrap = {}
+    if cfg.get("options") is not None:
+        from agents.options import wrap_option_env
+
+        wrap = {"wrapper_class": wrap_option_env, "wrapper_kwargs": {"options": cfg["options"]}}
     venv = make_vec_env(ENV_ENTRY, n_envs=n_envs, seed=seed, env_kwargs=train_kw, vec_env_cls=vec_cls,
-                        vec_env_kwargs=vec_kwargs)
-    eval_env = make_env(env_kwargs(cfg["env"], split="eval"))
+                        vec_env_kwargs=vec_kwargs, **wrap)
+    eval_env = make_train_env(env_kwargs(cfg["env"], split="eval"), cfg)
+    ref_env = make_env(env_kwargs(cfg["env"], split="eval")) if wrap else eval_env
     seeds = episode_seeds(int(cfg["eval"]["episodes"]), int(cfg["eval"]["seed"]))
 
     # PPO with the landmark-set extractor
@@ -299,7 +337,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     # reference lines on the same episodes: the random agent and the scripted heuristic
     for name, ref in (("random", lambda: RandomAgent(seed=seed)), ("heuristic", lambda: HeuristicAgent(seed=seed))):
         if not any(e["agent"] == name for e in evals):
-            s = summarise(evaluate_agent(ref(), eval_env, seeds))
+            s = summarise(evaluate_agent(ref(), ref_env, seeds))
             evals.append({"agent": name, "timestep": 0, **s})
 
     stats = EpisodeStatsCallback(out / "train_episodes.csv", history)
@@ -352,6 +390,8 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     except (EOFError, BrokenPipeError, ConnectionResetError):  # workers already gone after Ctrl-C
         pass
     eval_env.close()
+    if ref_env is not eval_env:
+        ref_env.close()
     fe, re_ = summary["final_eval"], summary["random_eval"]
     print(f"done: {summary['timesteps']} steps in {wall:.0f} s ({summary['steps_per_s']} steps/s); eval success "
           f"{fe['success']['mean'] if fe else math.nan:.2f} vs random {re_['success']['mean']:.2f}; wrote {out}",

@@ -122,16 +122,29 @@ class OccupancyMapper:
             mem["occ"][ij[:, 0], ij[:, 1]] = True
 
     def mark_robot(self, pose: np.ndarray, mem: dict) -> None:
-        """The cells under the robot's disc are free (it stands there) and on its trail (nothing
-        outside the grid)."""
-        i, j = np.floor((np.asarray(pose[:2], float) - self.origin) / self.cell).astype(int)
-        r = max(1, int(self.robot.radius / self.cell))
+        """The cells under the robot's disc (their centres within ``robot.radius``, and the cell the
+        robot is in) are free (it stands there) and on its trail (nothing outside the grid).
+
+        A disc, not its bounding square: the square's corners reach 1.4 radii out, past the cells that
+        a blocked move marks just ahead of the robot, and clearing those let the planner steer into the
+        same obstacle until the episode ran out."""
+        xy = np.asarray(pose[:2], float)
+        i, j = np.floor((xy - self.origin) / self.cell).astype(int)
+        r = max(1, int(math.ceil(self.robot.radius / self.cell)))
         if not (-r <= i < self.n + r and -r <= j < self.n + r):
             return
-        sl = (slice(max(0, i - r), i + r + 1), slice(max(0, j - r), j + r + 1))
-        mem["occ"][sl] = False
-        mem["free"][sl] = True
-        mem["trail"][sl] = True
+        i0, i1, j0, j1 = max(0, i - r), min(self.n, i + r + 1), max(0, j - r), min(self.n, j + r + 1)
+        if i0 >= i1 or j0 >= j1:
+            return
+        ci = self.origin + (np.arange(i0, i1) + 0.5) * self.cell
+        cj = self.origin + (np.arange(j0, j1) + 0.5) * self.cell
+        disc = np.hypot(ci[:, None] - xy[0], cj[None, :] - xy[1]) <= self.robot.radius
+        if 0 <= i < self.n and 0 <= j < self.n:
+            disc[i - i0, j - j0] = True
+        sl = (slice(i0, i1), slice(j0, j1))
+        mem["occ"][sl] &= ~disc
+        mem["free"][sl] |= disc
+        mem["trail"][sl] |= disc
 
     def mark_blocked(self, pose: np.ndarray, mem: dict) -> None:
         """A blocked forward move: the cells just beyond the robot's front are occupied."""

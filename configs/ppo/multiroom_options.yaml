@@ -1,0 +1,88 @@
+# The large configuration (configs/tasks/multiroom.yaml) with a decision-level policy (agents/options.py):
+# every decision picks STOP, EXPLORE (the nearest frontier), APPROACH landmark k or VIEW landmark k (a
+# whole view of it from 2-3.2 m), and the frontier baseline's depth-built map and planner execute it for up
+# to 20 env steps. Warm start: behaviour cloning of the frontier rule at the decision level
+# (FrontierOptionTeacher: approach the most likely target landmark above belief 0.5, else explore), then
+# PPO; total_timesteps and the PPO settings count decisions, not env steps.
+#   python agents/train_ppo.py --config configs/ppo/multiroom_options.yaml [key=value ...] [--resume]
+seed: 0
+n_envs: 2                 # SubprocVecEnv (spawn): the machine has 2 cores
+total_timesteps: 12000    # decisions (~10 env steps each)
+torch_threads: 1
+device: cpu
+progress_bar: false
+verbose: 0
+out: runs/ppo/multiroom_options
+
+env:
+  features: vfe
+  checkpoint: null        # the bundled procedural encoder
+  # the multiroom task (configs/tasks/multiroom.yaml)
+  room_size: [10.0, 8.0]
+  layout: grid
+  room_grid: [2, 2]
+  door_width: 1.0
+  wall_thickness: 0.1
+  n_objects: 10
+  placement: all
+  near_distractors: 2
+  target_hidden: true
+  max_steps: 500
+  success_distance: 1.0
+  include_depth: true     # the executor's occupancy map is built from it
+  # rewards (summed over each option's env steps) and the policy's inputs
+  success_reward: 10.0
+  step_penalty: 0.01
+  shaping_weight: 1.0
+  collision_penalty: 0.0
+  n_slots: 8
+
+options:
+  max_option_steps: 20
+  view_distance: [2.0, 3.2]
+
+ppo:
+  learning_rate: 3.0e-4
+  target_kl: 0.03
+  n_steps: 128            # decisions per env: 256 per update
+  batch_size: 64
+  n_epochs: 5
+  gamma: 0.98             # per decision (~10 env steps)
+  gae_lambda: 0.95
+  clip_range: 0.1
+  ent_coef: 0.01
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+
+policy:
+  net_arch: {pi: [64], vf: [64]}
+  activation: Tanh
+  extractor:
+    features_dim: 128
+    phi_hidden: [64, 64]
+    context_hidden: [32]
+    target_pool: true
+    position_scale: 3.0
+    feature_scale: 5.0
+    cnn_channels: [8, 16]
+    cnn_dim: 32
+
+bc:
+  teacher_agent: frontier_options
+  episodes: 40
+  seed: 50000
+  epochs: 60
+  batch_size: 128
+  learning_rate: 1.0e-3
+  vf_coef: 0.5
+  critic_warmup_steps: 2000
+  teacher: {}
+
+eval:
+  freq: 5000
+  episodes: 10
+  seed: 100000
+  deterministic: true
+
+checkpoint:
+  freq: 2500

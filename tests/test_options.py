@@ -1,0 +1,223 @@
+"""The decision-level agent (agents/options.py) and the planner fixes it needed (blocked moves)."""
+
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+
+import vfe_env
+from agents.frontier import FrontierAgent
+from agents.options import (
+    OPT_EXPLORE,
+    OPT_STOP,
+    FrontierOptionTeacher,
+    OptionEnv,
+    OptionExecutor,
+    OptionPolicyAgent,
+    n_options,
+    option_name,
+)
+from vfe.config import ConfigError
+from vfe_env.occupancy import OccupancyMapper
+from vfe_env.robot import MOVE_FORWARD, STOP, RobotConfig
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = dict(room_size=(3.0, 3.0), n_objects=2, max_steps=40, robot={"image_width": 64, "image_height": 48},
+             include_depth=True)
+
+
+def _env(tiny_checkpoint, **kw):
+    return gym.make(vfe_env.ENV_ID, checkpoint=str(tiny_checkpoint), **{**SMALL, **kw})
+
+
+def test_option_ids_and_names():
+    assert n_options(8) == 18
+    assert [option_name(i, 2) for i in range(n_options(2))] == ["stop", "explore", "approach[0]", "approach[1]",
+                                                                 "view[0]", "view[1]"]
+
+
+def test_option_env_runs_each_option_for_at_most_its_budget(tiny_checkpoint):
+    env = OptionEnv(_env(tiny_checkpoint), max_option_steps=5)
+    try:
+        assert env.action_space == gym.spaces.Discrete(n_options(env.unwrapped.cfg.n_slots))
+        obs, _ = env.reset(seed=3)
+        steps, total = 0, 0
+        for _ in range(20):
+            obs, r, term, trunc, info = env.step(OPT_EXPLORE)
+            assert 1 <= info["option_steps"] <= 5 and info["option"] == OPT_EXPLORE
+            steps += info["option_steps"]
+            assert info["env_steps"] == steps
+            total += 1
+            if term or trunc:
+                break
+        assert trunc and steps == 40  # exploring never stops: the step budget ends the episode
+        # an option on an empty slot explores; STOP ends the episode in one step
+        obs, _ = env.reset(seed=3)
+        k = env.unwrapped.cfg.n_slots
+        assert obs["landmark_mask"][k - 1] == 0.0
+        _, _, _, _, info = env.step(2 + k - 1)
+        assert info["option"] == OPT_EXPLORE
+        _, _, term, _, info = env.step(OPT_STOP)
+        assert term and info["option_steps"] == 1 and info["option"] == OPT_STOP
+    finally:
+        env.close()
+
+
+def test_option_env_needs_depth_and_checks_options(tiny_checkpoint):
+    env = _env(tiny_checkpoint, include_depth=False)
+    with pytest.raises(ConfigError, match="include_depth"):
+        OptionEnv(env)
+    env.close()
+    with pytest.raises(ConfigError, match="max_option_steps"):
+        OptionExecutor(max_option_steps=0)
+    with pytest.raises(ConfigError, match="view_distance"):
+        OptionExecutor(view_distance=(3.0, 2.0))
+    with pytest.raises(ValueError, match="option must be in"):
+        ex = OptionExecutor(n_slots=2)
+        ex.begin(99, {}, ex.new_memory())
+
+
+def _teacher_obs(beliefs, positions, n_slots=4):
+    o = {"target": np.eye(10, dtype=np.float32)[0], "landmark_mask": np.zeros(n_slots, np.float32),
+         "landmark_target": np.zeros(n_slots, np.float32), "landmark_position": np.zeros((n_slots, 2), np.float32)}
+    for k, (b, p) in enumerate(zip(beliefs, positions)):
+        o["landmark_mask"][k], o["landmark_target"][k], o["landmark_position"][k] = 1.0, b, p
+    return o
+
+
+def test_frontier_option_teacher_rule():
+    t = FrontierOptionTeacher(belief_threshold=0.5)
+    assert t.predict(_teacher_obs([], []))[0] == OPT_EXPLORE
+    assert t.predict(_teacher_obs([0.2, 0.4], [(1, 0), (2, 0)]))[0] == OPT_EXPLORE
+    assert t.predict(_teacher_obs([0.2, 0.9, 0.7], [(1, 0), (3, 1), (2, 0)]))[0] == 2 + 1  # APPROACH slot 1
+    batch = {k: np.stack([v, v]) for k, v in _teacher_obs([0.9], [(1, 0)]).items()}
+    assert list(t.predict(batch)[0]) == [2, 2]
+
+
+def test_option_agent_plays_like_the_option_env(tiny_checkpoint):
+    """The step-by-step agent (agents/evaluate.py's view) and the decision-level env (PPO's view) run
+    the same episode for the same decisions."""
+    from agents.rollout import run_episode
+
+    env = _env(tiny_checkpoint)
+    cfg = env.unwrapped.cfg
+    agent = OptionPolicyAgent(FrontierOptionTeacher(), OptionExecutor(n_slots=cfg.n_slots, robot=cfg.robot,
+                                                                      max_option_steps=6))
+    try:
+        a = run_episode(agent, env, seed=5)
+        b = run_episode(agent, env, seed=5)
+        assert a == b  # deterministic
+        oenv = OptionEnv(env, max_option_steps=6)
+        obs, _ = oenv.reset(seed=5)
+        teacher, ret = FrontierOptionTeacher(), 0.0
+        while True:
+            obs, r, term, trunc, info = oenv.step(int(teacher.predict(obs)[0]))
+            ret += r
+            if term or trunc:
+                break
+        assert info["env_steps"] == a["episode_length"] and math.isclose(ret, a["return"], abs_tol=1e-6)
+        assert info["is_success"] == bool(a["success"])
+    finally:
+        env.close()
+
+
+def test_view_option_goes_to_the_ring_and_faces_the_landmark(tiny_checkpoint):
+    env = OptionEnv(_env(tiny_checkpoint, room_size=(5.0, 5.0), max_steps=200), max_option_steps=60,
+                    view_distance=(1.0, 1.8))
+    try:
+        obs, _ = env.reset(seed=1)
+        for _ in range(3):  # the initial look around finds the objects
+            obs, *_ = env.step(OPT_EXPLORE)
+        assert obs["landmark_mask"][0] == 1.0
+        k = env.unwrapped.cfg.n_slots
+        obs, _, term, trunc, info = env.step(2 + k)  # VIEW slot 0
+        assert info["option"] == 2 + k and not term
+        mem = env._mem
+        target, pose = mem["opt_target"], mem["pose"]
+        d = float(np.hypot(*(target - pose[:2])))
+        bearing = (math.atan2(*(target - pose[:2])[::-1]) - pose[2] + math.pi) % (2 * math.pi) - math.pi
+        if info["option_steps"] < 60:  # ended by itself: in the ring, facing the landmark
+            assert 1.0 <= d <= 1.8 and abs(bearing) <= math.radians(15) + 1e-9
+    finally:
+        env.close()
+
+
+def test_blocked_marks_ahead_survive_the_robot_footprint():
+    """A blocked move marks the cells just ahead; clearing the robot's footprint must not erase them
+    (its bounding square did, and the planner then pushed into the obstacle for the rest of the episode)."""
+    robot = RobotConfig()
+    m = OccupancyMapper(robot, cell=0.1, extent=5.0)
+    mem = m.new_memory()
+    for yaw in (0.0, -2.63, 0.8):
+        mem = m.new_memory()
+        pose = np.array([0.03, -0.04, yaw])
+        m.mark_blocked(pose, mem)
+        m.mark_robot(pose, mem)
+        centres = np.argwhere(mem["occ"]) * m.cell + m.origin + 0.5 * m.cell
+        # the first row of marks, at radius + 0.05 m, survives (the bounding square left only the second,
+        # its nearest cell centre 0.28-0.32 m away)
+        assert np.hypot(*(centres - pose[:2]).T).min() < robot.radius + 0.05, yaw
+        i, j = m.to_cell(pose[:2])
+        assert mem["free"][i, j] and mem["trail"][i, j] and not mem["occ"][i, j]
+
+
+def test_frontier_does_not_push_into_what_blocks_it():
+    """Blocked with the nearest reachable cell to the target less than a step away: the approach
+    gives up (None, so the agent explores) instead of repeating the blocked move."""
+    fa = FrontierAgent(cell=0.1, extent=5.0)
+    mem = fa._new_memory()
+    mem["free"][:] = True
+    # a wall one cell thick at x = 0.4 between the robot and the target
+    wall = fa._to_cell(np.array([[0.4, y] for y in np.arange(-5.0, 5.0, 0.05)]))
+    mem["occ"][wall[:, 0], wall[:, 1]] = True
+    mem["free"][wall[:, 0], wall[:, 1]] = False
+    pose = np.array([0.05, 0.05, 0.0])
+    start = fa._to_cell(pose[:2])
+    plan = fa._plan(mem, start)
+    target = np.array([2.5, 0.0])
+    assert fa._approach(target, pose, mem, plan, start, blocked=True) is None
+    # not blocked, far from the wall: it steers (forward, along the x axis)
+    pose = np.array([-2.0, 0.05, 0.0])
+    start = fa._to_cell(pose[:2])
+    a = fa._approach(target, pose, mem, fa._plan(mem, start), start, blocked=False)
+    assert a == MOVE_FORWARD and a != STOP
+
+
+def test_option_policy_trains_saves_and_loads_for_evaluation(tiny_checkpoint, tmp_path):
+    """A PPO policy on the option env, saved with its run config, loads through agents/evaluate.py's
+    loader as an OptionPolicyAgent that plays env steps; its config is checked."""
+    from stable_baselines3 import PPO
+
+    from agents.extractors import LandmarkSetExtractor
+    from agents.rollout import check_observation_space, load_policy, run_episode
+    from agents.train_ppo import load_config, make_teacher
+
+    env = OptionEnv(_env(tiny_checkpoint), max_option_steps=4)
+    model = PPO("MultiInputPolicy", env, seed=0, n_steps=8, batch_size=8, n_epochs=1,
+                policy_kwargs={"features_extractor_class": LandmarkSetExtractor})
+    model.learn(8)
+    model.save(tmp_path / "model.zip")
+    env_cfg = {**SMALL, "checkpoint": str(tiny_checkpoint)}
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump({"env": env_cfg, "options": {"max_option_steps": 4}}))
+    agent = load_policy(tmp_path / "model.zip")
+    assert isinstance(agent, OptionPolicyAgent) and agent.executor.max_option_steps == 4
+    plain = _env(tiny_checkpoint)
+    try:
+        check_observation_space("p", agent, plain)
+        ep = run_episode(agent, plain, seed=2)
+        assert 1 <= ep["episode_length"] <= 40
+    finally:
+        plain.close()
+        env.close()
+    cfg = load_config(None, [])
+    cfg["options"] = {}
+    with pytest.raises(ConfigError, match="frontier_options"):
+        make_teacher({"teacher_agent": "heuristic"}, cfg, {})
+    assert isinstance(make_teacher({"teacher_agent": "frontier_options"}, cfg, {}), FrontierOptionTeacher)
+    shipped = load_config(REPO / "configs/ppo/multiroom_options.yaml")
+    assert shipped["env"]["include_depth"] and shipped["bc"]["teacher_agent"] == "frontier_options"
+    with pytest.raises(ConfigError, match="options keys"):
+        load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.bogus=1"])
