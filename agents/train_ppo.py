@@ -129,7 +129,8 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
         if bad:
             raise ConfigError(f"{path}: options keys {bad} unknown; valid: {sorted(allowed)}")
         if not (cfg.get("env") or {}).get("include_depth", False):
-            raise ConfigError(f"{path}: the options section plans on a map built from depth: set env.include_depth: true")
+            raise ConfigError(f"{path}: the options section plans on a map built from depth: set "
+                              "env.include_depth: true")
     return cfg
 
 
