@@ -140,6 +140,14 @@ def ScanHeuristicAgent(seed: int | None = 0, **kw) -> HeuristicAgent:
 
 
 from agents.frontier import FrontierAgent  # noqa: E402 (after the helpers it shares nothing with)
+from agents.options import frontier_options_agent  # noqa: E402
+
+
+def FrontierViewAgent(seed: int = 0):  # noqa: N802 (a factory named like the classes beside it)
+    """``frontier_view``: the frontier rule decided option by option (:mod:`agents.options`), viewing
+    every unclassified landmark nearby once before exploring on."""
+    return frontier_options_agent(seed=seed, view_unclassified=True)
+
 
 BASELINES = {"random": RandomAgent, "heuristic": HeuristicAgent, "heuristic_scan": ScanHeuristicAgent,
-             "frontier": FrontierAgent}
+             "frontier": FrontierAgent, "frontier_options": frontier_options_agent, "frontier_view": FrontierViewAgent}

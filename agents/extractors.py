@@ -11,6 +11,12 @@ the observation space, returning a ``(B, features_dim)`` tensor.
     depth (opt.): small CNN                                                  # (B, 1, h, w) -> (B, G)
     map (opt.):   CNN of the egocentric map memory, spatial layout kept     # (B, 3, M, M) -> (B, Q)
     head:         Linear + ReLU of the concatenation                         # -> (B, features_dim)
+    slot codes (opt.): ψ(h_k)·m_k for every slot, in slot order              # (B, K, H) -> (B, K·S)
+
+The slot codes (``slot_codes`` = S > 0) are for policies whose actions name a slot (the options of
+:mod:`agents.options`: APPROACH k, VIEW k): the pooled code is permutation invariant and so cannot
+say *which* slot holds the likely target; ψ is shared by all slots (the same score for the same
+landmark in any slot) and its outputs are appended, slot by slot, after the head's output.
 
 The pooled set code is invariant to permutations of the slots, and slots with ``landmark_mask`` 0 never
 contribute: an empty map (all masks 0) gives pooled zeros, never NaN. The belief-weighted mean
@@ -81,8 +87,10 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
                  phi_hidden: tuple[int, ...] = (64, 64), context_hidden: tuple[int, ...] = (32,),
                  cnn_channels: tuple[int, int] = (8, 16), cnn_dim: int = 32, target_pool: bool = True,
                  position_scale: float = 3.0, feature_scale: float = 5.0,
-                 map_channels: tuple[int, int, int] = (16, 32, 32), map_dim: int = 64):
-        super().__init__(observation_space, features_dim)
+                 map_channels: tuple[int, int, int] = (16, 32, 32), map_dim: int = 64, slot_codes: int = 0):
+        n_slots = observation_space.spaces["landmark_position"].shape[0] if "landmark_position" in \
+            observation_space.spaces else 0
+        super().__init__(observation_space, features_dim + n_slots * int(slot_codes))
         missing = [k for k in (*SET_KEYS, "target", "pose") if k not in observation_space.spaces]
         if missing:
             raise ValueError(f"LandmarkSetExtractor: observation space lacks keys {missing}; "
@@ -125,6 +133,7 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
                 nn.AdaptiveAvgPool2d((4, 4)), nn.Flatten(), nn.Linear(16 * m3, map_dim), nn.ReLU())
             n_cat += map_dim
         self.head = nn.Sequential(nn.Linear(n_cat, features_dim), nn.ReLU())
+        self.slot_codes = nn.Linear(h, int(slot_codes)) if int(slot_codes) > 0 else None
 
     def slot_inputs(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """The per-slot input x_k: (B, K, d_in)."""
@@ -149,4 +158,8 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
             parts.append(self.cnn(obs["depth"]))  # (B, 1, h, w) -> (B, G)
         if self.map_cnn is not None:
             parts.append(self.map_cnn(obs["map"]))  # (B, 3, M, M) -> (B, Q)
-        return self.head(torch.cat(parts, dim=-1))  # (B, features_dim)
+        out = self.head(torch.cat(parts, dim=-1))  # (B, features_dim)
+        if self.slot_codes is not None:
+            codes = self.slot_codes(h) * mask.unsqueeze(-1)  # (B, K, S), empty slots 0
+            out = torch.cat([out, codes.flatten(1)], dim=-1)  # (B, features_dim + K·S)
+        return out

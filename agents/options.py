@@ -281,6 +281,9 @@ class OptionPolicyAgent:
             raise ValueError(f"OptionPolicyAgent plays one env at a time, got a batch of {len(obs['target'])}")
         o = {k: (np.asarray(v)[0] if batched else np.asarray(v)) for k, v in obs.items()}
         ex = self.executor
+        if len(o["landmark_mask"]) != ex.n_slots:
+            raise ValueError(f"the env gives {len(o['landmark_mask'])} landmark slots, the option executor "
+                             f"was built for {ex.n_slots} (n_slots)")
         start = episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0])
         if self._mem is None or start:
             self._mem = ex.new_memory()
@@ -298,18 +301,40 @@ class OptionPolicyAgent:
 class FrontierOptionTeacher:
     """The frontier baseline's rule at the decision level: APPROACH (and so STOP at) the most likely
     target landmark when its ``landmark_target`` exceeds ``belief_threshold``, else EXPLORE. It never
-    uses VIEW or the bare STOP. SB3's ``predict`` on :class:`OptionEnv` observations, returning option ids."""
+    uses the bare STOP. SB3's ``predict`` on :class:`OptionEnv` observations, returning option ids.
 
-    def __init__(self, belief_threshold: float = 0.5, seed=None):
+    ``view_unclassified``: before exploring, VIEW the nearest landmark within ``view_range`` m that
+    has no class evidence yet (a uniform belief: seen only in part) and was not viewed before in the
+    episode (one VIEW per landmark; the memory is reset at an episode start). With it the rule keeps
+    state, so it plays one env at a time. ``view_probability`` < 1 takes each such VIEW only with that
+    probability (seeded; otherwise it explores): demonstrations that show both choices in the same
+    states, for a clone that RL can then sharpen either way."""
+
+    def __init__(self, belief_threshold: float = 0.5, view_unclassified: bool = False, view_range: float = 5.0,
+                 view_probability: float = 1.0, seed: int | None = 0):
+        if not 0.0 <= float(view_probability) <= 1.0:
+            raise ConfigError(f"view_probability must be in [0, 1], got {view_probability!r}")
         self.belief_threshold = float(belief_threshold)
+        self.view_unclassified = bool(view_unclassified)
+        self.view_range = float(view_range)
+        self.view_probability = float(view_probability)
+        self.rng = np.random.default_rng(seed)
+        self._viewed: list[np.ndarray] = []
 
     def reset(self, seed=None):
-        pass
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self._viewed = []
 
     def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
         batched = np.asarray(obs["target"]).ndim == 2
         b = {k: (np.asarray(v) if batched else np.asarray(v)[None]) for k, v in obs.items()}
-        out = np.array([self._decide({k: v[i] for k, v in b.items()}) for i in range(len(b["target"]))])
+        n = len(b["target"])
+        if self.view_unclassified and n != 1:
+            raise ValueError(f"FrontierOptionTeacher(view_unclassified=True) plays one env at a time, got {n}")
+        if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
+            self._viewed = []
+        out = np.array([self._decide({k: v[i] for k, v in b.items()}) for i in range(n)])
         return (out if batched else out[0]), state
 
     def _decide(self, o: dict) -> int:
@@ -318,9 +343,36 @@ class FrontierOptionTeacher:
             return OPT_EXPLORE
         belief = np.where(valid, o["landmark_target"], -1.0)
         j = int(np.argmax(belief))
-        if belief[j] <= self.belief_threshold:
-            return OPT_EXPLORE
-        return 2 + j
+        if belief[j] > self.belief_threshold:
+            return 2 + j
+        if self.view_unclassified:
+            k_slots = len(valid)
+            pose = np.asarray(o["pose"], np.float64)
+            yaw = math.atan2(pose[3], pose[2])
+            c, s = math.cos(yaw), math.sin(yaw)
+            lb = np.asarray(o["landmark_logbelief"])
+            for k in np.argsort(np.hypot(*np.asarray(o["landmark_position"]).T), kind="stable"):
+                if not valid[k] or np.ptp(lb[k]) > 1e-4:  # empty, or has class evidence
+                    continue
+                x, y = (float(v) for v in o["landmark_position"][k])
+                if math.hypot(x, y) > self.view_range:
+                    break
+                world = pose[:2] + np.array([c * x - s * y, s * x + c * y])
+                if any(np.hypot(*(world - w)) < 0.75 for w in self._viewed):
+                    continue
+                self._viewed.append(world)
+                if self.view_probability >= 1.0 or self.rng.random() < self.view_probability:
+                    return 2 + k_slots + int(k)
+                break
+        return OPT_EXPLORE
+
+
+def frontier_options_agent(seed: int = 0, view_unclassified: bool = False, n_slots: int = 8) -> OptionPolicyAgent:
+    """The scripted baselines ``frontier_options`` (the frontier rule, decided every option) and
+    ``frontier_view`` (and a VIEW of each unclassified landmark nearby first), for the env's default
+    robot and ``n_slots``."""
+    return OptionPolicyAgent(FrontierOptionTeacher(view_unclassified=view_unclassified, seed=seed),
+                             OptionExecutor(n_slots=n_slots, seed=seed))
 
 
 def wrap_option_env(env: gym.Env, options: dict | None) -> gym.Env:

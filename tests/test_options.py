@@ -221,3 +221,42 @@ def test_option_policy_trains_saves_and_loads_for_evaluation(tiny_checkpoint, tm
     assert shipped["env"]["include_depth"] and shipped["bc"]["teacher_agent"] == "frontier_options"
     with pytest.raises(ConfigError, match="options keys"):
         load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.bogus=1"])
+
+
+def test_view_teacher_views_each_unclassified_landmark_once():
+    t = FrontierOptionTeacher(view_unclassified=True, view_range=4.0)
+    o = _teacher_obs([0.1, 0.1, 0.1], [(1, 0), (2, 0), (6, 0)])
+    o["pose"] = np.array([0.0, 0.0, 1.0, 0.0], np.float32)
+    o["landmark_logbelief"] = np.full((4, 10), -math.log(10), np.float32)
+    o["landmark_logbelief"][0, 0] = -0.1  # slot 0 has class evidence: not viewed
+    k = 4
+    assert t.predict(o, episode_start=np.array([True]))[0] == 2 + k + 1  # VIEW slot 1
+    assert t.predict(o)[0] == OPT_EXPLORE  # slot 1 viewed; slot 2 is beyond view_range
+    assert t.predict(o, episode_start=np.array([True]))[0] == 2 + k + 1  # a new episode forgets
+    with pytest.raises(ValueError, match="one env at a time"):
+        t.predict({kk: np.stack([v, v]) for kk, v in o.items()})
+
+
+def test_slot_codes_follow_their_slots():
+    """With slot_codes, the extractor appends a code per slot in slot order (0 for empty slots):
+    permuting the slots permutes the codes and leaves the pooled part unchanged."""
+    import torch
+
+    from agents.extractors import LandmarkSetExtractor
+
+    space = gym.make(vfe_env.ENV_ID, features="geometry").observation_space
+    ext = LandmarkSetExtractor(space, features_dim=16, slot_codes=3)
+    k = space["landmark_mask"].shape[0]
+    assert ext.features_dim == 16 + 3 * k
+    rng = np.random.default_rng(0)
+    obs = {n: torch.as_tensor(rng.uniform(np.maximum(s.low, -2), np.minimum(s.high, 2), (2, *s.shape)),
+                              dtype=torch.float32) for n, s in space.spaces.items()}
+    obs["landmark_mask"] = torch.tensor([[1.0] * (k - 2) + [0.0] * 2] * 2)
+    perm = torch.tensor(rng.permutation(k))
+    pobs = {n: (v[:, perm] if n.startswith("landmark_") else v) for n, v in obs.items()}
+    with torch.no_grad():
+        a, b = ext(obs), ext(pobs)
+    assert torch.allclose(a[:, :16], b[:, :16], atol=1e-5)
+    codes_a, codes_b = a[:, 16:].reshape(2, k, 3), b[:, 16:].reshape(2, k, 3)
+    assert torch.allclose(codes_a[:, perm], codes_b, atol=1e-5)
+    assert torch.all(codes_a[:, k - 2:] == 0)

@@ -2,8 +2,9 @@
 # every decision picks STOP, EXPLORE (the nearest frontier), APPROACH landmark k or VIEW landmark k (a
 # whole view of it from 2-3.2 m), and the frontier baseline's depth-built map and planner execute it for up
 # to 20 env steps. Warm start: behaviour cloning of the frontier rule at the decision level
-# (FrontierOptionTeacher: approach the most likely target landmark above belief 0.5, else explore), then
-# PPO; total_timesteps and the PPO settings count decisions, not env steps.
+# (FrontierOptionTeacher: approach the most likely target landmark above belief 0.5, else explore; here
+# half the time a VIEW of an unclassified landmark first), then PPO; total_timesteps and the PPO settings
+# count decisions, not env steps.
 #   python agents/train_ppo.py --config configs/ppo/multiroom_options.yaml [key=value ...] [--resume]
 seed: 0
 n_envs: 2                 # SubprocVecEnv (spawn): the machine has 2 cores
@@ -66,17 +67,20 @@ policy:
     feature_scale: 5.0
     cnn_channels: [8, 16]
     cnn_dim: 32
+    slot_codes: 8         # a code per slot, in slot order: the options name slots (agents/extractors.py)
 
 bc:
   teacher_agent: frontier_options
-  episodes: 40
+  episodes: 48
   seed: 50000
-  epochs: 60
+  epochs: 400             # ~450 decisions: 4 batches an epoch
   batch_size: 128
   learning_rate: 1.0e-3
   vf_coef: 0.5
   critic_warmup_steps: 2000
-  teacher: {}
+  teacher:                # FrontierOptionTeacher: the frontier rule, and half the time a VIEW of an
+    view_unclassified: true   # unclassified landmark nearby first (both choices shown in the same
+    view_probability: 0.5     # states; RL sharpens them)
 
 eval:
   freq: 5000
