@@ -244,6 +244,19 @@ def _json_norm(obj):
     return json.loads(json.dumps(obj, default=str))
 
 
+def _with_env_defaults(env: dict) -> dict:
+    """Env kwargs as JSON with every ``vfe_env.EnvConfig`` default filled in (the robot's too): a key
+    one run set to its default value and the other left out is the same setting, not a difference."""
+    from dataclasses import asdict
+
+    from vfe_env import EnvConfig
+
+    full = _json_norm(asdict(EnvConfig()))
+    env = _json_norm(env)
+    robot = {**full.get("robot", {}), **(env.get("robot") or {})}
+    return {**full, **env, "robot": robot}
+
+
 def _check_same_episodes(path, theirs: dict, ours: dict) -> None:
     """The earlier run's seed, episode count, split and task are this run's; env keys that differ are
     printed (observation and reward keys may: a policy plays with the inputs it was trained on)."""
@@ -252,7 +265,7 @@ def _check_same_episodes(path, theirs: dict, ours: dict) -> None:
         if theirs.get(key) != ours.get(key):
             sys.exit(f"evaluate.py: error: --add-results {path}: its {key} is {theirs.get(key)!r}, this run's "
                      f"{ours.get(key)!r}; the episodes must be the same")
-    a, b = _json_norm(theirs.get("env") or {}), _json_norm(ours.get("env") or {})
+    a, b = _with_env_defaults(theirs.get("env") or {}), _with_env_defaults(ours.get("env") or {})
     diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     if diff:
         print(f"--add-results {path}: its env differs from this run's in {diff}", file=sys.stderr)
