@@ -245,7 +245,7 @@ def _json_norm(obj):
 
 
 def _with_env_defaults(env: dict) -> dict:
-    """Env kwargs as JSON with every ``vfe_env.EnvConfig`` default filled in (the robot's too): a key
+    """Env kwargs as JSON with every ``vfe_env.EnvConfig`` default filled in (nested ones too): a key
     one run set to its default value and the other left out is the same setting, not a difference."""
     from dataclasses import asdict
 
@@ -253,8 +253,8 @@ def _with_env_defaults(env: dict) -> dict:
 
     full = _json_norm(asdict(EnvConfig()))
     env = _json_norm(env)
-    robot = {**full.get("robot", {}), **(env.get("robot") or {})}
-    return {**full, **env, "robot": robot}
+    nested = {k: {**(full.get(k) or {}), **(env.get(k) or {})} for k, v in full.items() if isinstance(v, dict)}
+    return {**full, **env, **nested}
 
 
 def _check_same_episodes(path, theirs: dict, ours: dict) -> None:

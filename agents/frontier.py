@@ -9,7 +9,8 @@ move) marks the cells ahead as occupied. Then each step:
 
 1. if a landmark's target belief ``landmark_target`` exceeds ``belief_threshold``, the goal is the
    most likely one: STOP within ``stop_distance`` of it (or within ``blocked_stop_distance`` once
-   the nearest reachable cell is reached), else plan to the reachable cells nearest to it;
+   the nearest reachable cell is reached), else plan to the reachable cells nearest to it; when no
+   step brings it nearer (blocked, the nearest such cell less than a step away), explore instead;
 2. otherwise the goal is the nearest frontier (a known-free cell next to unknown space, in a
    cluster of at least 3 cells and not in a disc already reached), by geodesic distance on the grid;
 3. no frontier left: move forward, turn on collisions.
@@ -236,7 +237,9 @@ class FrontierAgent:
                   blocked: bool) -> int | None:
         """Towards the map point ``target``: STOP once there (within ``stop_distance``, or within
         ``blocked_stop_distance`` when blocked or at the nearest reachable cell), else the step along
-        the path to the reachable cells nearest to it; None when no cell is reachable."""
+        the path to the reachable cells nearest to it. None (the caller explores) when no cell is
+        reachable, when blocked with the nearest such cell less than a step away, or when the robot
+        already stands on it."""
         field, _, _, (i0, j0), _ = plan
         dist = float(np.hypot(*(target - pose[:2])))
         if dist <= self.stop_distance or (blocked and dist <= self.blocked_stop_distance):

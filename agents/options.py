@@ -87,6 +87,8 @@ class OptionExecutor:
             raise ConfigError(f"options: n_slots must be >= 1, got {n_slots!r}")
         if int(max_option_steps) < 1:
             raise ConfigError(f"options.max_option_steps must be >= 1, got {max_option_steps!r}")
+        if len(view_distance) != 2:
+            raise ConfigError(f"options.view_distance must be [min, max], got {view_distance!r}")
         lo, hi = (float(v) for v in view_distance)
         if not 0.0 < lo < hi:
             raise ConfigError(f"options.view_distance must be [min, max] with 0 < min < max, got {view_distance!r}")
@@ -258,10 +260,11 @@ class OptionPolicyAgent:
     ``predict`` that returns option ids) played one env step at a time with SB3's ``predict``
     interface, for ``agents/evaluate.py``. One env at a time (``obs`` unbatched or a batch of one)."""
 
-    def __init__(self, decider, executor: OptionExecutor, obs_keys: tuple | None = None):
+    def __init__(self, decider, executor: OptionExecutor, obs_keys: tuple | None = None, adapt_slots: bool = False):
         self.decider = decider
         self.executor = executor
         self.obs_keys = obs_keys
+        self.adapt_slots = bool(adapt_slots)  # a scripted decider reads any slot count; a trained one does not
         self._mem = None
 
     # SB3 policies have an observation_space; this agent is checked through its decider instead
@@ -281,6 +284,8 @@ class OptionPolicyAgent:
             raise ValueError(f"OptionPolicyAgent plays one env at a time, got a batch of {len(obs['target'])}")
         o = {k: (np.asarray(v)[0] if batched else np.asarray(v)) for k, v in obs.items()}
         ex = self.executor
+        if len(o["landmark_mask"]) != ex.n_slots and self.adapt_slots:
+            ex.n_slots = len(o["landmark_mask"])
         if len(o["landmark_mask"]) != ex.n_slots:
             raise ValueError(f"the env gives {len(o['landmark_mask'])} landmark slots, the option executor "
                              f"was built for {ex.n_slots} (n_slots)")
@@ -292,7 +297,7 @@ class OptionPolicyAgent:
         a = ex.act(o, mem) if mem["option"] is not None else None
         if a is None:
             po = o if self.obs_keys is None else {k: o[k] for k in self.obs_keys}
-            option, _ = self.decider.predict(po, deterministic=deterministic)
+            option, _ = self.decider.predict(po, episode_start=np.array([start]), deterministic=deterministic)
             a, _ = ex.first_action(int(np.asarray(option).reshape(-1)[0]), o, mem)
         ex.record(mem, a)
         return (np.array([a]) if batched else np.int64(a)), state
@@ -370,9 +375,9 @@ class FrontierOptionTeacher:
 def frontier_options_agent(seed: int = 0, view_unclassified: bool = False, n_slots: int = 8) -> OptionPolicyAgent:
     """The scripted baselines ``frontier_options`` (the frontier rule, decided every option) and
     ``frontier_view`` (and a VIEW of each unclassified landmark nearby first), for the env's default
-    robot and ``n_slots``."""
+    robot (as ``frontier``); the slot count follows the env's observation."""
     return OptionPolicyAgent(FrontierOptionTeacher(view_unclassified=view_unclassified, seed=seed),
-                             OptionExecutor(n_slots=n_slots, seed=seed))
+                             OptionExecutor(n_slots=n_slots, seed=seed), adapt_slots=True)
 
 
 def wrap_option_env(env: gym.Env, options: dict | None) -> gym.Env:

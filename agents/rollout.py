@@ -174,7 +174,7 @@ def run_episode(agent, env: gym.Env, seed: int, deterministic: bool = True, on_s
     A stochastic SB3 policy samples from torch's global generator: it is seeded with ``seed`` inside
     ``torch.random.fork_rng`` so the episode is reproducible and the caller's RNG state is untouched.
     """
-    if deterministic or not hasattr(agent, "policy"):
+    if deterministic or not hasattr(getattr(agent, "decider", agent), "policy"):  # decider: an option policy
         return _play(agent, env, seed, deterministic, on_step)
     import torch
 
@@ -211,6 +211,7 @@ def _play(agent, env: gym.Env, seed: int, deterministic: bool, on_step) -> dict:
             on_step()
         if term or trunc:
             break
+    length = int(info.get("env_steps", length))  # agents.options.OptionEnv: env steps, not decisions
     return {"seed": int(seed), "success": float(info["is_success"]), "spl": float(info["spl"]),
             "soft_spl": float(info["soft_spl"]), "distance_to_goal": float(info["distance_to_goal"]),
             "episode_length": float(length), "return": ret, "target_class": info["target_class"],

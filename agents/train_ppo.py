@@ -123,7 +123,7 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
         if cfg.get(sec) is not None and not isinstance(cfg[sec], dict):
             raise ConfigError(f"{path}: section {sec!r} must be a mapping")
     if cfg.get("options") is not None:
-        allowed = {"max_option_steps", "view_distance", "belief_threshold", "stop_distance",
+        allowed = {"max_option_steps", "view_distance", "stop_distance",
                    "blocked_stop_distance", "inflation", "lookahead", "min_frontier_distance", "scan_turns"}
         bad = sorted(set(cfg["options"]) - allowed)
         if bad:
@@ -131,6 +131,12 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
         if not (cfg.get("env") or {}).get("include_depth", False):
             raise ConfigError(f"{path}: the options section plans on a map built from depth: set "
                               "env.include_depth: true")
+        from agents.options import OptionExecutor
+
+        try:  # values checked here, not first inside the spawned env workers
+            OptionExecutor(n_slots=int((cfg.get("env") or {}).get("n_slots", 8)), **cfg["options"])
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"{path}: options: {err}") from None
     return cfg
 
 

@@ -139,8 +139,8 @@ def test_view_option_goes_to_the_ring_and_faces_the_landmark(tiny_checkpoint):
         target, pose = mem["opt_target"], mem["pose"]
         d = float(np.hypot(*(target - pose[:2])))
         bearing = (math.atan2(*(target - pose[:2])[::-1]) - pose[2] + math.pi) % (2 * math.pi) - math.pi
-        if info["option_steps"] < 60:  # ended by itself: in the ring, facing the landmark
-            assert 1.0 <= d <= 1.8 and abs(bearing) <= math.radians(15) + 1e-9
+        assert info["option_steps"] < 60  # ended by itself: in the ring, facing the landmark
+        assert 1.0 <= d <= 1.8 and abs(bearing) <= math.radians(15) + 1e-9
     finally:
         env.close()
 
@@ -209,6 +209,9 @@ def test_option_policy_trains_saves_and_loads_for_evaluation(tiny_checkpoint, tm
         check_observation_space("p", agent, plain)
         ep = run_episode(agent, plain, seed=2)
         assert 1 <= ep["episode_length"] <= 40
+        # sampled options are seeded per episode, as for any policy
+        assert run_episode(agent, plain, seed=3, deterministic=False) == \
+            run_episode(agent, plain, seed=3, deterministic=False)
     finally:
         plain.close()
         env.close()
@@ -260,3 +263,22 @@ def test_slot_codes_follow_their_slots():
     codes_a, codes_b = a[:, 16:].reshape(2, k, 3), b[:, 16:].reshape(2, k, 3)
     assert torch.allclose(codes_a[:, perm], codes_b, atol=1e-5)
     assert torch.all(codes_a[:, k - 2:] == 0)
+
+
+def test_option_baselines_follow_the_env_slots_and_configs_check_values(tiny_checkpoint):
+    from agents.baselines import BASELINES
+    from agents.rollout import run_episode
+    from agents.train_ppo import load_config
+
+    env = _env(tiny_checkpoint, n_slots=4, max_steps=15)
+    try:
+        ep = run_episode(BASELINES["frontier_view"](seed=0), env, seed=1)
+        assert 1 <= ep["episode_length"] <= 15
+    finally:
+        env.close()
+    with pytest.raises(ConfigError, match="max_option_steps"):
+        load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.max_option_steps=0"])
+    with pytest.raises(ConfigError, match="view_distance"):
+        load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.view_distance=[1, 2, 3]"])
+    with pytest.raises(ConfigError, match="options keys"):
+        load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.belief_threshold=0.3"])
