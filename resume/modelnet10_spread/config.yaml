@@ -83,7 +83,7 @@ train:
   augment_translation: true
   augment_mirror: 0.0
   seed: 0
-  time_budget_s: 8100.0
+  time_budget_s: 1500.0
   max_steps: null
   device: cpu
   bf16: false
