@@ -187,13 +187,10 @@ class FrontierAgent:
         k = int(np.searchsorted(along, self.lookahead))
         k = min(max(k, 1), len(cells) - 1) if len(cells) > 1 else 0
         wp = self._to_xy(cells[k] + np.array([i0, j0]))
-        dx, dy = wp - pose[:2]
-        if math.hypot(dx, dy) < 1e-6:
+        if math.hypot(*(wp - pose[:2])) < 1e-6:
             return None
-        bearing = (math.atan2(dy, dx) - pose[2] + math.pi) % (2 * math.pi) - math.pi
-        if abs(bearing) > self.half_turn:
-            return TURN_LEFT if bearing > 0 else TURN_RIGHT
-        return MOVE_FORWARD
+        turn = self._turn_towards(pose, wp)
+        return MOVE_FORWARD if turn is None else turn
 
     def _frontiers(self, mem: dict, plan) -> np.ndarray:
         """Crop indices (n, 2) of reachable frontier cells in clusters of >= 3, not yet visited,
@@ -210,12 +207,17 @@ class FrontierAgent:
         return np.argwhere(front)
 
     # -- decision ------------------------------------------------------------------------------------
-    def _act(self, o: dict, mem: dict) -> int:
+    def _observe(self, o: dict, mem: dict) -> tuple[np.ndarray, bool]:
+        """Map one observation: (pose (x, y, yaw), whether the last MOVE_FORWARD was blocked)."""
         pose = np.array([o["pose"][0], o["pose"][1], math.atan2(o["pose"][3], o["pose"][2])], np.float64)
         moved = mem["last_pose"] is None or np.hypot(*(pose[:2] - mem["last_pose"][:2])) >= 0.05
         blocked = mem["last_action"] == MOVE_FORWARD and (
-            bool(o["collided"][0] > 0.5) if "collided" in o else not moved)
+            bool(np.asarray(o["collided"]).reshape(-1)[0] > 0.5) if "collided" in o else not moved)
         self.mapper.update(mem, np.asarray(o["depth"])[0], pose, blocked)
+        return pose, blocked
+
+    def _act(self, o: dict, mem: dict) -> int:
+        pose, blocked = self._observe(o, mem)
         action = self._choose(o, pose, mem, blocked)
         mem["last_action"], mem["last_pose"] = action, pose
         return action
@@ -244,9 +246,7 @@ class FrontierAgent:
         dist = float(np.hypot(*(target - pose[:2])))
         if dist <= self.stop_distance or (blocked and dist <= self.blocked_stop_distance):
             return STOP
-        h, w = field.shape
-        xy = self._to_xy(np.stack(np.meshgrid(np.arange(h) + i0, np.arange(w) + j0, indexing="ij"), -1))
-        d_lm = np.hypot(xy[..., 0] - target[0], xy[..., 1] - target[1])
+        d_lm = self._cell_distances(plan, target)
         reach = np.isfinite(field)
         if not reach.any():
             return None
@@ -260,6 +260,21 @@ class FrontierAgent:
             # brings it nearer (steering on would repeat the blocked move until the time ran out)
             return None
         return self._steer(pose, mem, plan, goal, blocked)
+
+    def _cell_distances(self, plan, target: np.ndarray) -> np.ndarray:
+        """Distance (m) from every cell centre of the plan's crop to the map point ``target``."""
+        field, _, _, (i0, j0), _ = plan
+        h, w = field.shape
+        xy = self._to_xy(np.stack(np.meshgrid(np.arange(h) + i0, np.arange(w) + j0, indexing="ij"), -1))
+        return np.hypot(xy[..., 0] - target[0], xy[..., 1] - target[1])
+
+    def _turn_towards(self, pose: np.ndarray, xy: np.ndarray) -> int | None:
+        """TURN_LEFT / TURN_RIGHT towards the map point ``xy`` when its bearing exceeds half a turn, else None."""
+        dx, dy = xy - pose[:2]
+        bearing = (math.atan2(dy, dx) - pose[2] + math.pi) % (2 * math.pi) - math.pi
+        if abs(bearing) > self.half_turn:
+            return TURN_LEFT if bearing > 0 else TURN_RIGHT
+        return None
 
     def _explore(self, pose: np.ndarray, mem: dict, plan, blocked: bool) -> int:
         """The step towards the current (else the nearest) frontier; with none left (or no path), move

@@ -44,7 +44,7 @@ import numpy as np
 
 from agents.frontier import FrontierAgent
 from vfe.config import ConfigError
-from vfe_env.robot import STOP, TURN_LEFT, TURN_RIGHT
+from vfe_env.robot import STOP, TURN_LEFT
 
 #: option ids below the per-slot ones
 OPT_STOP, OPT_EXPLORE = 0, 1
@@ -106,7 +106,7 @@ class OptionExecutor:
 
     def new_memory(self) -> dict:
         mem = self.fa._new_memory()
-        mem.update(option=None, opt_target=None, opt_steps=0, pose=None, blocked=False, trace=[])
+        mem.update(option=None, opt_target=None, opt_steps=0, pose=None, blocked=False, plan=None)
         return mem
 
     # -- per observation -----------------------------------------------------------------------------
@@ -115,13 +115,13 @@ class OptionExecutor:
         if "depth" not in o:
             raise ConfigError("the option executor builds its occupancy map from the depth observation: make the "
                               "env with include_depth=True")
-        fa = self.fa
-        pose = np.array([o["pose"][0], o["pose"][1], math.atan2(o["pose"][3], o["pose"][2])], np.float64)
-        moved = mem["last_pose"] is None or np.hypot(*(pose[:2] - mem["last_pose"][:2])) >= 0.05
-        blocked = mem["last_action"] == 1 and (  # MOVE_FORWARD
-            bool(np.asarray(o["collided"]).reshape(-1)[0] > 0.5) if "collided" in o else not moved)
-        fa.mapper.update(mem, np.asarray(o["depth"])[0], pose, blocked)
-        mem["pose"], mem["blocked"] = pose, blocked
+        mem["pose"], mem["blocked"] = self.fa._observe(o, mem)
+        mem["plan"] = None  # planned at most once per observation, however many options start on it
+
+    def _plan(self, mem: dict):
+        if mem["plan"] is None:
+            mem["plan"] = self.fa._plan(mem, self.fa._to_cell(mem["pose"][:2]))
+        return mem["plan"]
 
     def record(self, mem: dict, action: int) -> None:
         """The primitive action sent to the env (the collision test of the next :meth:`observe` reads it)."""
@@ -149,7 +149,6 @@ class OptionExecutor:
             if target is None:
                 option = OPT_EXPLORE
         mem.update(option=option, opt_target=target, opt_steps=0)
-        mem["trace"].append(option)
         return option
 
     def act(self, o: dict, mem: dict) -> int | None:
@@ -165,7 +164,7 @@ class OptionExecutor:
             mem["scanned"] += 1
             return TURN_LEFT
         start = fa._to_cell(pose[:2])
-        plan = fa._plan(mem, start)
+        plan = self._plan(mem)
         if option == OPT_EXPLORE:
             return fa._explore(pose, mem, plan, blocked)
         target = mem["opt_target"]
@@ -177,16 +176,11 @@ class OptionExecutor:
         lo, hi = self.view_distance
         fa = self.fa
         dist = float(np.hypot(*(target - pose[:2])))
-        if lo <= dist <= hi:  # in the ring: face the landmark, then done
-            dx, dy = target - pose[:2]
-            bearing = (math.atan2(dy, dx) - pose[2] + math.pi) % (2 * math.pi) - math.pi
-            if abs(bearing) > fa.half_turn:
-                return TURN_LEFT if bearing > 0 else TURN_RIGHT
-            return None
+        if lo <= dist <= hi:  # in the ring: face the landmark (None once facing it: done)
+            return fa._turn_towards(pose, target)
         field, _, _, (i0, j0), _ = plan
         h, w = field.shape
-        xy = fa._to_xy(np.stack(np.meshgrid(np.arange(h) + i0, np.arange(w) + j0, indexing="ij"), -1))
-        d_lm = np.hypot(xy[..., 0] - target[0], xy[..., 1] - target[1])
+        d_lm = fa._cell_distances(plan, target)
         # known-free cells only: an optimistic path into unknown space is no viewpoint
         free = mem["free"][i0:i0 + h, j0:j0 + w] & ~mem["occ"][i0:i0 + h, j0:j0 + w]
         goal = np.argwhere(np.isfinite(field) & free & (d_lm >= lo + 0.1) & (d_lm <= hi - 0.1))
@@ -199,7 +193,6 @@ class OptionExecutor:
         a = self.act(o, mem)
         if a is None:
             run = self.begin(OPT_EXPLORE, o, mem)
-            mem["trace"][-2:] = [run]
             a = self.act(o, mem)
         return int(a), run
 
@@ -266,11 +259,6 @@ class OptionPolicyAgent:
         self.obs_keys = obs_keys
         self.adapt_slots = bool(adapt_slots)  # a scripted decider reads any slot count; a trained one does not
         self._mem = None
-
-    # SB3 policies have an observation_space; this agent is checked through its decider instead
-    @property
-    def decider_observation_space(self):
-        return getattr(self.decider, "observation_space", None)
 
     def reset(self, seed: int | None = None):
         self.executor.reset(seed=seed)

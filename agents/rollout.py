@@ -82,14 +82,14 @@ def load_policy(path: str | os.PathLike, device: str = "cpu"):
     except Exception as err:  # SB3 raises assorted errors (AssertionError, KeyError, pickle errors)
         raise PolicyFileError(f"policy {str(path)!r} could not be loaded by stable_baselines3.PPO "
                               f"({type(err).__name__}: {err}); expected {expected}") from err
-    options = run_config_of(path).get("options")
-    if options is not None:  # a decision-level policy of agents/options.py: it picks options, a planner acts
-        return _option_agent(path, model, options)
+    run_cfg = run_config_of(path)
+    if run_cfg.get("options") is not None:  # a decision-level policy of agents/options.py: a planner acts
+        return _option_agent(path, model, run_cfg)
     check_policy_spaces(path, model)
     return model
 
 
-def _option_agent(path, model, options: dict):
+def _option_agent(path, model, run_cfg: dict):
     """The :class:`agents.options.OptionPolicyAgent` of a policy trained on option decisions (its run's
     ``config.yaml`` has an ``options`` section), with the executor of that run's settings."""
     from agents.options import OptionExecutor, OptionPolicyAgent, n_options
@@ -102,8 +102,8 @@ def _option_agent(path, model, options: dict):
     if model.action_space != gym.spaces.Discrete(n_options(k)):
         raise PolicyFileError(f"policy {str(path)!r} acts in {model.action_space}; its run config has an "
                               f"'options' section, so it should pick one of {n_options(k)} options ({k} slots)")
-    robot = (run_config_of(path).get("env") or {}).get("robot")
-    return OptionPolicyAgent(model, OptionExecutor(n_slots=k, robot=robot, **options),
+    robot = (run_cfg.get("env") or {}).get("robot")
+    return OptionPolicyAgent(model, OptionExecutor(n_slots=k, robot=robot, **run_cfg["options"]),
                              obs_keys=tuple(obs.spaces))
 
 

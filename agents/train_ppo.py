@@ -262,9 +262,9 @@ def make_train_env(kwargs: dict, cfg: dict):
     when the config has an ``options`` section."""
     env = make_env(kwargs)
     if cfg.get("options") is not None:
-        from agents.options import OptionEnv
+        from agents.options import wrap_option_env
 
-        env = OptionEnv(env, **cfg["options"])
+        env = wrap_option_env(env, cfg["options"])
     return env
 
 
