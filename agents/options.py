@@ -74,6 +74,12 @@ class OptionExecutor:
         max_option_steps: env steps after which an option hands back to the policy.
         view_distance: (min, max) distance (m) from the landmark of the cells VIEW goes to; the camera
             (0.9 m high, 60° × 75° field of view) sees a 2 m object whole from about 2.5 m.
+        interrupt_delta: if set, a running option (not STOP) also hands back to the policy when new
+            semantic evidence arrives: a landmark more than when it began, the highest target belief
+            ``landmark_target`` over the landmarks changed by at least this much, or crossed the
+            frontier rule's ``belief_threshold``. Decisions then come where the evidence changes (the
+            frontier agent, re-deciding every step, turns to a landmark the step its belief crosses the
+            threshold), not only every ``max_option_steps``. None: options end only by themselves.
         robot, **frontier: :class:`agents.frontier.FrontierAgent` arguments (its defaults: the
             baseline's map, planner and stopping rule).
 
@@ -82,7 +88,7 @@ class OptionExecutor:
     """
 
     def __init__(self, n_slots: int = 8, max_option_steps: int = 20, view_distance: tuple = (2.0, 3.2),
-                 robot=None, **frontier):
+                 interrupt_delta: float | None = None, robot=None, **frontier):
         if int(n_slots) < 1:
             raise ConfigError(f"options: n_slots must be >= 1, got {n_slots!r}")
         if int(max_option_steps) < 1:
@@ -92,8 +98,11 @@ class OptionExecutor:
         lo, hi = (float(v) for v in view_distance)
         if not 0.0 < lo < hi:
             raise ConfigError(f"options.view_distance must be [min, max] with 0 < min < max, got {view_distance!r}")
+        if interrupt_delta is not None and not float(interrupt_delta) > 0.0:
+            raise ConfigError(f"options.interrupt_delta must be > 0 (or null: no interrupts), got {interrupt_delta!r}")
         self.n_slots = int(n_slots)
         self.max_option_steps = int(max_option_steps)
+        self.interrupt_delta = None if interrupt_delta is None else float(interrupt_delta)
         self.view_distance = (lo, hi)
         self.fa = FrontierAgent(robot=robot, **frontier)
 
@@ -106,7 +115,7 @@ class OptionExecutor:
 
     def new_memory(self) -> dict:
         mem = self.fa._new_memory()
-        mem.update(option=None, opt_target=None, opt_steps=0, pose=None, blocked=False, plan=None)
+        mem.update(option=None, opt_target=None, opt_steps=0, opt_evidence=None, pose=None, blocked=False, plan=None)
         return mem
 
     # -- per observation -----------------------------------------------------------------------------
@@ -148,8 +157,22 @@ class OptionExecutor:
             target = self.slot_position(o, (option - 2) % self.n_slots, mem["pose"])
             if target is None:
                 option = OPT_EXPLORE
-        mem.update(option=option, opt_target=target, opt_steps=0)
+        mem.update(option=option, opt_target=target, opt_steps=0, opt_evidence=self._evidence(o))
         return option
+
+    @staticmethod
+    def _evidence(o: dict) -> tuple[int, float]:
+        """(landmarks in the map, their highest target belief; 0 with none)."""
+        valid = np.asarray(o["landmark_mask"]) > 0.5
+        return int(valid.sum()), float(np.max(np.asarray(o["landmark_target"])[valid])) if valid.any() else 0.0
+
+    def interrupted(self, o: dict, mem: dict) -> bool:
+        """Whether new evidence ends the running option (``interrupt_delta``; see the class doc)."""
+        if self.interrupt_delta is None or mem["opt_steps"] == 0 or mem.get("opt_evidence") is None:
+            return False
+        (n0, b0), (n1, b1) = mem["opt_evidence"], self._evidence(o)
+        thr = self.fa.belief_threshold
+        return n1 > n0 or abs(b1 - b0) >= self.interrupt_delta or (b0 > thr) != (b1 > thr)
 
     def act(self, o: dict, mem: dict) -> int | None:
         """The primitive action of the running option, or None when it has ended (arrived, facing the
@@ -159,6 +182,8 @@ class OptionExecutor:
             return None
         if option == OPT_STOP:
             return STOP if mem["opt_steps"] == 0 else None
+        if self.interrupted(o, mem):
+            return None
         fa, pose, blocked = self.fa, mem["pose"], mem["blocked"]
         if option == OPT_EXPLORE and mem["scanned"] < fa.scan_turns:
             mem["scanned"] += 1

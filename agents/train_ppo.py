@@ -98,7 +98,9 @@ def config_schema() -> dict:
         "ppo": signature_schema(PPO, exclude=PPO_SET_BY_SCRIPT),
         "policy": {"net_arch": None,  # SB3 net_arch of the heads: a list or {pi: [...], vf: [...]}
                    "activation": Key("Tanh", str, "torch.nn activation class name of the heads"),
-                   "extractor": signature_schema(LandmarkSetExtractor, exclude=("observation_space",))},
+                   "extractor": signature_schema(LandmarkSetExtractor, exclude=("observation_space",)),
+                   # the frontier rule as a fixed logit prior (agents/prior_policy.py); needs 'options'
+                   "teacher_prior": None},
         "bc": None,
         "options": None,  # decision-level training (agents/options.py): OptionExecutor keyword arguments
         "eval": {"episodes": Key(20, int, "seeded eval-split episodes per evaluation", lo=1),
@@ -123,7 +125,7 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
         if cfg.get(sec) is not None and not isinstance(cfg[sec], dict):
             raise ConfigError(f"{path}: section {sec!r} must be a mapping")
     if cfg.get("options") is not None:
-        allowed = {"max_option_steps", "view_distance", "stop_distance",
+        allowed = {"max_option_steps", "view_distance", "interrupt_delta", "stop_distance",
                    "blocked_stop_distance", "inflation", "lookahead", "min_frontier_distance", "scan_turns"}
         bad = sorted(set(cfg["options"]) - allowed)
         if bad:
@@ -137,6 +139,19 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
             OptionExecutor(n_slots=int((cfg.get("env") or {}).get("n_slots", 8)), **cfg["options"])
         except (TypeError, ValueError) as err:
             raise ConfigError(f"{path}: options: {err}") from None
+    prior = (cfg.get("policy") or {}).get("teacher_prior")
+    if prior is not None:
+        if not isinstance(prior, dict):
+            raise ConfigError(f"{path}: policy.teacher_prior must be a mapping (prior_logit, belief_threshold)")
+        bad = sorted(set(prior) - {"prior_logit", "belief_threshold"})
+        if bad:
+            raise ConfigError(f"{path}: policy.teacher_prior keys {bad} unknown; valid: ['belief_threshold', "
+                              "'prior_logit']")
+        if cfg.get("options") is None:
+            raise ConfigError(f"{path}: policy.teacher_prior is a prior over options: add an 'options' section")
+        for key, lo in (("prior_logit", 0.0), ("belief_threshold", 0.0)):
+            if key in prior and not (isinstance(prior[key], (int, float)) and float(prior[key]) >= lo):
+                raise ConfigError(f"{path}: policy.teacher_prior.{key} must be a number >= {lo}, got {prior[key]!r}")
     return cfg
 
 
@@ -315,6 +330,12 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
             ext[k] = tuple(ext[k])
     policy_kwargs = {"features_extractor_class": LandmarkSetExtractor, "features_extractor_kwargs": ext,
                      "net_arch": pol["net_arch"], "activation_fn": getattr(torch.nn, pol.get("activation", "Tanh"))}
+    policy_cls = "MultiInputPolicy"
+    if pol.get("teacher_prior") is not None:  # the frontier rule as a logit prior: PPO learns the residual
+        from agents.prior_policy import TeacherPriorPolicy
+
+        policy_cls = TeacherPriorPolicy
+        policy_kwargs.update({k: float(v) for k, v in pol["teacher_prior"].items()})
     ckpt, done_steps = last_checkpoint(ckpt_dir) if resume else (None, 0)
     history: list[dict] = []
     evals: list[dict] = []
@@ -333,7 +354,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     else:
         if resume:
             print(f"--resume: no checkpoint in {ckpt_dir}, starting from scratch", flush=True)
-        model = PPO("MultiInputPolicy", venv, seed=seed, device=cfg.get("device", "cpu"),
+        model = PPO(policy_cls, venv, seed=seed, device=cfg.get("device", "cpu"),
                     policy_kwargs=policy_kwargs, tensorboard_log=str(out / "tb"), verbose=int(cfg.get("verbose", 0)),
                     **cfg["ppo"])
 
@@ -353,7 +374,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
                                     bool(cfg["eval"].get("deterministic", True))),
                  AtomicCheckpointCallback(max(int(cfg["checkpoint"]["freq"]) // n_envs, 1), str(ckpt_dir),
                                           name_prefix="ppo")]
-    if int(bc_cfg.get("episodes", 0)) > 0 and int(bc_cfg.get("critic_warmup_steps", 0)) > 0:
+    if int(bc_cfg.get("critic_warmup_steps", 0)) > 0:  # after BC, or before a teacher_prior policy moves
         callbacks.append(CriticWarmupCallback(int(bc_cfg["critic_warmup_steps"])))
     progress = bool(cfg.get("progress_bar", True))
     if progress:

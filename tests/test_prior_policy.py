@@ -1,0 +1,128 @@
+"""The frontier rule as a logit prior (agents/prior_policy.py) and evidence interrupts of options."""
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import yaml
+
+import vfe_env
+from agents.options import OPT_EXPLORE, FrontierOptionTeacher, OptionEnv, OptionExecutor, OptionPolicyAgent
+from agents.prior_policy import TeacherPriorPolicy, frontier_rule
+from vfe.config import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = dict(room_size=(3.0, 3.0), n_objects=2, max_steps=40, robot={"image_width": 64, "image_height": 48},
+             include_depth=True)
+
+
+def _env(tiny_checkpoint, **kw):
+    return gym.make(vfe_env.ENV_ID, checkpoint=str(tiny_checkpoint), **{**SMALL, **kw})
+
+
+def test_frontier_rule_in_torch_is_the_teachers_rule():
+    rng = np.random.default_rng(0)
+    n, k = 300, 8
+    mask = (rng.random((n, k)) < 0.5).astype(np.float32)
+    belief = np.round(rng.random((n, k)), 1).astype(np.float32)  # rounded: ties happen, as argmax's first
+    belief[:40] = 0.5  # exactly the threshold: not above it
+    obs = {"landmark_mask": mask, "landmark_target": belief, "target": np.zeros((n, 10), np.float32),
+           "landmark_position": np.zeros((n, k, 2), np.float32)}
+    want = FrontierOptionTeacher(belief_threshold=0.5).predict(obs)[0]
+    got = frontier_rule({key: torch.as_tensor(v) for key, v in obs.items()}, 0.5).numpy()
+    assert (got == want).all()
+    assert (got[:40] == OPT_EXPLORE).all() and (got != OPT_EXPLORE).any()
+
+
+def test_untrained_prior_policy_decides_as_the_rule_and_reloads(tiny_checkpoint, tmp_path):
+    from stable_baselines3 import PPO
+
+    from agents.extractors import LandmarkSetExtractor
+    from agents.rollout import load_policy, run_episode
+
+    env = OptionEnv(_env(tiny_checkpoint), max_option_steps=4, interrupt_delta=0.1)
+    try:
+        model = PPO(TeacherPriorPolicy, env, seed=0, n_steps=8, batch_size=8, n_epochs=1,
+                    policy_kwargs={"features_extractor_class": LandmarkSetExtractor, "prior_logit": 6.0})
+        teacher = FrontierOptionTeacher()
+        obs, _ = env.reset(seed=4)
+        decisions = []
+        for _ in range(12):
+            a = int(model.predict(obs, deterministic=True)[0])
+            assert a == int(teacher.predict(obs)[0])
+            decisions.append(a)
+            obs, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                obs, _ = env.reset(seed=5)
+        # the prior dominates sampling too: e^6 : 5 against the other options of 2 slots
+        probs = model.policy.get_distribution(model.policy.obs_to_tensor(obs)[0]).distribution.probs[0]
+        assert float(probs.max().detach()) > 0.95
+        model.learn(16)  # PPO's update path (evaluate_actions) runs with the prior
+        model.save(tmp_path / "model.zip")
+        loaded = PPO.load(tmp_path / "model.zip")
+        assert isinstance(loaded.policy, TeacherPriorPolicy) and loaded.policy.prior_logit == 6.0
+        o_t = model.policy.obs_to_tensor(obs)[0]
+        with torch.no_grad():
+            assert torch.allclose(model.policy.get_distribution(o_t).distribution.logits,
+                                  loaded.policy.get_distribution(o_t).distribution.logits)
+        env_cfg = {**SMALL, "checkpoint": str(tiny_checkpoint)}
+        (tmp_path / "config.yaml").write_text(yaml.safe_dump(
+            {"env": env_cfg, "options": {"max_option_steps": 4, "interrupt_delta": 0.1}}))
+        agent = load_policy(tmp_path / "model.zip")
+        assert isinstance(agent, OptionPolicyAgent) and agent.executor.interrupt_delta == 0.1
+        ep = run_episode(agent, env.env, seed=2)
+        assert 1 <= ep["episode_length"] <= 40
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="options"):
+        PPO(TeacherPriorPolicy, _env(tiny_checkpoint), policy_kwargs={"features_extractor_class": LandmarkSetExtractor})
+
+
+def _evidence(o):
+    valid = o["landmark_mask"] > 0.5
+    return int(valid.sum()), float(o["landmark_target"][valid].max()) if valid.any() else 0.0
+
+
+def test_options_end_on_new_evidence(tiny_checkpoint):
+    """With interrupt_delta, an option that ends early (before its budget, episode still running) ends
+    on a new landmark, a belief change of at least the delta or a threshold crossing; without it,
+    EXPLORE always runs its full budget."""
+    with pytest.raises(ConfigError, match="interrupt_delta"):
+        OptionExecutor(interrupt_delta=0.0)
+    for delta in (None, 0.05):
+        env = OptionEnv(_env(tiny_checkpoint, max_steps=80), max_option_steps=10, interrupt_delta=delta)
+        try:
+            early = 0
+            for seed in (1, 2):
+                obs, _ = env.reset(seed=seed)
+                while True:
+                    before = _evidence(obs)
+                    obs, _, term, trunc, info = env.step(OPT_EXPLORE)
+                    if term or trunc:
+                        break
+                    if info["option_steps"] < 10:
+                        early += 1
+                        assert delta is not None
+                        (n0, b0), (n1, b1) = before, _evidence(obs)
+                        assert n1 > n0 or abs(b1 - b0) >= delta or (b0 > 0.5) != (b1 > 0.5)
+            assert (early > 0) == (delta is not None)
+        finally:
+            env.close()
+
+
+def test_teacher_prior_config_is_checked():
+    from agents.train_ppo import load_config
+
+    cfg = load_config(REPO / "configs/ppo/multiroom_prior.yaml")
+    assert cfg["policy"]["teacher_prior"]["prior_logit"] > 0 and cfg["options"]["interrupt_delta"] > 0
+    assert int(cfg["bc"]["episodes"]) == 0
+    with pytest.raises(ConfigError, match="teacher_prior keys"):
+        load_config(REPO / "configs/ppo/multiroom_prior.yaml", ["policy.teacher_prior.bogus=1"])
+    with pytest.raises(ConfigError, match="prior_logit"):
+        load_config(REPO / "configs/ppo/multiroom_prior.yaml", ["policy.teacher_prior.prior_logit=-1"])
+    with pytest.raises(ConfigError, match="interrupt_delta"):
+        load_config(REPO / "configs/ppo/multiroom_prior.yaml", ["options.interrupt_delta=-0.1"])
+    with pytest.raises(ConfigError, match="options"):
+        load_config(None, ["policy.teacher_prior={prior_logit: 3.0}"])
