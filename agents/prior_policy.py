@@ -97,3 +97,16 @@ class TeacherPriorPolicy(MultiInputActorCriticPolicy):
             return self.mlp_extractor(features)
         pi_features, vf_features = features
         return self.mlp_extractor.forward_actor(pi_features), self.mlp_extractor.forward_critic(vf_features)
+
+
+def strip_residual(model) -> None:
+    """Zero the learned action head of a :class:`TeacherPriorPolicy` model in place: its logits are
+    then the prior alone and its deterministic decisions the rule's, whatever PPO learnt (the value
+    head is kept). What the residual adds is the trained model minus this one on the same episodes
+    (``train_ppo.py`` saves the untrained policy as ``prior_model.zip``; this rebuilds it from any
+    checkpoint)."""
+    if not isinstance(model.policy, TeacherPriorPolicy):
+        raise TypeError(f"strip_residual needs a TeacherPriorPolicy model, got {type(model.policy).__name__}")
+    with torch.no_grad():
+        for p in model.policy.action_net.parameters():
+            p.zero_()

@@ -361,6 +361,9 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     bc_cfg = cfg.get("bc") or {}
     if ckpt is None and int(bc_cfg.get("episodes", 0)) > 0:
         bc_warm_start(model, cfg, train_kw, out)
+    if ckpt is None and pol.get("teacher_prior") is not None:  # the untrained policy (= the rule): what PPO adds
+        model.save(out / ".partial_prior_model.zip")
+        os.replace(out / ".partial_prior_model.zip", out / "prior_model.zip")
 
     # reference lines on the same episodes: the random agent and the scripted heuristic
     for name, ref in (("random", lambda: RandomAgent(seed=seed)), ("heuristic", lambda: HeuristicAgent(seed=seed))):

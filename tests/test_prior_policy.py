@@ -126,3 +126,27 @@ def test_teacher_prior_config_is_checked():
         load_config(REPO / "configs/ppo/multiroom_prior.yaml", ["options.interrupt_delta=-0.1"])
     with pytest.raises(ConfigError, match="options"):
         load_config(None, ["policy.teacher_prior={prior_logit: 3.0}"])
+
+
+def test_strip_residual_leaves_the_rule(tiny_checkpoint):
+    from stable_baselines3 import PPO
+
+    from agents.extractors import LandmarkSetExtractor
+    from agents.prior_policy import strip_residual
+
+    env = OptionEnv(_env(tiny_checkpoint), max_option_steps=4)
+    try:
+        model = PPO(TeacherPriorPolicy, env, seed=0, policy_kwargs={"features_extractor_class": LandmarkSetExtractor,
+                                                                    "prior_logit": 1.0})
+        with torch.no_grad():
+            model.policy.action_net.bias[:] = torch.arange(model.policy.action_net.bias.numel(), dtype=torch.float32)
+        obs, _ = env.reset(seed=1)
+        ot = model.policy.obs_to_tensor(obs)[0]
+        rule = int(frontier_rule(ot)[0])
+        assert int(model.predict(obs, deterministic=True)[0]) != rule  # the head outweighs a prior of 1
+        strip_residual(model)
+        assert int(model.predict(obs, deterministic=True)[0]) == rule
+        with pytest.raises(TypeError, match="TeacherPriorPolicy"):
+            strip_residual(PPO("MultiInputPolicy", env, policy_kwargs={"features_extractor_class": LandmarkSetExtractor}))
+    finally:
+        env.close()

@@ -1,0 +1,77 @@
+# The small room (configs/ppo/search.yaml's env: 3.5 m, 3 objects, 100 steps) with a decision-level policy (agents/options.py)
+# that starts as the frontier rule: the rule's option is a fixed prior of +prior_logit on the logits
+# (agents/prior_policy.py), and PPO learns the residual, where another option (STOP, EXPLORE, APPROACH k,
+# VIEW k) pays more. No behaviour cloning: the untrained policy already decides as the rule does.
+# Options also end when new semantic evidence arrives (options.interrupt_delta), so decisions come where
+# the frontier agent would change its mind. total_timesteps and the PPO settings count decisions.
+#   python agents/train_ppo.py --config configs/ppo/small_prior.yaml [key=value ...] [--resume]
+seed: 0
+n_envs: 2                 # SubprocVecEnv (spawn): the machine has 2 cores
+total_timesteps: 40000    # decisions (~3 env steps each with interrupts)
+torch_threads: 1
+device: cpu
+progress_bar: false
+verbose: 0
+out: runs/ppo/small_prior
+
+env:
+  features: vfe
+  checkpoint: null        # the bundled procedural encoder
+  room_size: [3.5, 3.5]
+  n_objects: 3
+  max_steps: 100
+  success_distance: 1.0
+  include_depth: true     # the executor's occupancy map is built from it
+  success_reward: 10.0
+  step_penalty: 0.01
+  shaping_weight: 1.0
+  collision_penalty: 0.0
+  n_slots: 8
+
+options:
+  max_option_steps: 10    # a 100-step episode
+  view_distance: [2.0, 3.2]
+  interrupt_delta: 0.1    # an option also ends on a new landmark or a 0.1 change of the best target belief
+
+ppo:
+  learning_rate: 3.0e-4
+  target_kl: 0.03
+  n_steps: 128            # decisions per env: 256 per update
+  batch_size: 64
+  n_epochs: 5
+  gamma: 0.99             # per decision (~5 env steps)
+  gae_lambda: 0.95
+  clip_range: 0.1
+  ent_coef: 0.0           # exploration comes from the prior's softmax (the rule's option at e^5 : 1)
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+
+policy:
+  net_arch: {pi: [64], vf: [64]}
+  activation: Tanh
+  teacher_prior:          # the frontier rule's option gets +prior_logit (agents/prior_policy.py)
+    prior_logit: 5.0
+    belief_threshold: 0.5
+  extractor:
+    features_dim: 128
+    phi_hidden: [64, 64]
+    context_hidden: [32]
+    target_pool: true
+    position_scale: 3.0
+    feature_scale: 5.0
+    cnn_channels: [8, 16]
+    cnn_dim: 32
+    slot_codes: 8         # a code per slot, in slot order: the options name slots (agents/extractors.py)
+
+bc:
+  episodes: 0             # no cloning: the prior is the rule
+  critic_warmup_steps: 2000   # decisions with the actor frozen while the value head fits the rule's returns
+
+eval:
+  freq: 5000
+  episodes: 10
+  seed: 100000
+  deterministic: true
+
+checkpoint:
+  freq: 2500
