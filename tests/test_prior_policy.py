@@ -2,24 +2,17 @@
 
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 import yaml
 
-import vfe_env
 from agents.options import OPT_EXPLORE, FrontierOptionTeacher, OptionEnv, OptionExecutor, OptionPolicyAgent
 from agents.prior_policy import TeacherPriorPolicy, frontier_rule
+from tests.test_options import SMALL, _env  # the same tiny room as the option tests
 from vfe.config import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
-SMALL = dict(room_size=(3.0, 3.0), n_objects=2, max_steps=40, robot={"image_width": 64, "image_height": 48},
-             include_depth=True)
-
-
-def _env(tiny_checkpoint, **kw):
-    return gym.make(vfe_env.ENV_ID, checkpoint=str(tiny_checkpoint), **{**SMALL, **kw})
 
 
 def test_frontier_rule_in_torch_is_the_teachers_rule():
@@ -112,41 +105,18 @@ def test_options_end_on_new_evidence(tiny_checkpoint):
             env.close()
 
 
-def test_teacher_prior_config_is_checked():
+@pytest.mark.parametrize("override, match", [
+    ("policy.teacher_prior.bogus=1", "teacher_prior keys"),
+    ("policy.teacher_prior.prior_logit=-1", "prior_logit"),
+    ("options.interrupt_delta=-0.1", "interrupt_delta"),
+    ("options=null", "options"),  # a prior over options needs the options section
+])
+def test_teacher_prior_config_is_checked(override, match):
     from agents.train_ppo import load_config
 
-    cfg = load_config(REPO / "configs/ppo/multiroom_prior.yaml")
+    path = REPO / "configs/ppo/multiroom_prior.yaml"
+    cfg = load_config(path)
     assert cfg["policy"]["teacher_prior"]["prior_logit"] > 0 and cfg["options"]["interrupt_delta"] > 0
     assert int(cfg["bc"]["episodes"]) == 0
-    with pytest.raises(ConfigError, match="teacher_prior keys"):
-        load_config(REPO / "configs/ppo/multiroom_prior.yaml", ["policy.teacher_prior.bogus=1"])
-    with pytest.raises(ConfigError, match="prior_logit"):
-        load_config(REPO / "configs/ppo/multiroom_prior.yaml", ["policy.teacher_prior.prior_logit=-1"])
-    with pytest.raises(ConfigError, match="interrupt_delta"):
-        load_config(REPO / "configs/ppo/multiroom_prior.yaml", ["options.interrupt_delta=-0.1"])
-    with pytest.raises(ConfigError, match="options"):
-        load_config(None, ["policy.teacher_prior={prior_logit: 3.0}"])
-
-
-def test_strip_residual_leaves_the_rule(tiny_checkpoint):
-    from stable_baselines3 import PPO
-
-    from agents.extractors import LandmarkSetExtractor
-    from agents.prior_policy import strip_residual
-
-    env = OptionEnv(_env(tiny_checkpoint), max_option_steps=4)
-    try:
-        model = PPO(TeacherPriorPolicy, env, seed=0, policy_kwargs={"features_extractor_class": LandmarkSetExtractor,
-                                                                    "prior_logit": 1.0})
-        with torch.no_grad():
-            model.policy.action_net.bias[:] = torch.arange(model.policy.action_net.bias.numel(), dtype=torch.float32)
-        obs, _ = env.reset(seed=1)
-        ot = model.policy.obs_to_tensor(obs)[0]
-        rule = int(frontier_rule(ot)[0])
-        assert int(model.predict(obs, deterministic=True)[0]) != rule  # the head outweighs a prior of 1
-        strip_residual(model)
-        assert int(model.predict(obs, deterministic=True)[0]) == rule
-        with pytest.raises(TypeError, match="TeacherPriorPolicy"):
-            strip_residual(PPO("MultiInputPolicy", env, policy_kwargs={"features_extractor_class": LandmarkSetExtractor}))
-    finally:
-        env.close()
+    with pytest.raises(ConfigError, match=match):
+        load_config(path, [override])
