@@ -75,9 +75,11 @@ class OptionExecutor:
         view_distance: (min, max) distance (m) from the landmark of the cells VIEW goes to; the camera
             (0.9 m high, 60° × 75° field of view) sees a 2 m object whole from about 2.5 m.
         interrupt_delta: if set, a running option (not STOP) also hands back to the policy when new
-            semantic evidence arrives: a landmark more than when it began, the highest target belief
-            ``landmark_target`` over the landmarks changed by at least this much, or crossed the
-            frontier rule's ``belief_threshold``. Decisions then come where the evidence changes (the
+            semantic evidence arrives: more filled landmark slots than when it began, the highest
+            target belief ``landmark_target`` over the slots changed by at least this much, or crossed
+            the frontier rule's ``belief_threshold``. The slots hold the ``n_slots`` nearest
+            landmarks, so beyond ``n_slots`` landmarks a new one shows only through the beliefs, and
+            moving can change the nearest set. Decisions then come where the evidence changes (the
             frontier agent, re-deciding every step, turns to a landmark the step its belief crosses the
             threshold), not only every ``max_option_steps``. None: options end only by themselves.
         robot, **frontier: :class:`agents.frontier.FrontierAgent` arguments (its defaults: the

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import torch
 from stable_baselines3.common.distributions import CategoricalDistribution
-from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+from stable_baselines3.common.policies import BaseModel, MultiInputActorCriticPolicy
 
 from agents.options import OPT_EXPLORE, n_options
 
@@ -88,7 +88,8 @@ class TeacherPriorPolicy(MultiInputActorCriticPolicy):
         return self.value_net(latent_vf), dist.log_prob(actions), dist.entropy()
 
     def get_distribution(self, obs) -> CategoricalDistribution:
-        features = super(MultiInputActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
+        # BaseModel's extract_features with the actor's extractor, as ActorCriticPolicy.get_distribution does
+        features = BaseModel.extract_features(self, obs, self.pi_features_extractor)
         return self._dist(self.mlp_extractor.forward_actor(features), obs)
 
     def _latents(self, obs):

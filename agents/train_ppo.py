@@ -125,7 +125,7 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
         if cfg.get(sec) is not None and not isinstance(cfg[sec], dict):
             raise ConfigError(f"{path}: section {sec!r} must be a mapping")
     if cfg.get("options") is not None:
-        allowed = {"max_option_steps", "view_distance", "interrupt_delta", "stop_distance",
+        allowed = {"max_option_steps", "view_distance", "interrupt_delta", "belief_threshold", "stop_distance",
                    "blocked_stop_distance", "inflation", "lookahead", "min_frontier_distance", "scan_turns"}
         bad = sorted(set(cfg["options"]) - allowed)
         if bad:
@@ -149,6 +149,11 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
                               "'prior_logit']")
         if cfg.get("options") is None:
             raise ConfigError(f"{path}: policy.teacher_prior is a prior over options: add an 'options' section")
+        # the rule of the prior and the executor's interrupts (a crossing of the threshold) must agree
+        t_prior, t_opts = (float(d.get("belief_threshold", 0.5)) for d in (prior, cfg["options"]))
+        if t_prior != t_opts:
+            raise ConfigError(f"{path}: policy.teacher_prior.belief_threshold ({t_prior}) differs from "
+                              f"options.belief_threshold ({t_opts}, the interrupts' threshold): set both")
         for key, lo in (("prior_logit", 0.0), ("belief_threshold", 0.0)):
             if key in prior and not (isinstance(prior[key], (int, float)) and float(prior[key]) >= lo):
                 raise ConfigError(f"{path}: policy.teacher_prior.{key} must be a number >= {lo}, got {prior[key]!r}")
@@ -359,11 +364,11 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
                     **cfg["ppo"])
 
     bc_cfg = cfg.get("bc") or {}
-    if ckpt is None and int(bc_cfg.get("episodes", 0)) > 0:
-        bc_warm_start(model, cfg, train_kw, out)
     if ckpt is None and pol.get("teacher_prior") is not None:  # the untrained policy (= the rule): what PPO adds
         model.save(out / ".partial_prior_model.zip")
         os.replace(out / ".partial_prior_model.zip", out / "prior_model.zip")
+    if ckpt is None and int(bc_cfg.get("episodes", 0)) > 0:
+        bc_warm_start(model, cfg, train_kw, out)
 
     # reference lines on the same episodes: the random agent and the scripted heuristic
     for name, ref in (("random", lambda: RandomAgent(seed=seed)), ("heuristic", lambda: HeuristicAgent(seed=seed))):
@@ -377,7 +382,8 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
                                     bool(cfg["eval"].get("deterministic", True))),
                  AtomicCheckpointCallback(max(int(cfg["checkpoint"]["freq"]) // n_envs, 1), str(ckpt_dir),
                                           name_prefix="ppo")]
-    if int(bc_cfg.get("critic_warmup_steps", 0)) > 0:  # after BC, or before a teacher_prior policy moves
+    warm_start = int(bc_cfg.get("episodes", 0)) > 0 or pol.get("teacher_prior") is not None
+    if warm_start and int(bc_cfg.get("critic_warmup_steps", 0)) > 0:  # after BC, or before a teacher_prior policy moves
         callbacks.append(CriticWarmupCallback(int(bc_cfg["critic_warmup_steps"])))
     progress = bool(cfg.get("progress_bar", True))
     if progress:

@@ -281,4 +281,4 @@ def test_option_baselines_follow_the_env_slots_and_configs_check_values(tiny_che
     with pytest.raises(ConfigError, match="view_distance"):
         load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.view_distance=[1, 2, 3]"])
     with pytest.raises(ConfigError, match="options keys"):
-        load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.belief_threshold=0.3"])
+        load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.cell=0.2"])

@@ -73,6 +73,41 @@ def test_untrained_prior_policy_decides_as_the_rule_and_reloads(tiny_checkpoint,
         PPO(TeacherPriorPolicy, _env(tiny_checkpoint), policy_kwargs={"features_extractor_class": LandmarkSetExtractor})
 
 
+@pytest.mark.parametrize("shared", [True, False])
+def test_prior_is_on_every_path_and_survives_reload(tiny_checkpoint, tmp_path, shared):
+    """forward (rollouts), evaluate_actions (PPO's update) and get_distribution (predict) give the same
+    log-probabilities, all with the prior; a non-default threshold and a separate actor extractor
+    survive PPO.load."""
+    from stable_baselines3 import PPO
+
+    from agents.extractors import LandmarkSetExtractor
+
+    env = OptionEnv(_env(tiny_checkpoint), max_option_steps=4)
+    try:
+        model = PPO(TeacherPriorPolicy, env, seed=0, policy_kwargs={
+            "features_extractor_class": LandmarkSetExtractor, "prior_logit": 4.0, "belief_threshold": 0.05,
+            "share_features_extractor": shared})
+        obs, _ = env.reset(seed=2)
+        for _ in range(3):  # a few steps, so that landmarks are in the map
+            obs, *_ = env.step(OPT_EXPLORE)
+        model.save(tmp_path / "m.zip")
+        loaded = PPO.load(tmp_path / "m.zip")
+        assert loaded.policy.belief_threshold == 0.05 and loaded.policy.share_features_extractor == shared
+        for m in (model, loaded):
+            pol = m.policy
+            ot = pol.obs_to_tensor(obs)[0]
+            with torch.no_grad():
+                actions, _, logp_fwd = pol.forward(ot, deterministic=True)
+                _, logp_eval, _ = pol.evaluate_actions(ot, actions)
+                logp_dist = pol.get_distribution(ot).log_prob(actions)
+                rule = frontier_rule(ot, 0.05)
+            assert torch.allclose(logp_fwd, logp_eval) and torch.allclose(logp_fwd, logp_dist)
+            assert int(actions[0]) == int(rule[0])  # the untrained head: argmax is the rule
+            assert float(logp_fwd.exp()[0]) > 0.5  # e^4 : 17 others
+    finally:
+        env.close()
+
+
 def _evidence(o):
     valid = o["landmark_mask"] > 0.5
     return int(valid.sum()), float(o["landmark_target"][valid].max()) if valid.any() else 0.0
@@ -109,7 +144,8 @@ def test_options_end_on_new_evidence(tiny_checkpoint):
     ("policy.teacher_prior.bogus=1", "teacher_prior keys"),
     ("policy.teacher_prior.prior_logit=-1", "prior_logit"),
     ("options.interrupt_delta=-0.1", "interrupt_delta"),
-    ("options=null", "options"),  # a prior over options needs the options section
+    ("options=null", "prior over options"),
+    ("policy.teacher_prior.belief_threshold=0.3", "differs from options.belief_threshold"),
 ])
 def test_teacher_prior_config_is_checked(override, match):
     from agents.train_ppo import load_config
