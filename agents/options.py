@@ -170,7 +170,7 @@ class OptionExecutor:
 
     def interrupted(self, o: dict, mem: dict) -> bool:
         """Whether new evidence ends the running option (``interrupt_delta``; see the class doc)."""
-        if self.interrupt_delta is None or mem["opt_steps"] == 0 or mem.get("opt_evidence") is None:
+        if self.interrupt_delta is None or mem["opt_steps"] == 0:  # begin() set opt_evidence
             return False
         (n0, b0), (n1, b1) = mem["opt_evidence"], self._evidence(o)
         thr = self.fa.belief_threshold
