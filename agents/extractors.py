@@ -7,7 +7,7 @@ the observation space, returning a ``(B, features_dim)`` tensor.
                          confidence, target one-hot]                         # (B, K, D_in)
     φ:            x_k -> h_k (MLP, shared by all slots)                      # (B, K, D_in) -> (B, K, H)
     pooling:      masked mean, masked max, belief-weighted mean over slots   # (B, K, H) -> (B, 3H)
-    context:      MLP([target, pose (, last_action, collided)])              # (B, C + 4 (+ 5)) -> (B, E)
+    context:      MLP([target, pose (, last_action, collided) (, time_left)])  # (B, C + 4 (+ 5) (+ 1)) -> (B, E)
     depth (opt.): small CNN                                                  # (B, 1, h, w) -> (B, G)
     map (opt.):   CNN of the egocentric map memory, spatial layout kept     # (B, 3, M, M) -> (B, Q)
     head:         Linear + ReLU of the concatenation                         # -> (B, features_dim)
@@ -108,8 +108,9 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
         d_in = 2 + 1 + self.n_classes + 1 + self.feature_dim + 1 + self.n_classes
         self.phi = _mlp([d_in, *phi_hidden])  # (B, K, d_in) -> (B, K, H)
         h = phi_hidden[-1]
-        # the previous action and collision flag join the context when the env provides them
-        self.history_keys = tuple(k for k in ("last_action", "collided") if k in sp)
+        # the previous action, the collision flag and the time left join the context when the env
+        # provides them
+        self.history_keys = tuple(k for k in ("last_action", "collided", "time_left") if k in sp)
         n_hist = sum(int(sp[k].shape[0]) for k in self.history_keys)
         self.context = _mlp([self.n_classes + 4 + n_hist, *context_hidden])  # (B, C + 4 (+ 5)) -> (B, E)
         n_cat = (3 if self.target_pool else 2) * h + context_hidden[-1]

@@ -72,6 +72,19 @@ def test_extractor_permutation_invariant_and_masked(depth, map_memory):
             assert ext.map_cnn is None
 
 
+def test_extractor_sees_the_time_left():
+    space = _space(include_time=True)
+    torch.manual_seed(0)
+    ext = LandmarkSetExtractor(space, features_dim=32).eval()
+    assert "time_left" in ext.history_keys
+    obs = _random_obs(space, 4, np.random.default_rng(1))
+    late = {k: v.clone() for k, v in obs.items()}
+    obs["time_left"].fill_(1.0)
+    late["time_left"].fill_(0.05)
+    with torch.no_grad():
+        assert not torch.allclose(ext(obs), ext(late))
+
+
 def test_masked_pool_empty_set_is_zero_not_nan():
     h = torch.randn(2, 5, 3)
     mask = torch.tensor([[0, 0, 0, 0, 0], [1, 0, 1, 0, 0]], dtype=torch.float32)

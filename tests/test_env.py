@@ -201,6 +201,23 @@ def test_action_history_observation(make):
     assert "last_action" not in off.observation_space.spaces and "last_action" not in off.reset(seed=0)[0]
 
 
+def test_time_left_observation(make):
+    """``include_time``: 1 − steps / max_steps, from 1 at reset to 0 at the step that truncates."""
+    env = make(include_time=True, max_steps=4)
+    assert env.observation_space["time_left"].shape == (1,)
+    obs, _ = env.reset(seed=3)
+    seen = [float(obs["time_left"][0])]
+    truncated = False
+    while not truncated:
+        obs, _, terminated, truncated, _ = env.step(TURN_LEFT)
+        assert not terminated and env.observation_space.contains(obs)
+        seen.append(float(obs["time_left"][0]))
+    assert seen == pytest.approx([1.0, 0.75, 0.5, 0.25, 0.0])
+    assert "time_left" not in make().observation_space.spaces  # off by default: older policies load
+    with pytest.raises(ValueError, match="include_time"):
+        make(include_time=1)
+
+
 # -- hardening (issue 15): argument validation, capacity, closing, the registered step limit, bad meshes ----
 @pytest.mark.parametrize("kw, name", [
     ({"success_distance": -1}, "success_distance"), ({"success_distance": float("nan")}, "success_distance"),

@@ -148,6 +148,10 @@ class EnvConfig:
     # prev-action input of Habitat's ObjectNav baselines, so a memoryless policy can tell a blocked
     # MOVE_FORWARD (which the scripted heuristic detects from its own memory) from a free one
     include_action_history: bool = True
+    # the fraction of the step budget left, 1 − steps / max_steps: the episode ends at a time limit, so
+    # without it the best action is not a function of the observation (Pardo et al., "Time Limits in
+    # Reinforcement Learning", ICML 2018); e.g. a guess that pays only when time is about to run out
+    include_time: bool = False
     depth_obs_size: tuple[int, int] = (24, 32)
     # the map memory (vfe_env.occupancy): a robot-centred, heading-up occupancy crop of map_size ×
     # map_size cells of map_cell m (obstacle / free / trail), built from the depth_obs_size depth and
@@ -203,7 +207,8 @@ class EnvConfig:
             raise ValueError(f"mesh_check must be one of {MESH_CHECKS}, got {self.mesh_check!r}")
         if self.layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
-        for name in ("include_depth", "include_action_history", "include_map", "skip_bad_meshes", "target_hidden"):
+        for name in ("include_depth", "include_action_history", "include_time", "include_map", "skip_bad_meshes",
+                     "target_hidden"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if isinstance(self.classes, str) or not self.classes or len(set(self.classes)) != len(self.classes):
@@ -299,6 +304,7 @@ class VFEObjectSearchEnv(gym.Env):
     | ``pose``              | (4,)       | [-20, 20]      | estimated (x, y, cos yaw, sin yaw) in the start frame     |
     | ``last_action``       | (4,)       | {0, 1}         | one-hot of the previous action (zeros after reset)        |
     | ``collided``          | (1,)       | {0, 1}         | 1 if the previous MOVE_FORWARD was blocked                |
+    | ``time_left`` (opt.)  | (1,)       | [0, 1]         | 1 − steps / max_steps (``include_time=True``)              |
     | ``depth`` (optional)  | (1, h, w)  | [0, 1]         | depth / depth_max, downsampled (``include_depth=True``)  |
     | ``map`` (optional)    | (3, M, M)  | {0, 1}         | obstacle / free / trail around the robot, heading up     |
     |                       |            |                | (``include_map=True``; :mod:`vfe_env.occupancy`)          |
@@ -444,6 +450,8 @@ class VFEObjectSearchEnv(gym.Env):
         if cfg.include_action_history:
             obs["last_action"] = box(0.0, 1.0, (4,))
             obs["collided"] = box(0.0, 1.0, (1,))
+        if cfg.include_time:
+            obs["time_left"] = box(0.0, 1.0, (1,))
         if cfg.include_depth:
             obs["depth"] = box(0.0, 1.0, (1, *cfg.depth_obs_size))
         if cfg.include_map:
@@ -819,6 +827,8 @@ class VFEObjectSearchEnv(gym.Env):
             if self._last_action is not None:
                 obs["last_action"][self._last_action] = 1.0
             obs["collided"] = np.array([float(self._collided)], np.float32)
+        if cfg.include_time:
+            obs["time_left"] = np.array([max(0.0, 1.0 - self._steps / cfg.max_steps)], np.float32)
         if cfg.include_depth:
             obs["depth"] = self._depth_obs[None]
         if cfg.include_map:
