@@ -197,7 +197,8 @@ def _play(agent, env: gym.Env, seed: int, deterministic: bool, on_step) -> dict:
     keys = policy_obs_keys(agent)
     if keys is not None and not set(keys) <= set(env.observation_space.spaces):
         raise ValueError(f"the policy needs observation keys {sorted(set(keys) - set(env.observation_space.spaces))} "
-                         f"that this env does not provide (check include_depth / include_action_history / include_time)")
+                         f"that this env does not provide "
+                         f"(check include_depth / include_action_history / include_time)")
     obs, info = env.reset(seed=seed)
     start, ret, length = True, 0.0, 0
     while True:

@@ -11,7 +11,9 @@ views, 5 translations), with ``--model`` (a YAML/JSON dict of :class:`VFEConfig`
 ``python -m vfe.classifier --model``) applied on top, and the checkpoint size is that of a saved
 training checkpoint (weights + Adam state; ``weights_only_bytes`` is the same without the optimizer,
 what a bundled checkpoint needs).
-Each number is the best of ``--repeats`` timed runs: on a shared machine the best is the
+``--reference-convt`` also times the step with the decoder's last layer as the plain
+``nn.ConvTranspose3d`` it replaces (:class:`vfe.model.SubpixelConvTranspose3d`), interleaved, and
+reports the ratio. Each number is the best of ``--repeats`` timed runs: on a shared machine the best is the
 least disturbed one. Compare variants within one run.
 
 What earlier runs of it measured (the architecture choice, bf16 against fp32): docs/results/model.md.
@@ -31,7 +33,7 @@ import torch
 
 from vfe.checkpoint import load_model, save_checkpoint
 from vfe.losses import LossConfig
-from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
+from vfe.model import FACTORS, VFE, SubpixelConvTranspose3d, VFEConfig, count_parameters
 from vfe.runtime import bf16_supported
 from vfe.train import _TrainModule
 
@@ -64,9 +66,25 @@ def bench_encode(model: VFE, batch: int, bf16: bool, repeats: int) -> float:
     return batch / _best(run, repeats, inner)
 
 
-def bench_train(cfg: VFEConfig, batch: int, bf16: bool, repeats: int) -> float:
+def reference_convt(model: VFE) -> VFE:
+    """``model`` with the decoder's :class:`vfe.model.SubpixelConvTranspose3d` layers replaced by plain
+    ``nn.ConvTranspose3d`` of the same weights (the computation before the sub-pixel form)."""
+    convs = model.decoder.convs
+    for i, layer in enumerate(convs):
+        if isinstance(layer, SubpixelConvTranspose3d):
+            ref = torch.nn.ConvTranspose3d(layer.in_channels, layer.out_channels, 4, stride=2, padding=1,
+                                           bias=layer.bias is not None)
+            ref.load_state_dict(layer.state_dict())
+            convs[i] = ref
+    return model
+
+
+def bench_train(cfg: VFEConfig, batch: int, bf16: bool, repeats: int, reference: bool = False) -> float:
     torch.manual_seed(0)
-    model = VFE(cfg).to(memory_format=torch.channels_last_3d).train()
+    model = VFE(cfg)
+    if reference:
+        model = reference_convt(model)
+    model = model.to(memory_format=torch.channels_last_3d).train()
     net = _TrainModule(model, LossConfig())
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     g = cfg.grid
@@ -93,6 +111,9 @@ def main(argv=None) -> int:
     ap.add_argument("--train-batch", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--reference-convt", action="store_true",
+                    help="also time the training step with the decoder's last layer as a plain ConvTranspose3d "
+                         "(the computation before SubpixelConvTranspose3d), interleaved with the default")
     ap.add_argument("--model", default=None,
                     help="YAML/JSON dict of VFEConfig overrides for the random-init model (not with --checkpoint)")
     args = ap.parse_args(argv)
@@ -158,8 +179,19 @@ def main(argv=None) -> int:
     if not args.skip_train:
         out["train_samples_per_s"] = {}
         for prec in (["bf16", "fp32"] if bf16 else ["fp32"]):
-            out["train_samples_per_s"][f"{prec}_b{args.train_batch}"] = round(
-                bench_train(cfg, args.train_batch, prec == "bf16", args.repeats), 1)
+            key = f"{prec}_b{args.train_batch}"
+            if not args.reference_convt:
+                out["train_samples_per_s"][key] = round(bench_train(cfg, args.train_batch, prec == "bf16",
+                                                                    args.repeats), 1)
+                continue
+            # alternate the two, best of each: the machine is shared, its load drifts
+            new, ref = [], []
+            for _ in range(args.repeats):
+                new.append(bench_train(cfg, args.train_batch, prec == "bf16", 1))
+                ref.append(bench_train(cfg, args.train_batch, prec == "bf16", 1, reference=True))
+            out["train_samples_per_s"][key] = round(max(new), 1)
+            out["train_samples_per_s"][f"{key}_reference_convt"] = round(max(ref), 1)
+            out["train_samples_per_s"][f"{key}_speedup"] = round(max(new) / max(ref), 3)
     json.dump(out, sys.stdout, indent=2)
     print()
     return 0

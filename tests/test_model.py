@@ -186,3 +186,42 @@ def test_detach_stops_the_decoders_gradient_into_those_encoder_heads():
     assert grads[("class",)][rows_i].abs().sum() > 0
     with pytest.raises(ValueError, match="unknown factors"):
         model(x, detach=("colour",))
+
+
+@pytest.mark.parametrize("c_in, c_out, size, bias, channels_last", [
+    (8, 1, (5, 6, 7), True, False), (8, 1, (4, 4, 4), True, True), (3, 2, (1, 2, 3), False, False)])
+def test_subpixel_transposed_conv_is_the_transposed_conv(c_in, c_out, size, bias, channels_last):
+    """The decoder's fast last layer gives ConvTranspose3d(4, 2, 1)'s output and gradients (float64)."""
+    from vfe.model import SubpixelConvTranspose3d
+
+    torch.manual_seed(0)
+    fast = SubpixelConvTranspose3d(c_in, c_out, bias=bias).double()
+    ref = torch.nn.ConvTranspose3d(c_in, c_out, 4, stride=2, padding=1, bias=bias).double()
+    ref.load_state_dict(fast.state_dict())  # the same parameters, by name
+    x = torch.randn(2, c_in, *size, dtype=torch.float64)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    x.requires_grad_()
+    y_fast, y_ref = fast(x), ref(x)
+    assert y_fast.shape == y_ref.shape == (2, c_out, *(2 * s for s in size))
+    torch.testing.assert_close(y_fast, y_ref, rtol=1e-10, atol=1e-10)
+    g = torch.randn_like(y_ref)
+    grads = [torch.autograd.grad(y, [x, *m.parameters()], g) for y, m in ((y_fast, fast), (y_ref, ref))]
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_decoder_last_layer_is_subpixel_and_bundled_weights_load():
+    from vfe.api import resolve_checkpoint
+    from vfe.checkpoint import load_model
+    from vfe.model import SubpixelConvTranspose3d
+
+    assert isinstance(VFE(VFEConfig()).decoder.convs[-1], SubpixelConvTranspose3d)
+    # saved before the layer existed: the state-dict keys are the same
+    model, _ = load_model(resolve_checkpoint("procedural"))
+    last = model.decoder.convs[-1]
+    ref = torch.nn.ConvTranspose3d(last.in_channels, last.out_channels, 4, stride=2, padding=1)
+    ref.load_state_dict(last.state_dict())
+    x = torch.randn(2, last.in_channels, 16, 16, 16)
+    with torch.no_grad():
+        torch.testing.assert_close(last(x), ref(x), rtol=1e-5, atol=1e-5)

@@ -196,6 +196,48 @@ class Encoder(nn.Module):
         return {"mu": mus, "sigma": sigmas}
 
 
+# Output voxel 2m + r of ConvTranspose3d(kernel 4, stride 2, padding 1) reads, along each axis, the
+# inputs m − 1, m with kernel taps 3, 1 (parity r = 0) or m, m + 1 with taps 2, 0 (r = 1).
+_SUBPIXEL_TAPS = ((3, 1), (2, 0))
+
+
+class SubpixelConvTranspose3d(nn.ConvTranspose3d):
+    """``nn.ConvTranspose3d(in, out, 4, stride=2, padding=1)``: the same parameters (and state-dict
+    keys) and the same output, computed as one ``Conv3d`` of kernel 2 with ``out · 8`` output channels
+    (one per output parity (r_z, r_y, r_x), its kernel the 2³ taps that parity reads) on the input
+    padded by 1, and an interleave of the 8 parity grids (sub-pixel convolution, Shi et al., CVPR 2016).
+
+    Why: oneDNN's transposed convolution runs the decoder's last layer (8 → 1 channel, 16³ → 32³) at a
+    few GFLOP/s on CPU; the kernel-2 convolution with 8 outputs does the same work at the speed of an
+    ordinary convolution (``benchmarks/bench_encoder.py --reference-convt`` measures the step both
+    ways; numbers in docs/results/model.md). It wins only where ``out · 8`` is small: the decoder uses
+    it for its last layer."""
+
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = True):
+        super().__init__(in_channels, out_channels, 4, stride=2, padding=1, bias=bias)
+
+    def subpixel_weight(self) -> torch.Tensor:
+        """(out · 8, in, 2, 2, 2): output channel ``o · 8 + 4 r_z + 2 r_y + r_x`` is parity (r_z, r_y, r_x)
+        of output channel o."""
+        taps = torch.tensor(_SUBPIXEL_TAPS, device=self.weight.device)  # (parity, tap)
+        w = self.weight[:, :, taps][:, :, :, :, taps][..., taps]  # (in, out, r_z, a, r_y, b, r_x, c)
+        return w.permute(1, 2, 4, 6, 0, 3, 5, 7).reshape(self.out_channels * 8, self.in_channels, 2, 2, 2)
+
+    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
+        if output_size is not None:
+            raise ValueError("SubpixelConvTranspose3d: output_size is not supported (the output is 2× the input)")
+        n, _, d, h, w = x.shape
+        c = self.out_channels
+        y = F.conv3d(x, self.subpixel_weight(), None, padding=1)  # (N, 8c, d + 1, h + 1, w + 1)
+        # output voxel 2m + r of channel o is y[:, 8o + 4 r_z + 2 r_y + r_x, m + r] (per axis): one strided
+        # view of y (no two output voxels share an element of y), then one copy. The view's backward is a
+        # single scatter; slicing the 8 parities apart instead cost 8 zero-filled gradients of y's size.
+        sn, sc, sz, sy, sx = y.stride()
+        out = y.as_strided((n, c, d, 2, h, 2, w, 2), (sn, 8 * sc, sz, 4 * sc + sz, sy, 2 * sc + sy, sx, sc + sx),
+                           y.storage_offset()).reshape(n, c, 2 * d, 2 * h, 2 * w)
+        return out if self.bias is None else out + self.bias.to(out.dtype).view(1, -1, 1, 1, 1)
+
+
 class Decoder(nn.Module):
     """p_θ(s^f|z): (N, Z) -> logits (N, 1, G, G, G); sigmoid(logits) = occupancy probabilities."""
 
@@ -216,7 +258,9 @@ class Decoder(nn.Module):
             last = k == n - 1
             size *= s
             bn = not last and size <= cfg.bn_max_spatial
-            if s == 2:
+            if s == 2 and last:  # the same layer, computed fast (see SubpixelConvTranspose3d)
+                conv = SubpixelConvTranspose3d(c_in, c_out, bias=not bn)
+            elif s == 2:
                 conv = nn.ConvTranspose3d(c_in, c_out, 4, stride=2, padding=1, bias=not bn)
             else:
                 conv = nn.ConvTranspose3d(c_in, c_out, 3, stride=1, padding=1, bias=not bn)
