@@ -79,7 +79,9 @@ def reference_convt(model: VFE) -> VFE:
     return model
 
 
-def bench_train(cfg: VFEConfig, batch: int, bf16: bool, repeats: int, reference: bool = False) -> float:
+def train_step(cfg: VFEConfig, batch: int, bf16: bool, reference: bool = False):
+    """A training step of a fresh model on a fixed random batch (a closure): forward, full loss,
+    backward, Adam step."""
     torch.manual_seed(0)
     model = VFE(cfg)
     if reference:
@@ -101,7 +103,28 @@ def bench_train(cfg: VFEConfig, batch: int, bf16: bool, repeats: int, reference:
         terms["loss"].backward()
         opt.step()
 
-    return batch / _best(step, repeats, 2)
+    return step
+
+
+def bench_train(cfg: VFEConfig, batch: int, bf16: bool, repeats: int) -> float:
+    return batch / _best(train_step(cfg, batch, bf16), repeats, 2)
+
+
+def bench_train_pair(cfg: VFEConfig, batch: int, bf16: bool, repeats: int, inner: int = 3) -> tuple[float, float]:
+    """Samples/s of the default step and of the ``reference_convt`` one, timed in alternating blocks of
+    ``inner`` steps (best block of each): the machine's load drifts, so the two see the same load."""
+    steps = [train_step(cfg, batch, bf16), train_step(cfg, batch, bf16, reference=True)]
+    for step in steps:  # warm-up: oneDNN builds its primitives on the first calls
+        step()
+        step()
+    best = [float("inf"), float("inf")]
+    for _ in range(repeats):
+        for k, step in enumerate(steps):
+            t = time.perf_counter()
+            for _ in range(inner):
+                step()
+            best[k] = min(best[k], (time.perf_counter() - t) / inner)
+    return batch / best[0], batch / best[1]
 
 
 def main(argv=None) -> int:
@@ -184,14 +207,10 @@ def main(argv=None) -> int:
                 out["train_samples_per_s"][key] = round(bench_train(cfg, args.train_batch, prec == "bf16",
                                                                     args.repeats), 1)
                 continue
-            # alternate the two, best of each: the machine is shared, its load drifts
-            new, ref = [], []
-            for _ in range(args.repeats):
-                new.append(bench_train(cfg, args.train_batch, prec == "bf16", 1))
-                ref.append(bench_train(cfg, args.train_batch, prec == "bf16", 1, reference=True))
-            out["train_samples_per_s"][key] = round(max(new), 1)
-            out["train_samples_per_s"][f"{key}_reference_convt"] = round(max(ref), 1)
-            out["train_samples_per_s"][f"{key}_speedup"] = round(max(new) / max(ref), 3)
+            new, ref = bench_train_pair(cfg, args.train_batch, prec == "bf16", args.repeats)
+            out["train_samples_per_s"][key] = round(new, 1)
+            out["train_samples_per_s"][f"{key}_reference_convt"] = round(ref, 1)
+            out["train_samples_per_s"][f"{key}_speedup"] = round(new / ref, 3)
     json.dump(out, sys.stdout, indent=2)
     print()
     return 0
