@@ -1,6 +1,9 @@
 """Where a teacher-prior option policy (agents/prior_policy.py) leaves its rule: plays seeded episodes
 of the policy's own run env (train split by default) and counts the decisions whose argmax differs
 from ``frontier_rule``, by (rule option, chosen option) kind, with the chosen slot's evidence.
+It also reports how near the policy is to leaving the rule: the margin max_{a ≠ rule} h_a − h_rule of
+the learned head's logits h (``action_net``, before the prior), which must exceed the prior logit β
+for the argmax to leave the rule.
 
     python scripts/option_deviations.py --policy agents/policies/small_prior/model.zip --episodes 40 --seed 72000
 """
@@ -34,12 +37,16 @@ def main(argv=None) -> int:
     cfg = run_config_of(args.policy)
     env = OptionEnv(make_env(env_kwargs(cfg["env"], split=args.split)), **cfg["options"])
     k_slots = env.unwrapped.cfg.n_slots
-    kinds, rows, total = collections.Counter(), [], 0
+    kinds, rows, total, margins = collections.Counter(), [], 0, []
     for seed in episode_seeds(args.episodes, args.seed):
         obs, _ = env.reset(seed=seed)
         for i in range(10_000):
             a = int(model.predict(obs, deterministic=True)[0])
-            rule = int(frontier_rule(model.policy.obs_to_tensor(obs)[0], model.policy.belief_threshold)[0])
+            o = model.policy.obs_to_tensor(obs)[0]
+            rule = int(frontier_rule(o, model.policy.belief_threshold)[0])
+            learned = model.policy.action_net(model.policy.mlp_extractor.forward_actor(
+                model.policy.extract_features(o, model.policy.pi_features_extractor)))[0]
+            margins.append(float(torch.cat([learned[:rule], learned[rule + 1:]]).max() - learned[rule]))
             total += 1
             if a != rule:
                 kinds[f"{option_name(rule, k_slots).split('[')[0]} -> {option_name(a, k_slots).split('[')[0]}"] += 1
@@ -59,7 +66,13 @@ def main(argv=None) -> int:
                       "decisions": total, "deviations": sum(kinds.values()), "by_kind": dict(kinds),
                       "to_empty_slot": len(rows) - len(named),
                       "to_unclassified_landmark": sum(not r["classified"] for r in named),
-                      "to_classified_landmark": sum(r["classified"] for r in named)}, indent=1))
+                      "to_classified_landmark": sum(r["classified"] for r in named),
+                      "prior_logit": model.policy.prior_logit,
+                      "learned_margin": {"mean": round(float(np.mean(margins)), 3),
+                                         "p90": round(float(np.percentile(margins, 90)), 3),
+                                         "max": round(float(np.max(margins)), 3),
+                                         "above_prior": int(np.sum(np.array(margins) > model.policy.prior_logit))}},
+                     indent=1))
     return 0
 
 
