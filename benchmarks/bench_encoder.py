@@ -11,6 +11,7 @@ views, 5 translations), with ``--model`` (a YAML/JSON dict of :class:`VFEConfig`
 ``python -m vfe.classifier --model``) applied on top, and the checkpoint size is that of a saved
 training checkpoint (weights + Adam state; ``weights_only_bytes`` is the same without the optimizer,
 what a bundled checkpoint needs).
+``--layers`` times every conv layer alone (forward, forward + backward, GFLOP/s): where a step goes.
 ``--reference-convt`` also times the step with the decoder's last layer as the plain
 ``nn.ConvTranspose3d`` it replaces (:class:`vfe.model.SubpixelConvTranspose3d`), interleaved, and
 reports the ratio. Each number is the best of ``--repeats`` timed runs: on a shared machine the best is the
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -127,6 +129,52 @@ def bench_train_pair(cfg: VFEConfig, batch: int, bf16: bool, repeats: int, inner
     return batch / best[0], batch / best[1]
 
 
+def _conv_macs(layer: torch.nn.Module, x_shape, y_shape) -> float:
+    """Multiply-accumulates of one conv layer on one sample (a transposed one counted over its input)."""
+    k = math.prod(layer.kernel_size)
+    if isinstance(layer, torch.nn.ConvTranspose3d):
+        return math.prod(x_shape[2:]) * k * layer.in_channels * layer.out_channels
+    return math.prod(y_shape[2:]) * k * layer.in_channels * layer.out_channels
+
+
+def bench_layers(model: VFE, batch: int, repeats: int) -> list[dict]:
+    """Every conv layer of the encoder and decoder timed alone (fp32, channels_last_3d, the shapes it
+    sees in the model): forward, and forward + backward to its input and weights (the first encoder
+    layer to its weights only, as in training), with the forward's GFLOP/s. The decoder's sub-pixel
+    layers are also timed as the plain ConvTranspose3d they replace."""
+    rows = []
+    g = model.cfg.grid
+    for part, convs, shape in (("encoder", model.encoder.convs, (batch, 1, g, g, g)),
+                               ("decoder", model.decoder.convs,
+                                (batch, model.decoder.c0, *(3 * [model.cfg.dec_in_spatial])))):
+        first = True
+        for i, layer in enumerate(convs):
+            if not isinstance(layer, (torch.nn.Conv3d, torch.nn.ConvTranspose3d)):
+                continue
+            variants = [(type(layer).__name__, layer)]
+            if isinstance(layer, SubpixelConvTranspose3d):
+                ref = torch.nn.ConvTranspose3d(layer.in_channels, layer.out_channels, 4, stride=2, padding=1,
+                                               bias=layer.bias is not None)
+                ref.load_state_dict(layer.state_dict())
+                variants.append(("ConvTranspose3d (reference)", ref.to(memory_format=torch.channels_last_3d)))
+            x = torch.randn(shape).contiguous(memory_format=torch.channels_last_3d).requires_grad_(not first)
+            for name, mod in variants:
+                with torch.no_grad():
+                    y = mod(x)
+                grad = torch.randn_like(y)
+                wrt = [*mod.parameters()] + ([x] if not first else [])
+                fwd = _best(lambda mod=mod, x=x: mod(x), repeats, 2)
+                both = _best(lambda mod=mod, x=x, wrt=wrt, grad=grad: torch.autograd.grad(mod(x), wrt, grad),
+                             repeats, 2)
+                macs = _conv_macs(mod, x.shape, y.shape) * batch
+                rows.append({"layer": f"{part}.convs.{i}", "type": name, "in": list(x.shape[1:]),
+                             "out": list(y.shape[1:]), "fwd_ms": round(1000 * fwd, 2),
+                             "fwd_bwd_ms": round(1000 * both, 2), "fwd_gflop_per_s": round(2 * macs / fwd / 1e9, 1)})
+            shape = tuple(y.shape)
+            first = False
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", default=None)
@@ -134,6 +182,8 @@ def main(argv=None) -> int:
     ap.add_argument("--train-batch", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--layers", action="store_true",
+                    help="also time every conv layer alone (fp32, batch --train-batch): where a step goes")
     ap.add_argument("--reference-convt", action="store_true",
                     help="also time the training step with the decoder's last layer as a plain ConvTranspose3d "
                          "(the computation before SubpixelConvTranspose3d), interleaved with the default")
@@ -211,6 +261,8 @@ def main(argv=None) -> int:
             out["train_samples_per_s"][key] = round(new, 1)
             out["train_samples_per_s"][f"{key}_reference_convt"] = round(ref, 1)
             out["train_samples_per_s"][f"{key}_speedup"] = round(new / ref, 3)
+    if args.layers:
+        out["layers_fp32"] = bench_layers(model, args.train_batch, args.repeats)
     json.dump(out, sys.stdout, indent=2)
     print()
     return 0

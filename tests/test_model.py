@@ -153,6 +153,24 @@ def test_bench_encoder_model_override(capsys):
     assert set(out["encodings_per_s"]) >= {"fp32_b1", "fp32_b8", "fp32_b64"}
 
 
+def test_bench_encoder_layers_and_reference(capsys):
+    """--layers times every conv layer (the last one also as the plain transposed conv), and
+    --reference-convt reports both training steps and their ratio: on a tiny model, one batch of 2."""
+    import json
+
+    bench = _bench_encoder_module()
+    tiny = "{grid: 16, enc_strides: [2, 1, 1, 1, 2, 1, 1, 2, 1], dec_strides: [2, 1, 1, 1, 2, 1, 1, 1, 2]}"
+    assert bench.main(["--model", tiny, "--repeats", "1", "--train-batch", "2", "--layers",
+                       "--reference-convt"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    layers = out["layers_fp32"]
+    assert len(layers) == 9 + 9 + 1  # every conv, and the sub-pixel layer a second time as ConvTranspose3d
+    assert layers[-1]["type"].startswith("ConvTranspose3d") and layers[-2]["type"] == "SubpixelConvTranspose3d"
+    assert layers[-1]["out"] == [1, 16, 16, 16] and all(r["fwd_ms"] > 0 for r in layers)
+    t = out["train_samples_per_s"]
+    assert t["fp32_b2_speedup"] == pytest.approx(t["fp32_b2"] / t["fp32_b2_reference_convt"], rel=0.01)
+
+
 @pytest.mark.parametrize("bad, match", [("[1, 2]", "dict"), ("{enc_width: 3}", "unknown VFEConfig keys"),
                                         ("{enc_channels: [8, 16]}", "9 entries")])
 def test_bench_encoder_model_override_errors(bad, match, capsys):
