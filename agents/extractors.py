@@ -112,7 +112,7 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
         # provides them
         self.history_keys = tuple(k for k in ("last_action", "collided", "time_left") if k in sp)
         n_hist = sum(int(sp[k].shape[0]) for k in self.history_keys)
-        self.context = _mlp([self.n_classes + 4 + n_hist, *context_hidden])  # (B, C + 4 (+ 5)) -> (B, E)
+        self.context = _mlp([self.n_classes + 4 + n_hist, *context_hidden])  # (B, C + 4 (+ 5) (+ 1)) -> (B, E)
         n_cat = (3 if self.target_pool else 2) * h + context_hidden[-1]
         self.cnn = None
         if "depth" in sp:
@@ -154,7 +154,7 @@ class LandmarkSetExtractor(BaseFeaturesExtractor):
         pose = obs["pose"] * torch.tensor([1 / self.position_scale, 1 / self.position_scale, 1.0, 1.0],
                                           dtype=obs["pose"].dtype, device=obs["pose"].device)
         ctx = [obs["target"], pose, *(obs[k] for k in self.history_keys)]
-        parts = [pooled, self.context(torch.cat(ctx, dim=-1))]  # (B, C + 4 (+ 5)) -> (B, E)
+        parts = [pooled, self.context(torch.cat(ctx, dim=-1))]  # (B, C + 4 (+ 5) (+ 1)) -> (B, E)
         if self.cnn is not None:
             parts.append(self.cnn(obs["depth"]))  # (B, 1, h, w) -> (B, G)
         if self.map_cnn is not None:

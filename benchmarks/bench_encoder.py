@@ -74,11 +74,15 @@ def reference_convt(model: VFE) -> VFE:
     convs = model.decoder.convs
     for i, layer in enumerate(convs):
         if isinstance(layer, SubpixelConvTranspose3d):
-            ref = torch.nn.ConvTranspose3d(layer.in_channels, layer.out_channels, 4, stride=2, padding=1,
-                                           bias=layer.bias is not None)
-            ref.load_state_dict(layer.state_dict())
-            convs[i] = ref
+            convs[i] = _plain_convt(layer)
     return model
+
+
+def _plain_convt(layer: SubpixelConvTranspose3d) -> torch.nn.ConvTranspose3d:
+    ref = torch.nn.ConvTranspose3d(layer.in_channels, layer.out_channels, 4, stride=2, padding=1,
+                                   bias=layer.bias is not None)
+    ref.load_state_dict(layer.state_dict())
+    return ref
 
 
 def train_step(cfg: VFEConfig, batch: int, bf16: bool, reference: bool = False):
@@ -141,22 +145,22 @@ def bench_layers(model: VFE, batch: int, repeats: int) -> list[dict]:
     """Every conv layer of the encoder and decoder timed alone (fp32, channels_last_3d, the shapes it
     sees in the model): forward, and forward + backward to its input and weights (the first encoder
     layer to its weights only, as in training), with the forward's GFLOP/s. The decoder's sub-pixel
-    layers are also timed as the plain ConvTranspose3d they replace."""
+    layers are also timed as the plain ConvTranspose3d they replace. GFLOP/s counts a layer's multiply-adds
+as computed directly (a transposed convolution's over its input), so a sub-pixel layer's figure is
+that of the transposed convolution it stands for."""
     rows = []
     g = model.cfg.grid
     for part, convs, shape in (("encoder", model.encoder.convs, (batch, 1, g, g, g)),
                                ("decoder", model.decoder.convs,
                                 (batch, model.decoder.c0, *(3 * [model.cfg.dec_in_spatial])))):
-        first = True
+        first = part == "encoder"  # the input needs no gradient only at the network's input
         for i, layer in enumerate(convs):
             if not isinstance(layer, (torch.nn.Conv3d, torch.nn.ConvTranspose3d)):
                 continue
             variants = [(type(layer).__name__, layer)]
             if isinstance(layer, SubpixelConvTranspose3d):
-                ref = torch.nn.ConvTranspose3d(layer.in_channels, layer.out_channels, 4, stride=2, padding=1,
-                                               bias=layer.bias is not None)
-                ref.load_state_dict(layer.state_dict())
-                variants.append(("ConvTranspose3d (reference)", ref.to(memory_format=torch.channels_last_3d)))
+                variants.append(("ConvTranspose3d (reference)",
+                                 _plain_convt(layer).to(memory_format=torch.channels_last_3d)))
             x = torch.randn(shape).contiguous(memory_format=torch.channels_last_3d).requires_grad_(not first)
             for name, mod in variants:
                 with torch.no_grad():
@@ -190,6 +194,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None,
                     help="YAML/JSON dict of VFEConfig overrides for the random-init model (not with --checkpoint)")
     args = ap.parse_args(argv)
+    if args.reference_convt and args.skip_train:
+        ap.error("--reference-convt times the training step; it cannot be combined with --skip-train")
     overrides = {}
     if args.model:
         from vfe.config import ConfigError, parse_value

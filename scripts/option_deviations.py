@@ -29,6 +29,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=72000)
     ap.add_argument("--split", default="train", choices=("train", "eval"))
     args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error(f"--episodes must be >= 1, got {args.episodes}")
     from stable_baselines3 import PPO
 
     model = PPO.load(args.policy)
@@ -44,8 +46,8 @@ def main(argv=None) -> int:
             a = int(model.predict(obs, deterministic=True)[0])
             o = model.policy.obs_to_tensor(obs)[0]
             rule = int(frontier_rule(o, model.policy.belief_threshold)[0])
-            learned = model.policy.action_net(model.policy.mlp_extractor.forward_actor(
-                model.policy.extract_features(o, model.policy.pi_features_extractor)))[0]
+            # the learned head's logits up to a constant (log-softmax), which the margin does not see
+            learned = (model.policy.get_distribution(o).distribution.logits - model.policy.prior(o))[0]
             margins.append(float(torch.cat([learned[:rule], learned[rule + 1:]]).max() - learned[rule]))
             total += 1
             if a != rule:

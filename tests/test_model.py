@@ -229,6 +229,27 @@ def test_subpixel_transposed_conv_is_the_transposed_conv(c_in, c_out, size, bias
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
+def test_subpixel_transposed_conv_in_fp32_channels_last():
+    """Training's case: fp32, channels_last_3d input and weights, where oneDNN returns a channels_last
+    convolution output (float64 above always comes back contiguous), so the strided view reads
+    non-contiguous strides."""
+    from vfe.model import SubpixelConvTranspose3d
+
+    torch.manual_seed(1)
+    fast = SubpixelConvTranspose3d(8, 1).to(memory_format=torch.channels_last_3d)
+    ref = torch.nn.ConvTranspose3d(8, 1, 4, stride=2, padding=1).to(memory_format=torch.channels_last_3d)
+    ref.load_state_dict(fast.state_dict())
+    x = torch.randn(3, 8, 6, 5, 4).contiguous(memory_format=torch.channels_last_3d).requires_grad_()
+    y_fast, y_ref = fast(x), ref(x)
+    torch.testing.assert_close(y_fast, y_ref, rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(y_ref)
+    for a, b in zip(torch.autograd.grad(y_fast, [x, *fast.parameters()], g),
+                    torch.autograd.grad(y_ref, [x, *ref.parameters()], g)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="expects"):
+        fast(torch.randn(8, 4, 4, 4))
+
+
 def test_decoder_last_layer_is_subpixel_and_bundled_weights_load():
     from vfe.api import resolve_checkpoint
     from vfe.checkpoint import load_model

@@ -203,39 +203,49 @@ _SUBPIXEL_TAPS = ((3, 1), (2, 0))
 
 class SubpixelConvTranspose3d(nn.ConvTranspose3d):
     """``nn.ConvTranspose3d(in, out, 4, stride=2, padding=1)``: the same parameters (and state-dict
-    keys) and the same output, computed as one ``Conv3d`` of kernel 2 with ``out · 8`` output channels
-    (one per output parity (r_z, r_y, r_x), its kernel the 2³ taps that parity reads) on the input
-    padded by 1, and an interleave of the 8 parity grids (sub-pixel convolution, Shi et al., CVPR 2016).
+    keys) and the same output values, computed as one ``Conv3d`` of kernel 2 with ``out · 8`` output
+    channels (one per output parity (r_z, r_y, r_x), its kernel the 2³ taps that parity reads) on the
+    input padded by 1, and one strided view that interleaves the 8 parity grids (sub-pixel
+    convolution, Shi et al., CVPR 2016). The output is always contiguous (NCDHW); for one output
+    channel, as in the decoder, that is also the channels_last_3d layout.
 
     Why: oneDNN's transposed convolution runs the decoder's last layer (8 → 1 channel, 16³ → 32³) at a
     few GFLOP/s on CPU; the kernel-2 convolution with 8 outputs does the same work at the speed of an
-    ordinary convolution (``benchmarks/bench_encoder.py --reference-convt`` measures the step both
-    ways; numbers in docs/results/model.md). It wins only where ``out · 8`` is small: the decoder uses
-    it for its last layer."""
+    ordinary convolution (``benchmarks/bench_encoder.py --layers`` and ``--reference-convt`` measure
+    the layer and the training step both ways; numbers in docs/results/model.md). It wins only where
+    ``out · 8`` is small (it was slower for 32 → 16 channels at 8³), so the decoder uses it for its last
+    layer. Not timed on CUDA, where it is an ordinary convolution too.
+
+    Only the configuration above exists: kernel 4, stride 2, padding 1, no groups, dilation or
+    output padding, batched 5-d input."""
 
     def __init__(self, in_channels: int, out_channels: int, bias: bool = True):
         super().__init__(in_channels, out_channels, 4, stride=2, padding=1, bias=bias)
+        self.register_buffer("_taps", torch.tensor(_SUBPIXEL_TAPS), persistent=False)  # (parity, tap)
 
     def subpixel_weight(self) -> torch.Tensor:
         """(out · 8, in, 2, 2, 2): output channel ``o · 8 + 4 r_z + 2 r_y + r_x`` is parity (r_z, r_y, r_x)
         of output channel o."""
-        taps = torch.tensor(_SUBPIXEL_TAPS, device=self.weight.device)  # (parity, tap)
-        w = self.weight[:, :, taps][:, :, :, :, taps][..., taps]  # (in, out, r_z, a, r_y, b, r_x, c)
+        t = self._taps
+        w = self.weight[:, :, t][:, :, :, :, t][..., t]  # (in, out, r_z, a, r_y, b, r_x, c)
         return w.permute(1, 2, 4, 6, 0, 3, 5, 7).reshape(self.out_channels * 8, self.in_channels, 2, 2, 2)
 
     def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
         if output_size is not None:
             raise ValueError("SubpixelConvTranspose3d: output_size is not supported (the output is 2× the input)")
+        if x.dim() != 5:
+            raise ValueError(f"SubpixelConvTranspose3d expects (N, C, D, H, W) input, got shape {tuple(x.shape)}")
         n, _, d, h, w = x.shape
         c = self.out_channels
-        y = F.conv3d(x, self.subpixel_weight(), None, padding=1)  # (N, 8c, d + 1, h + 1, w + 1)
+        bias = None if self.bias is None else self.bias.repeat_interleave(8)  # the same bias for every parity
+        y = F.conv3d(x, self.subpixel_weight(), bias, padding=1)  # (N, 8c, d + 1, h + 1, w + 1)
         # output voxel 2m + r of channel o is y[:, 8o + 4 r_z + 2 r_y + r_x, m + r] (per axis): one strided
-        # view of y (no two output voxels share an element of y), then one copy. The view's backward is a
-        # single scatter; slicing the 8 parities apart instead cost 8 zero-filled gradients of y's size.
+        # view of y, whatever y's memory format (no two output voxels share an element of y), then one
+        # copy. The view's backward is a single scatter; slicing the 8 parities apart instead cost 8
+        # zero-filled gradients of y's size.
         sn, sc, sz, sy, sx = y.stride()
-        out = y.as_strided((n, c, d, 2, h, 2, w, 2), (sn, 8 * sc, sz, 4 * sc + sz, sy, 2 * sc + sy, sx, sc + sx),
-                           y.storage_offset()).reshape(n, c, 2 * d, 2 * h, 2 * w)
-        return out if self.bias is None else out + self.bias.to(out.dtype).view(1, -1, 1, 1, 1)
+        return y.as_strided((n, c, d, 2, h, 2, w, 2), (sn, 8 * sc, sz, 4 * sc + sz, sy, 2 * sc + sy, sx, sc + sx),
+                            y.storage_offset()).reshape(n, c, 2 * d, 2 * h, 2 * w)
 
 
 class Decoder(nn.Module):

@@ -304,7 +304,7 @@ class VFEObjectSearchEnv(gym.Env):
     | ``pose``              | (4,)       | [-20, 20]      | estimated (x, y, cos yaw, sin yaw) in the start frame     |
     | ``last_action``       | (4,)       | {0, 1}         | one-hot of the previous action (zeros after reset)        |
     | ``collided``          | (1,)       | {0, 1}         | 1 if the previous MOVE_FORWARD was blocked                |
-    | ``time_left`` (opt.)  | (1,)       | [0, 1]         | 1 − steps / max_steps (``include_time=True``)              |
+    | ``time_left`` (opt.)  | (1,)       | [0, 1]         | 1 − steps / max_steps (``include_time=True``)             |
     | ``depth`` (optional)  | (1, h, w)  | [0, 1]         | depth / depth_max, downsampled (``include_depth=True``)  |
     | ``map`` (optional)    | (3, M, M)  | {0, 1}         | obstacle / free / trail around the robot, heading up     |
     |                       |            |                | (``include_map=True``; :mod:`vfe_env.occupancy`)          |
@@ -828,6 +828,7 @@ class VFEObjectSearchEnv(gym.Env):
                 obs["last_action"][self._last_action] = 1.0
             obs["collided"] = np.array([float(self._collided)], np.float32)
         if cfg.include_time:
+            # clipped: a caller may step on past the truncating step without a reset
             obs["time_left"] = np.array([max(0.0, 1.0 - self._steps / cfg.max_steps)], np.float32)
         if cfg.include_depth:
             obs["depth"] = self._depth_obs[None]
