@@ -94,6 +94,9 @@ def config_schema() -> dict:
         "verbose": Key(0, int, "SB3 verbosity", lo=0, hi=2),
         "out": Key("runs/ppo/default", str, "output folder"),
         "command": Key(None, str, "the command line (written by the script into config.yaml)"),
+        # a named task of configs/tasks (vfe_env.load_task) or its YAML file: the env keys the env
+        # section starts from; the env section's own keys (and env.* overrides) replace them
+        "task": Key(None, str, "configs/tasks name or YAML file the env section starts from"),
         "env": EnvConfig,
         "ppo": signature_schema(PPO, exclude=PPO_SET_BY_SCRIPT),
         "policy": {"net_arch": None,  # SB3 net_arch of the heads: a list or {pi: [...], vf: [...]}
@@ -111,6 +114,21 @@ def config_schema() -> dict:
     }
 
 
+def with_task(task: str, env: dict, path) -> dict:
+    """The env keys of ``task`` (:func:`vfe_env.tasks.load_task`), replaced by those of ``env`` (a
+    ``robot`` section key by key): what the run's env is, written out in its config.yaml."""
+    from vfe.config import ConfigError
+    from vfe_env.tasks import load_task
+
+    try:
+        base = load_task(task)
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(f"{path}: task: {err}") from err
+    base = {k: list(v) if isinstance(v, tuple) else v for k, v in base.items()}  # as YAML writes them
+    robot = {**(base.get("robot") or {}), **(env.get("robot") or {})}
+    return {**base, **env, **({"robot": robot} if robot else {})}
+
+
 def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> dict:
     """The YAML file (YAML 1.2 numbers: ``5e-4`` is a float), then dotted ``key=value`` overrides ->
     config dict, every key checked against :func:`config_schema` (:mod:`vfe.config`): an unknown key
@@ -121,6 +139,8 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
     path = Path(path or DEFAULT_CONFIG)
     cfg = load_config_file(path, overrides, config_schema(), ("env", "ppo", "policy", "eval", "checkpoint"),
                            "PPO config")
+    if cfg.get("task") is not None:
+        cfg["env"] = with_task(cfg["task"], cfg.get("env") or {}, path)
     for sec in ("bc", "options"):
         if cfg.get(sec) is not None and not isinstance(cfg[sec], dict):
             raise ConfigError(f"{path}: section {sec!r} must be a mapping")

@@ -293,7 +293,9 @@ def test_frontier_teacher_for_bc_and_the_multiroom_config(tiny_checkpoint):
         make_teacher({"teacher_agent": "frontier"}, {"seed": 0}, {})
     with pytest.raises(ConfigError, match="teacher_agent must be one of"):
         make_teacher({"teacher_agent": "oracle"}, {"seed": 0}, kw)
-    assert yaml.safe_load((REPO / "configs/ppo/multiroom.yaml").read_text())["env"]["include_depth"] is True
+    # the depth the frontier teacher maps from: set by the config's task (configs/tasks/multiroom.yaml)
+    assert yaml.safe_load((REPO / "configs/ppo/multiroom.yaml").read_text())["task"] == "multiroom"
+    assert cfg["env"]["include_depth"] is True
 
 
 def test_policy_without_new_observation_keys_still_plays(tiny_checkpoint):

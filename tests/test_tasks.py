@@ -219,3 +219,20 @@ def test_evaluate_cli_runs_the_frontier_baseline(tmp_path, tiny_checkpoint):
         main(["--baseline", "frontier", "--episodes", "1", "--features", "oracle", "--checkpoint", str(tiny_checkpoint),
               "--env", "max_steps=5", "--out", str(tmp_path / "nodepth")])
     assert not (tmp_path / "nodepth" / "results.json").exists()
+
+
+def test_ppo_config_task_key_starts_the_env_from_the_task(tmp_path):
+    """``task:`` in a PPO config: the task's env keys, then the config's env keys and env.* overrides."""
+    from agents.train_ppo import load_config
+    from vfe.config import ConfigError
+
+    cfg = load_config(REPO / "configs" / "ppo" / "multiroom_prior.yaml", ["env.max_steps=300"])
+    multi = vfe_env.load_task("multiroom")
+    assert cfg["env"]["max_steps"] == 300 and cfg["env"]["n_objects"] == multi["n_objects"]
+    assert cfg["env"]["room_size"] == list(multi["room_size"]) and "include_time" not in cfg["env"]
+    assert cfg["env"]["robot"] == multi["robot"]
+    bad = tmp_path / "bad.yaml"
+    text = (REPO / "configs" / "ppo" / "multiroom_prior.yaml").read_text()
+    bad.write_text(text.replace("task: multiroom", "task: no_such_task"))
+    with pytest.raises(ConfigError, match="no_such_task"):
+        load_config(bad)

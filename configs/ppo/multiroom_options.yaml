@@ -15,22 +15,10 @@ progress_bar: false
 verbose: 0
 out: runs/ppo/multiroom_options
 
+task: multiroom          # configs/tasks/multiroom.yaml: the env section starts from its keys
 env:
   features: vfe
   checkpoint: null        # the bundled procedural encoder
-  # the multiroom task (configs/tasks/multiroom.yaml)
-  room_size: [10.0, 8.0]
-  layout: grid
-  room_grid: [2, 2]
-  door_width: 1.0
-  wall_thickness: 0.1
-  n_objects: 10
-  placement: all
-  near_distractors: 2
-  target_hidden: true
-  max_steps: 500
-  success_distance: 1.0
-  include_depth: true     # the executor's occupancy map is built from it
   # rewards (summed over each option's env steps) and the policy's inputs
   success_reward: 10.0
   step_penalty: 0.01

@@ -14,13 +14,10 @@ progress_bar: false
 verbose: 0
 out: runs/ppo/small_prior
 
+task: small_room         # configs/tasks/small_room.yaml: the env section starts from its keys
 env:
   features: vfe
   checkpoint: null        # the bundled procedural encoder
-  room_size: [3.5, 3.5]
-  n_objects: 3
-  max_steps: 100
-  success_distance: 1.0
   include_depth: true     # the executor's occupancy map is built from it
   success_reward: 10.0
   step_penalty: 0.01
