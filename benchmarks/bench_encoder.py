@@ -14,7 +14,11 @@ what a bundled checkpoint needs).
 ``--layers`` times every conv layer alone (forward, forward + backward, GFLOP/s): where a step goes.
 ``--reference-convt`` also times the step with the decoder's last layer as the plain
 ``nn.ConvTranspose3d`` it replaces (:class:`vfe.model.SubpixelConvTranspose3d`), interleaved, and
-reports the ratio. Each number is the best of ``--repeats`` timed runs: on a shared machine the best is the
+reports the ratio. ``--loss`` (a YAML/JSON dict of :class:`vfe.losses.LossConfig` fields, e.g.
+``"{rc_fraction: 0.25}"``) sets the training step's loss; ``--versus-default`` times the step of the
+default model and loss interleaved with the one of ``--model``/``--loss`` and reports the ratio.
+``gemm_fp32_gflop_per_s`` is a 1024³ fp32 matmul at the same threads: the rate the convolutions'
+GFLOP/s compare against. Each number is the best of ``--repeats`` timed runs: on a shared machine the best is the
 least disturbed one. Compare variants within one run.
 
 What earlier runs of it measured (the architecture choice, bf16 against fp32): docs/results/model.md.
@@ -85,7 +89,8 @@ def _plain_convt(layer: SubpixelConvTranspose3d) -> torch.nn.ConvTranspose3d:
     return ref
 
 
-def train_step(cfg: VFEConfig, batch: int, bf16: bool, reference: bool = False):
+def train_step(cfg: VFEConfig, batch: int, bf16: bool, reference: bool = False,
+               loss_cfg: LossConfig | None = None):
     """A training step of a fresh model on a fixed random batch (a closure): forward, full loss,
     backward, Adam step."""
     torch.manual_seed(0)
@@ -93,7 +98,7 @@ def train_step(cfg: VFEConfig, batch: int, bf16: bool, reference: bool = False):
     if reference:
         model = reference_convt(model)
     model = model.to(memory_format=torch.channels_last_3d).train()
-    net = _TrainModule(model, LossConfig())
+    net = _TrainModule(model, loss_cfg or LossConfig())
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     g = cfg.grid
     gen = torch.Generator().manual_seed(1)
@@ -112,14 +117,13 @@ def train_step(cfg: VFEConfig, batch: int, bf16: bool, reference: bool = False):
     return step
 
 
-def bench_train(cfg: VFEConfig, batch: int, bf16: bool, repeats: int) -> float:
-    return batch / _best(train_step(cfg, batch, bf16), repeats, 2)
+def bench_train(cfg: VFEConfig, batch: int, bf16: bool, repeats: int, loss_cfg: LossConfig | None = None) -> float:
+    return batch / _best(train_step(cfg, batch, bf16, loss_cfg=loss_cfg), repeats, 2)
 
 
-def bench_train_pair(cfg: VFEConfig, batch: int, bf16: bool, repeats: int, inner: int = 3) -> tuple[float, float]:
-    """Samples/s of the default step and of the ``reference_convt`` one, timed in alternating blocks of
+def bench_train_pair(steps: list, batch: int, repeats: int, inner: int = 3) -> tuple[float, float]:
+    """Samples/s of two training steps (closures of :func:`train_step`), timed in alternating blocks of
     ``inner`` steps (best block of each): the machine's load drifts, so the two see the same load."""
-    steps = [train_step(cfg, batch, bf16), train_step(cfg, batch, bf16, reference=True)]
     for step in steps:  # warm-up: oneDNN builds its primitives on the first calls
         step()
         step()
@@ -131,6 +135,12 @@ def bench_train_pair(cfg: VFEConfig, batch: int, bf16: bool, repeats: int, inner
                 step()
             best[k] = min(best[k], (time.perf_counter() - t) / inner)
     return batch / best[0], batch / best[1]
+
+
+def gemm_rate(repeats: int, n: int = 1024) -> float:
+    """GFLOP/s of an n³ fp32 matmul at the current threads: the roofline a convolution's rate meets."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n ** 3 / _best(lambda: a @ b, repeats, 4) / 1e9
 
 
 def _conv_macs(layer: torch.nn.Module, x_shape, y_shape) -> float:
@@ -193,21 +203,39 @@ def main(argv=None) -> int:
                          "(the computation before SubpixelConvTranspose3d), interleaved with the default")
     ap.add_argument("--model", default=None,
                     help="YAML/JSON dict of VFEConfig overrides for the random-init model (not with --checkpoint)")
+    ap.add_argument("--loss", default=None,
+                    help="YAML/JSON dict of LossConfig fields for the training step, e.g. \"{rc_fraction: 0.25}\"")
+    ap.add_argument("--versus-default", action="store_true",
+                    help="also time the step of the default VFEConfig and LossConfig, interleaved with this "
+                         "one's, and report the ratio")
     args = ap.parse_args(argv)
-    if args.reference_convt and args.skip_train:
-        ap.error("--reference-convt times the training step; it cannot be combined with --skip-train")
-    overrides = {}
-    if args.model:
-        from vfe.config import ConfigError, parse_value
+    for flag in ("reference_convt", "versus_default"):
+        if getattr(args, flag) and args.skip_train:
+            ap.error(f"--{flag.replace('_', '-')} times the training step; it cannot be combined with --skip-train")
+    if args.reference_convt and args.versus_default:
+        ap.error("--reference-convt and --versus-default each time a second step; give one of them")
+    from vfe.config import ConfigError, parse_value
 
+    def _dict_arg(name: str, text: str | None, what: str) -> dict:
+        if not text:
+            return {}
         try:
-            overrides = parse_value(args.model)
+            d = parse_value(text)
         except ConfigError as err:
-            ap.error(f"--model: {err}")
-        if not isinstance(overrides, dict):
-            ap.error(f"--model must be a YAML/JSON dict of VFEConfig fields, got {args.model!r}")
-        if args.checkpoint:
-            ap.error("--model applies to the random-init model; it cannot be combined with --checkpoint")
+            ap.error(f"--{name}: {err}")
+        if not isinstance(d, dict):
+            ap.error(f"--{name} must be a YAML/JSON dict of {what} fields, got {text!r}")
+        return d
+
+    overrides = _dict_arg("model", args.model, "VFEConfig")
+    if overrides and args.checkpoint:
+        ap.error("--model applies to the random-init model; it cannot be combined with --checkpoint")
+    try:
+        loss_cfg = LossConfig.from_dict(_dict_arg("loss", args.loss, "LossConfig"))
+    except (TypeError, ValueError) as exc:
+        ap.error(f"--loss: {exc}")
+    if args.versus_default and args.checkpoint:
+        ap.error("--versus-default compares random-init models; it cannot be combined with --checkpoint")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -233,6 +261,8 @@ def main(argv=None) -> int:
                                    "optimizer": opt.state_dict()})
             ckpt_bytes = path.stat().st_size
         source = "random init, default VFEConfig" + (f" + {overrides}" if overrides else "")
+    if args.loss:
+        source += f"; loss {args.loss}"
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "w.pt"
         save_checkpoint(path, {"model": model.state_dict(), "model_config": cfg.to_dict()})
@@ -242,6 +272,7 @@ def main(argv=None) -> int:
     out = {
         "source": source,
         "threads": torch.get_num_threads(),
+        "gemm_fp32_gflop_per_s": round(gemm_rate(args.repeats), 1),
         "bf16_supported": bf16,
         "params": {"total": count_parameters(model), "encoder": count_parameters(model.encoder),
                    "decoder": count_parameters(model.decoder), "priors": count_parameters(model.priors)},
@@ -258,14 +289,21 @@ def main(argv=None) -> int:
     if not args.skip_train:
         out["train_samples_per_s"] = {}
         for prec in (["bf16", "fp32"] if bf16 else ["fp32"]):
-            key = f"{prec}_b{args.train_batch}"
-            if not args.reference_convt:
-                out["train_samples_per_s"][key] = round(bench_train(cfg, args.train_batch, prec == "bf16",
-                                                                    args.repeats), 1)
+            key, b16 = f"{prec}_b{args.train_batch}", prec == "bf16"
+            if not (args.reference_convt or args.versus_default):
+                out["train_samples_per_s"][key] = round(bench_train(cfg, args.train_batch, b16,
+                                                                    args.repeats, loss_cfg), 1)
                 continue
-            new, ref = bench_train_pair(cfg, args.train_batch, prec == "bf16", args.repeats)
+            mine = train_step(cfg, args.train_batch, b16, loss_cfg=loss_cfg)
+            if args.reference_convt:
+                other = train_step(cfg, args.train_batch, b16, reference=True, loss_cfg=loss_cfg)
+                name = "reference_convt"
+            else:
+                other = train_step(VFEConfig.from_dict(base), args.train_batch, b16)
+                name = "default"
+            new, ref = bench_train_pair([mine, other], args.train_batch, args.repeats)
             out["train_samples_per_s"][key] = round(new, 1)
-            out["train_samples_per_s"][f"{key}_reference_convt"] = round(ref, 1)
+            out["train_samples_per_s"][f"{key}_{name}"] = round(ref, 1)
             out["train_samples_per_s"][f"{key}_speedup"] = round(new / ref, 3)
     if args.layers:
         out["layers_fp32"] = bench_layers(model, args.train_batch, args.repeats)

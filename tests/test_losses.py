@@ -260,3 +260,13 @@ def test_prior_geometry_probe_fits_the_priors_the_loss_asks_for():
     assert 3.5 < d[0, 1] < 4.0 and d[0, 2] > 7.0
     info = pg.describe(hinged, mu, labels, ["a", "b", "c"], 4.0)
     assert info["pairs"] == 3 and info["val_mle_accuracy"] > 0.9
+
+
+def test_loss_config_rc_fraction_is_checked():
+    assert LossConfig().rc_fraction == 1.0
+    assert LossConfig.from_dict({"rc_fraction": 0.25}).rc_fraction == 0.25
+    # a checkpoint written before the key existed resumes under the default
+    assert LossConfig.from_dict({"rc_weight": 0.002}) == LossConfig(rc_weight=0.002, rc_fraction=1.0)
+    for bad in (0, 0.0, 1.5, -0.1, True, "half", float("nan")):
+        with pytest.raises(ValueError, match="rc_fraction"):
+            LossConfig(rc_fraction=bad)

@@ -206,6 +206,57 @@ def test_detach_stops_the_decoders_gradient_into_those_encoder_heads():
         model(x, detach=("colour",))
 
 
+def test_decode_subset_gives_those_samples_logits():
+    """``decode=idx``: the decoder runs on z[idx] only, and its logits are the full batch's rows idx."""
+    torch.manual_seed(0)
+    model = VFE(VFEConfig(**TINY)).eval()
+    g = model.cfg.grid
+    x = (torch.rand(6, 1, g, g, g) > 0.7).float()
+    idx = torch.tensor([4, 1])
+    full, sub = model(x), model(x, decode=idx)
+    assert sub["logits"].shape == (2, 1, g, g, g)
+    assert torch.allclose(sub["logits"], full["logits"][idx], atol=1e-6)
+    assert sub["mu"]["class"].shape[0] == 6  # every sample is still encoded
+
+
+def test_rc_fraction_decodes_a_random_subset_and_keeps_every_kl():
+    """``loss.rc_fraction`` 0.25 on a batch of 8: L^rc is the paper's per-sample mean over 2 samples
+    drawn by torch's RNG (so --resume repeats them), the KL terms are over all 8, gradients reach the
+    decoder; in eval mode (no training step) the whole batch is decoded."""
+    from vfe.losses import reconstruction_loss
+    from vfe.train import TrainModule
+
+    torch.manual_seed(0)
+    model = VFE(VFEConfig(**TINY)).train()
+    g, n = model.cfg.grid, 8
+    x = (torch.rand(n, 1, g, g, g) > 0.7).float()
+    target = torch.rand(n, 1, g, g, g) > 0.8
+    labels = {f: torch.randint(0, model.cfg.n_labels[f], (n,)) for f in FACTORS}
+    seen = []
+    hook = model.decoder.register_forward_hook(lambda m, inp, out: seen.append(inp[0].shape[0]))
+    net = TrainModule(model, LossConfig(rc_fraction=0.25))
+    torch.manual_seed(5)
+    terms = net(x, target, labels)
+    assert seen == [2]
+    torch.manual_seed(5)  # the same draws by hand: the subset, then the forward's noise
+    idx = torch.randperm(n)[:2]
+    out = model(x, decode=idx)
+    assert torch.allclose(terms["rc"], reconstruction_loss(out["logits"], target[idx], 7.0))
+    ref = TrainModule(model, LossConfig())
+    torch.manual_seed(5)
+    torch.randperm(n)  # keep the RNG stream aligned with the subsampled step
+    full = ref(x, target, labels)
+    for f in FACTORS:
+        assert torch.allclose(terms[f"kl_{f}"], full[f"kl_{f}"])
+    model.zero_grad()
+    terms["loss"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.decoder.parameters())
+    model.eval()
+    net(x, target, labels)
+    assert seen[-1] == n
+    hook.remove()
+
+
 @pytest.mark.parametrize("c_in, c_out, size, bias, channels_last", [
     (8, 1, (5, 6, 7), True, False), (8, 1, (4, 4, 4), True, True), (3, 2, (1, 2, 3), False, False)])
 def test_subpixel_transposed_conv_is_the_transposed_conv(c_in, c_out, size, bias, channels_last):

@@ -189,6 +189,13 @@ class LossConfig:
     uses :func:`prior_spread_loss` for that factor — the mean distance between its prior means held at
     δ^ω, single pairs free down to ``rg_floor``·δ^ω — so that the class priors can show which classes
     are alike instead of all sitting at δ.
+
+    ``rc_fraction`` f ∈ (0, 1] (default 1, the paper's step): a training step decodes only a random
+    ⌈f·N⌉ of its N samples and takes L^rc (a per-sample mean) over those; every sample keeps its KL
+    terms. L^rc over a uniform random subset is an unbiased estimate of the batch's L^rc, so the
+    objective is unchanged and only the variance of its gradient grows. Why: the decoder is two thirds
+    of a step's FLOPs, and on a CPU whose convolutions already run at its GEMM rate fewer FLOPs are the
+    remaining lever (``benchmarks/bench_encoder.py --rc-fraction``; docs/results/model.md).
     """
 
     kl_weight: float = 1.0
@@ -202,6 +209,7 @@ class LossConfig:
     free_bits: dict = field(default_factory=dict)
     rg_mode: dict = field(default_factory=dict)
     rg_floor: float = RG_FLOOR
+    rc_fraction: float = 1.0
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.delta) - set(FACTORS))
@@ -232,6 +240,11 @@ class LossConfig:
         # floor means nothing without a spread factor
         self.rg_mode = {f: "spread" for f in FACTORS if self.rg_mode.get(f) == "spread"}
         self.rg_floor = float(self.rg_floor) if self.rg_mode else RG_FLOOR
+        if isinstance(self.rc_fraction, bool) or not isinstance(self.rc_fraction, (int, float)) \
+                or not 0.0 < self.rc_fraction <= 1.0:
+            raise ValueError(f"LossConfig.rc_fraction must be a number in (0, 1] (the share of a batch "
+                             f"that is decoded), got {self.rc_fraction!r}")
+        self.rc_fraction = float(self.rc_fraction)
         if self.rg_instance not in ("batch", "all"):
             raise ValueError(f"LossConfig.rg_instance must be 'batch' or 'all', got {self.rg_instance!r}")
 
@@ -254,7 +267,8 @@ def vfe_loss(out: dict, target: torch.Tensor, prior_tables: dict[str, torch.Tens
     """Total loss and every term.
 
     out: the :class:`vfe.model.VFE` forward output with ``prior_mu`` for every factor;
-    target: (N, 1, G, G, G) full shapes s^f; prior_tables: {ω: (L'_ω, Z_ω)} the prior means entering
+    target: (N', 1, G, G, G) full shapes s^f of the decoded samples (``out["logits"]`` holds N' ≤ N:
+    ``rc_fraction``); prior_tables: {ω: (L'_ω, Z_ω)} the prior means entering
     L^rg. Returns scalars: ``loss``, ``kl`` and ``kl_<ω>``, ``rc``, ``rg`` and ``rg_<ω>``, ``bce``.
     """
     terms: dict[str, torch.Tensor] = {}

@@ -339,7 +339,8 @@ class VFE(nn.Module):
         self.priors = PriorNets(cfg)
 
     def forward(self, single_view: torch.Tensor, labels: dict[str, torch.Tensor] | None = None,
-                sample: bool | None = None, detach: tuple[str, ...] = ()) -> dict:
+                sample: bool | None = None, detach: tuple[str, ...] = (),
+                decode: torch.Tensor | None = None) -> dict:
         """(N, 1, G, G, G) -> dict with
 
         * ``mu``, ``sigma``: {ω: (N, Z_ω)} of q_φ(z|s°);
@@ -350,6 +351,9 @@ class VFE(nn.Module):
 
         ``detach``: factors whose part of z enters the decoder detached, so that a loss on the logits
         sends no gradient into those encoder heads (``loss.rc_detach``); values are unchanged.
+
+        ``decode``: (N',) indices of the samples to decode; ``logits`` is then (N', 1, G, G, G), in that
+        order (``loss.rc_fraction``: a training step that reconstructs part of its batch).
         """
         unknown = sorted(set(detach) - set(FACTORS))
         if unknown:
@@ -365,6 +369,8 @@ class VFE(nn.Module):
         if detach:
             parts = list(torch.split(z, [self.cfg.latent_sizes[f] for f in FACTORS], dim=1))
             z_dec = torch.cat([p.detach() if f in detach else p for f, p in zip(FACTORS, parts)], dim=1)
+        if decode is not None:
+            z_dec = z_dec[decode]
         out = {"mu": enc["mu"], "sigma": enc["sigma"], "z": z, "logits": self.decoder(z_dec)}
         if labels is not None:
             out["prior_mu"] = {f: self.priors(f, labels[f]) for f in FACTORS if f in labels}

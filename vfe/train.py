@@ -270,7 +270,12 @@ class TrainModule(nn.Module):
         self.loss_cfg = loss_cfg
 
     def forward(self, x, target, labels):
-        out = self.model(x, detach=tuple(self.loss_cfg.rc_detach))  # (N,1,G,G,G) -> mu/sigma/z/logits
+        decode = None
+        if self.loss_cfg.rc_fraction < 1.0 and self.model.training:
+            n = x.shape[0]  # a uniform random subset from torch's RNG (restored on --resume)
+            decode = torch.randperm(n)[:max(1, math.ceil(self.loss_cfg.rc_fraction * n))].to(x.device)
+            target = target[decode]
+        out = self.model(x, detach=tuple(self.loss_cfg.rc_detach), decode=decode)  # mu/sigma/z/logits
         with torch.autocast(x.device.type, enabled=False):    # prior means in fp32
             out["prior_mu"] = {f: self.model.priors(f, labels[f]) for f in FACTORS}
             tables = {}
