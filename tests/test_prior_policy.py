@@ -156,3 +156,44 @@ def test_teacher_prior_config_is_checked(override, match):
     assert int(cfg["bc"]["episodes"]) == 0
     with pytest.raises(ConfigError, match=match):
         load_config(path, [override])
+
+
+@pytest.mark.parametrize("prior_logit", [6.0, 0.0])
+def test_option_deviations_counts_the_decisions_that_leave_the_rule(tiny_checkpoint, tmp_path, capsys,
+                                                                    prior_logit):
+    """``scripts/option_deviations.py`` on a saved run: the argmax leaves the rule exactly where the
+    learned head's margin exceeds β (``above_prior == deviations``). With β = 6 an untrained head never
+    leaves it; with β = 0 its random logits do."""
+    import importlib.util
+    import json
+
+    from stable_baselines3 import PPO
+
+    from agents.extractors import LandmarkSetExtractor
+
+    opts = {"max_option_steps": 4, "interrupt_delta": 0.1}
+    env = OptionEnv(_env(tiny_checkpoint), **opts)
+    try:
+        model = PPO(TeacherPriorPolicy, env, seed=0, n_steps=8, batch_size=8, n_epochs=1,
+                    policy_kwargs={"features_extractor_class": LandmarkSetExtractor, "prior_logit": prior_logit})
+        model.save(tmp_path / "model.zip")
+    finally:
+        env.close()
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(
+        {"env": {**SMALL, "checkpoint": str(tiny_checkpoint)}, "options": opts}))
+    path = Path(__file__).resolve().parents[1] / "scripts" / "option_deviations.py"
+    spec = importlib.util.spec_from_file_location("option_deviations", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    with torch.no_grad():
+        assert script.main(["--policy", str(tmp_path / "model.zip"), "--episodes", "2", "--seed", "3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["decisions"] >= 2 and out["prior_logit"] == prior_logit
+    assert out["learned_margin"]["above_prior"] == out["deviations"]
+    assert sum(out["by_kind"].values()) == out["deviations"]
+    if prior_logit > 0:
+        assert out["deviations"] == 0
+    else:
+        assert out["deviations"] > 0
+    with pytest.raises(SystemExit):
+        script.main(["--policy", str(tmp_path / "model.zip"), "--episodes", "0"])
