@@ -209,9 +209,9 @@ def main(argv=None) -> int:
                     help="also time the step of the default VFEConfig and LossConfig, interleaved with this "
                          "one's, and report the ratio")
     args = ap.parse_args(argv)
-    for flag in ("reference_convt", "versus_default"):
+    for flag in ("reference_convt", "versus_default", "loss"):
         if getattr(args, flag) and args.skip_train:
-            ap.error(f"--{flag.replace('_', '-')} times the training step; it cannot be combined with --skip-train")
+            ap.error(f"--{flag.replace('_', '-')} applies to the training step; not with --skip-train")
     if args.reference_convt and args.versus_default:
         ap.error("--reference-convt and --versus-default each time a second step; give one of them")
     from vfe.config import ConfigError, parse_value

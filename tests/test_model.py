@@ -241,7 +241,7 @@ def test_rc_fraction_decodes_a_random_subset_and_keeps_every_kl():
     torch.manual_seed(5)  # the same draws by hand: the subset, then the forward's noise
     idx = torch.randperm(n)[:2]
     out = model(x, decode=idx)
-    assert torch.allclose(terms["rc"], reconstruction_loss(out["logits"], target[idx], 7.0))
+    assert torch.allclose(terms["rc"], reconstruction_loss(out["logits"], target[idx], LossConfig().recon_logit_clip))
     ref = TrainModule(model, LossConfig())
     torch.manual_seed(5)
     torch.randperm(n)  # keep the RNG stream aligned with the subsampled step
@@ -254,6 +254,9 @@ def test_rc_fraction_decodes_a_random_subset_and_keeps_every_kl():
     model.eval()
     net(x, target, labels)
     assert seen[-1] == n
+    model.train()  # ⌈0.25 · 4⌉ = 1 would leave the decoder's BatchNorm one sample: 2 are decoded
+    net(x[:4], target[:4], {f: v[:4] for f, v in labels.items()})
+    assert seen[-1] == 2
     hook.remove()
 
 

@@ -190,12 +190,15 @@ class LossConfig:
     δ^ω, single pairs free down to ``rg_floor``·δ^ω — so that the class priors can show which classes
     are alike instead of all sitting at δ.
 
-    ``rc_fraction`` f ∈ (0, 1] (default 1, the paper's step): a training step decodes only a random
-    ⌈f·N⌉ of its N samples and takes L^rc (a per-sample mean) over those; every sample keeps its KL
-    terms. L^rc over a uniform random subset is an unbiased estimate of the batch's L^rc, so the
-    objective is unchanged and only the variance of its gradient grows. Why: the decoder is two thirds
-    of a step's FLOPs, and on a CPU whose convolutions already run at its GEMM rate fewer FLOPs are the
-    remaining lever (``benchmarks/bench_encoder.py --rc-fraction``; docs/results/model.md).
+    ``rc_fraction`` f ∈ (0, 1] (default 1, the paper's step): a training step decodes only a uniform
+    random ⌈f·N⌉ (at least 2) of its N samples and takes L^rc (a per-sample mean) over those; every
+    sample keeps its KL terms. Without BatchNorm that would be an unbiased estimate of the batch's
+    L^rc; the decoder's BatchNorm layers normalise over the decoded subset, though, so the logits of
+    a sample depend on which others are decoded with it, and their statistics come from ⌈f·N⌉
+    samples. Why: the decoder is two thirds of a step's FLOPs, and on a CPU whose convolutions run
+    near its GEMM rate fewer FLOPs are the remaining lever (``benchmarks/bench_encoder.py --loss
+    "{rc_fraction: 0.25}" --versus-default``). Measured: 1.97× the step at 0.25, but reconstruction
+    barely learns (docs/results/modelnet10_study.md), so every config keeps 1.
     """
 
     kl_weight: float = 1.0

@@ -272,8 +272,11 @@ class TrainModule(nn.Module):
     def forward(self, x, target, labels):
         decode = None
         if self.loss_cfg.rc_fraction < 1.0 and self.model.training:
-            n = x.shape[0]  # a uniform random subset from torch's RNG (restored on --resume)
-            decode = torch.randperm(n)[:max(1, math.ceil(self.loss_cfg.rc_fraction * n))].to(x.device)
+            # a uniform random subset from torch's RNG (restored on --resume); at least 2 samples, as
+            # the decoder's BatchNorm needs more than one in training mode
+            n = x.shape[0]
+            k = min(n, max(2, math.ceil(self.loss_cfg.rc_fraction * n)))
+            decode = torch.randperm(n)[:k].to(x.device)
             target = target[decode]
         out = self.model(x, detach=tuple(self.loss_cfg.rc_detach), decode=decode)  # mu/sigma/z/logits
         with torch.autocast(x.device.type, enabled=False):    # prior means in fp32
