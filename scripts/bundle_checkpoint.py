@@ -7,7 +7,10 @@ Writes, atomically each: ``model.pt`` (weights, model config, dataset meta and l
 optimizer state, so it stays a few MB), ``config.yaml`` (the resolved training config),
 ``command.txt`` (the commands that made it) and ``eval.json`` (``python -m vfe.evaluate`` on the
 dataset's test split, with its PNGs beside it; ``--baseline NAME=CKPT`` adds softmax baselines;
-``--eval-only`` re-evaluates an already bundled checkpoint).
+``--eval-only`` re-evaluates an already bundled checkpoint). ``--recon-threshold val`` first evaluates
+the checkpoint on the validation split (``val.json``) and stores the occupancy threshold of the best
+mean IoU there in the checkpoint (``meta["recon_threshold"]``, :func:`vfe.evaluate.choose_recon_threshold`),
+so that the test split is read once, at a threshold it did not choose.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import shutil
 from pathlib import Path
 
 from vfe.checkpoint import load_checkpoint, save_checkpoint
-from vfe.evaluate import evaluate, parse_baselines, summary_line
+from vfe.evaluate import choose_recon_threshold, evaluate, parse_baselines, summary_line
 from vfe.fileio import atomic_write_text, write_json
 
 
@@ -33,9 +36,20 @@ def main():
     ap.add_argument("--eval-only", action="store_true",
                     help="re-evaluate the bundled vfe/checkpoints/NAME/model.pt into its eval.json (weights, "
                          "config and command.txt untouched)")
+    ap.add_argument("--recon-threshold", default=None, metavar="val|T",
+                    help="occupancy threshold stored in the checkpoint for its completed shapes and "
+                         "reconstruction IoU: 'val' = the best mean IoU on the validation split (written "
+                         "to val.json), or a number in (0, 1); default: leave it (0.5 if never set)")
     args = ap.parse_args()
     if not args.eval_only and not args.run:
         ap.error("--run is required (or --eval-only to re-evaluate a bundled checkpoint)")
+    if args.recon_threshold not in (None, "val"):
+        try:
+            t = float(args.recon_threshold)
+        except ValueError:
+            t = float("nan")
+        if not 0.0 < t < 1.0:
+            ap.error(f"--recon-threshold expects 'val' or a number in (0, 1), got {args.recon_threshold!r}")
     baselines = parse_baselines(ap, args.baseline)
     dest = Path(__file__).resolve().parents[1] / "vfe" / "checkpoints" / args.name
     if args.eval_only:
@@ -50,6 +64,8 @@ def main():
         save_checkpoint(dest / "model.pt", keep)
         atomic_write_text(dest / "config.yaml", (run / "config.yaml").read_text())
         atomic_write_text(dest / "command.txt", "\n".join(args.command) + "\n")
+    if args.recon_threshold is not None:
+        set_recon_threshold(dest, args.recon_threshold, args.data)
     # the figures go to a fresh folder that replaces eval/ only once the evaluation succeeded: an earlier
     # bundle's figures (e.g. of baselines not evaluated now) do not stay beside these, and a failed
     # evaluation leaves the earlier eval/ and eval.json as they were
@@ -62,6 +78,30 @@ def main():
     tmp.rename(dest / "eval")
     write_json(dest / "eval.json", {"summary": summary_line(result), **result})
     print(summary_line(result))
+
+
+def set_recon_threshold(dest: Path, how: str, data: str) -> float:
+    """Store the occupancy threshold in ``dest/model.pt``'s meta: ``how`` = "val" (chosen on the
+    validation split of ``data``, whose evaluation goes to ``dest/val.json``) or a number."""
+    state = load_checkpoint(dest / "model.pt")
+    meta = dict(state.get("meta") or {})
+    for key in ("recon_threshold", "recon_threshold_source"):  # the validation run reports every threshold
+        meta.pop(key, None)
+    state["meta"] = meta
+    save_checkpoint(dest / "model.pt", state)
+    if how == "val":
+        val = evaluate(dest / "model.pt", data, split="val")
+        by_thr = val["reconstruction_iou"]["by_threshold"]
+        t = choose_recon_threshold(by_thr)
+        source = (f"val: the best mean IoU on {val['samples']} validation views "
+                  f"({by_thr[str(t)]:.4f} at {t}, {by_thr['0.5']:.4f} at 0.5)")
+        write_json(dest / "val.json", {"summary": summary_line(val), **val})
+    else:
+        t, source = float(how), "given: scripts/bundle_checkpoint.py --recon-threshold"
+    meta.update(recon_threshold=t, recon_threshold_source=source)
+    save_checkpoint(dest / "model.pt", state)
+    print(f"recon_threshold = {t} ({source})")
+    return t
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import vfe
-from vfe.api import bundled_checkpoints, load_encoder
+from vfe.api import bundled_checkpoints, load_encoder, resolve_checkpoint
 from vfe.checkpoint import CheckpointError
 
 
@@ -170,3 +170,24 @@ def test_encode_depth_refuses_non_finite_pose(enc, bad):
 
 def test_lazy_top_level_entry_point():
     assert vfe.load_encoder is load_encoder
+
+
+def test_recon_threshold_comes_from_the_checkpoint_and_complete_applies_it(enc, box_grids, tmp_path):
+    from vfe.checkpoint import load_checkpoint, save_checkpoint
+
+    assert enc.recon_threshold == 0.5 and enc.recon_threshold_source == "default"
+    probs = enc.reconstruct(box_grids)
+    assert np.array_equal(enc.complete(box_grids), probs >= 0.5)
+    assert np.array_equal(enc.complete(box_grids, threshold=0.2), probs >= 0.2)
+    with pytest.raises(ValueError, match="threshold"):
+        enc.complete(box_grids, threshold=1.5)
+    state = load_checkpoint(resolve_checkpoint("procedural"))
+    state["meta"] = dict(state.get("meta") or {}, recon_threshold=0.3, recon_threshold_source="val: test")
+    save_checkpoint(tmp_path / "t.pt", state)
+    e2 = load_encoder(tmp_path / "t.pt", precision=enc.precision)
+    assert e2.recon_threshold == 0.3 and e2.recon_threshold_source == "val: test"
+    assert np.array_equal(e2.complete(box_grids), probs >= 0.3)
+    state["meta"]["recon_threshold"] = 2.0
+    save_checkpoint(tmp_path / "bad.pt", state)
+    with pytest.raises(ValueError, match="recon_threshold"):
+        load_encoder(tmp_path / "bad.pt")

@@ -82,7 +82,12 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
         assert key in saved
     assert saved["baselines"]["full"]["input"] == "full"
     rec = saved["reconstruction_iou"]
-    assert rec["threshold"] == 0.5 and set(rec["by_threshold"]) == {"0.2", "0.3"}
+    from vfe.evaluate import RECON_THRESHOLDS
+
+    # no threshold in the checkpoint: the paper's 0.5, and the mean is the by_threshold entry at 0.5
+    assert rec["threshold"] == 0.5 and rec["threshold_source"] == "default"
+    assert set(rec["by_threshold"]) == {str(t) for t in RECON_THRESHOLDS}
+    assert rec["by_threshold"]["0.5"] == pytest.approx(rec["mean"])
     assert all(0.0 <= v <= 1.0 for v in rec["by_threshold"].values())
     from vfe.dataset import VoxelDataset
     from vfe.protocol import centre_translation, test_samples
@@ -127,6 +132,30 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     assert again["precision"] == "fp32"
     paired = again["paired"]
     assert paired["mle_accuracy_difference"] == 0.0 and paired["samples_that_differ"] == 0
+    # scripts/bundle_checkpoint.py --recon-threshold val: chosen on the validation split (val.json), stored
+    # in the checkpoint, and the test evaluation reports its IoU there (0.5's stays in by_threshold)
+    import importlib.util
+    import shutil
+
+    from vfe.evaluate import choose_recon_threshold
+
+    spec = importlib.util.spec_from_file_location("bundle_checkpoint", REPO / "scripts" / "bundle_checkpoint.py")
+    bundle = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bundle)
+    dest = tmp_path / "bundled"
+    dest.mkdir()
+    shutil.copy(out / "last.pt", dest / "model.pt")
+    t = bundle.set_recon_threshold(dest, "val", str(data))
+    val_json = json.loads((dest / "val.json").read_text())
+    assert val_json["split"] == "val" and t == choose_recon_threshold(val_json["reconstruction_iou"]["by_threshold"])
+    tested = evaluate(dest / "model.pt", data, precision="fp32")["reconstruction_iou"]
+    assert tested["threshold"] == t and tested["threshold_source"].startswith("val: ")
+    assert tested["mean"] == pytest.approx(tested["by_threshold"][str(t)])
+    assert tested["by_threshold"]["0.5"] == pytest.approx(rec["mean"])
+    assert bundle.set_recon_threshold(dest, "0.35", str(data)) == 0.35
+    from vfe.checkpoint import load_checkpoint
+
+    assert load_checkpoint(dest / "model.pt")["meta"]["recon_threshold"] == 0.35
 
 
 def test_paired_difference_over_objects():
@@ -219,3 +248,33 @@ def test_voxnet_reference_classifier(tmp_path):
     save_checkpoint(tmp_path / "bad.pt", state)
     with pytest.raises(CheckpointError, match="bad.pt"):
         load_classifier(tmp_path / "bad.pt")
+
+
+def test_choose_recon_threshold_takes_the_best_iou_and_ties_go_to_one_half():
+    from vfe.evaluate import choose_recon_threshold
+
+    assert choose_recon_threshold({"0.2": 0.41, "0.3": 0.44, "0.5": 0.40}) == 0.3
+    assert choose_recon_threshold({"0.1": 0.40, "0.4": 0.40, "0.5": 0.39}) == 0.4
+    assert choose_recon_threshold({"0.2": 0.3, "0.5": 0.3}) == 0.5
+    with pytest.raises(ValueError, match="empty"):
+        choose_recon_threshold({})
+
+
+def test_reconstruction_ious_match_thresholded_reconstruct_in_chunks():
+    """Chunked decoding gives the IoU and counts of thresholding the whole batch at once."""
+    import vfe
+    from vfe.evaluate import iou, reconstruction_ious
+
+    enc = vfe.load_encoder("procedural", precision="fp32")
+    rng = np.random.default_rng(0)
+    views = np.zeros((5, 32, 32, 32), bool)
+    views[:, 8:20, 8:22, 4:26] = True
+    views &= rng.random(views.shape) < 0.7
+    full = np.zeros_like(views)
+    full[:, 6:24, 6:24, 4:28] = True
+    ious, counts = reconstruction_ious(enc, views, full, thresholds=(0.2, 0.5), chunk=2)
+    probs = enc.reconstruct(views)
+    for t in (0.2, 0.5):
+        assert np.allclose(ious[t], iou(probs >= t, full))
+        assert np.array_equal(counts[t], (probs >= t).reshape(5, -1).sum(1))
+    assert np.all(counts[0.2] >= counts[0.5])

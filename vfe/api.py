@@ -105,6 +105,15 @@ class VFEEncoder:
         self.frame_scale = str(self.meta.get("frame_scale") or "extent")
         self.views = int(self.cfg.n_viewpoints)
         self.classes = list(self.meta.get("classes") or [str(i) for i in range(self.cfg.n_classes)])
+        #: occupancy threshold of :meth:`complete` and of ``vfe.evaluate``'s reconstruction IoU: the
+        #: checkpoint's ``meta["recon_threshold"]`` (chosen on validation by ``scripts/bundle_checkpoint.py
+        #: --recon-threshold val``), else 0.5
+        t = self.meta.get("recon_threshold")
+        if t is not None and not (isinstance(t, (int, float)) and not isinstance(t, bool) and 0.0 < t < 1.0):
+            raise ValueError(f"checkpoint {source}: meta recon_threshold must be a number in (0, 1), got {t!r}")
+        self.recon_threshold = 0.5 if t is None else float(t)
+        self.recon_threshold_source = "default" if t is None else \
+            str(self.meta.get("recon_threshold_source") or "checkpoint meta")
         self.source = source
         with torch.inference_mode():
             self._prior_class = self.model.prior_means("class").float()  # (C, Z_c)
@@ -240,6 +249,14 @@ class VFEEncoder:
                 outs.append(torch.sigmoid(logits.float())[:, 0].cpu())
         g = self.grid
         return torch.cat(outs).numpy() if outs else np.zeros((0, g, g, g), np.float32)
+
+    def complete(self, grids, threshold: float | None = None) -> np.ndarray:
+        """The completed full shape: :meth:`reconstruct` ≥ ``threshold`` (default
+        :attr:`recon_threshold`), (N, G, G, G) bool."""
+        t = self.recon_threshold if threshold is None else threshold
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 < t < 1.0:
+            raise ValueError(f"threshold must be a number in (0, 1), got {threshold!r}")
+        return self.reconstruct(grids) >= t
 
     def viewpoint(self, grids_or_encoding) -> np.ndarray:
         """MLE viewpoint labels argmax_v log N(μ^{sv}; μ^v_ψ, I): (N,) int64, v in [0, views)."""

@@ -21,7 +21,9 @@ Writes ``--out DIR/metrics.json`` (and prints it) with PNGs beside it:
   from the neighbouring viewpoints, which says nothing about class retrieval). mAP = mean over
   queries of average precision; AUC = area under the mean precision–recall curve (precision
   interpolated on 101 recall levels, as in TREC); ``pr_curve.png``;
-* **reconstruction IoU** of the decoded full shape (p ≥ 0.5) against the true s^f;
+* **reconstruction IoU** of the decoded full shape (p ≥ the checkpoint's ``recon_threshold``, 0.5
+  unless one was chosen on validation; every threshold of :data:`RECON_THRESHOLDS` beside it) against
+  the true s^f;
 * **per object** (``objects``): every method's accuracy over each test object's views and the MLE's
   main confusion, to see which objects fail and whether a baseline on full shapes fails them too;
   per-sample predictions (``predictions``) for paired comparisons (``--compare-to``).
@@ -173,14 +175,43 @@ def retrieval(features: np.ndarray, labels: np.ndarray, objects: np.ndarray, lev
             "pr_curve": {"recall": recall_levels.tolist(), "precision": mean_curve.tolist()}}
 
 
-#: thresholds of the extra IoU figures (``reconstruction_iou.by_threshold``); the reported one is 0.5
-RECON_THRESHOLDS = (0.2, 0.3, 0.5)
+#: thresholds of ``reconstruction_iou.by_threshold``; the reported mean is at the checkpoint's
+#: ``recon_threshold`` (:attr:`vfe.api.VFE.recon_threshold`: 0.5 unless chosen on validation)
+RECON_THRESHOLDS = (0.01, 0.02, 0.03, 0.05, 0.07, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
 
 
 def iou(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
     inter = (pred & true).reshape(len(pred), -1).sum(1)
     union = (pred | true).reshape(len(pred), -1).sum(1)
     return inter / np.maximum(union, 1)
+
+
+def reconstruction_ious(enc, views: np.ndarray, full: np.ndarray, thresholds=RECON_THRESHOLDS,
+                        chunk: int = 256) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
+    """Per-sample IoU of the decoded full shape (p_θ(s^f | μ) ≥ t) with ``full``, and the number of
+    voxels predicted occupied, for each threshold t: ({t: (N,) IoU}, {t: (N,) counts}). Decodes
+    ``chunk`` views at a time, so a 10,000-view split never holds its float grids at once."""
+    n = len(views)
+    ious = {t: np.zeros(n) for t in thresholds}
+    counts = {t: np.zeros(n, np.int64) for t in thresholds}
+    for s in range(0, n, chunk):
+        probs = enc.reconstruct(views[s:s + chunk])
+        true = full[s:s + chunk]
+        for t in thresholds:
+            m = probs >= t
+            ious[t][s:s + chunk] = iou(m, true)
+            counts[t][s:s + chunk] = m.reshape(len(m), -1).sum(1)
+    return ious, counts
+
+
+def choose_recon_threshold(by_threshold: dict[str, float]) -> float:
+    """The threshold of the highest mean IoU in ``reconstruction_iou.by_threshold`` (of a validation
+    run); on a tie the one nearer 0.5. What ``scripts/bundle_checkpoint.py --recon-threshold val``
+    stores in the checkpoint."""
+    if not by_threshold:
+        raise ValueError("by_threshold is empty: no thresholds to choose from")
+    items = [(float(t), float(v)) for t, v in by_threshold.items()]
+    return max(items, key=lambda tv: (tv[1], -abs(tv[0] - 0.5)))[0]
 
 
 # -- plots ---------------------------------------------------------------------------------------------
@@ -312,22 +343,8 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
     result["prior_distances"] = prior_distances(prior)
     objects = ds.model_index[idx]
     result["retrieval"] = retrieval(code.mu_C, labels, objects)
-    probs = enc.reconstruct(views)
-    # the paper's L^rc predicts a voxel occupied only where it is sure (p ≥ 0.5 iff the voxel's
-    # occupancy probability is ≥ 0.5); lower thresholds and the occupied counts show how sparse it is
-    masks = {t: probs >= t for t in RECON_THRESHOLDS}
-    del probs  # the float grids go before the full shapes are unpacked
     full = ds.full_shapes(idx, translation=centre)
-    recon = masks.pop(0.5)
-    ious = iou(recon, full)
-    by_thr = {str(t): float(iou(m, full).mean()) for t, m in masks.items()}
-    del masks
-    result["reconstruction_iou"] = {"mean": float(ious.mean()), "median": float(np.median(ious)),
-                                    "threshold": 0.5, "by_threshold": by_thr,
-                                    "occupied_predicted_mean": float(recon.reshape(len(recon), -1).sum(1).mean()),
-                                    "occupied_true_mean": float(full.reshape(len(full), -1).sum(1).mean()),
-                                    "per_class": {c: float(ious[labels == i].mean()) for i, c in enumerate(ds.classes)
-                                                  if (labels == i).any()}}
+    result["reconstruction_iou"] = reconstruction_report(enc, views, full, labels, ds.classes)
     result["baselines"] = {}
     for name, path in (baselines or {}).items():
         from vfe.classifier import load_classifier
@@ -355,6 +372,28 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
         plot_pr({"VFE μ^{sC}": result["retrieval"]}, out / "pr_curve.png")
         write_json(out / "metrics.json", result)
     return result
+
+
+def reconstruction_report(enc, views: np.ndarray, full: np.ndarray, labels: np.ndarray,
+                          classes: list[str]) -> dict:
+    """``reconstruction_iou`` of metrics.json: IoU at the encoder's ``recon_threshold`` (mean, median,
+    per class, voxels predicted) and the mean IoU at every :data:`RECON_THRESHOLDS` value.
+
+    The paper's L^rc (targets {−1, 2}) is minimised at p = 3q − 1 for a voxel occupied with
+    probability q, so p ≥ 0.5 iff q ≥ 0.5: at 0.5 a voxel is predicted only where it is more likely
+    occupied than not, which under-fills the hidden side of a single view. A checkpoint may carry a
+    threshold chosen on validation to maximise IoU instead (as Occupancy Networks choose theirs);
+    ``threshold_source`` says which, and ``by_threshold["0.5"]`` is always there."""
+    t_rep = float(enc.recon_threshold)
+    thresholds = tuple(sorted(set(RECON_THRESHOLDS) | {t_rep}))
+    ious, counts = reconstruction_ious(enc, views, full, thresholds)
+    rep = ious[t_rep]
+    return {"mean": float(rep.mean()), "median": float(np.median(rep)), "threshold": t_rep,
+            "threshold_source": enc.recon_threshold_source,
+            "by_threshold": {str(t): float(ious[t].mean()) for t in thresholds},
+            "occupied_predicted_mean": float(counts[t_rep].mean()),
+            "occupied_true_mean": float(full.reshape(len(full), -1).sum(1).mean()),
+            "per_class": {c: float(rep[labels == i].mean()) for i, c in enumerate(classes) if (labels == i).any()}}
 
 
 def summary_line(r: dict) -> dict:

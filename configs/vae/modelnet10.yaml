@@ -14,11 +14,11 @@ loss:
   delta: {class: 6.0, instance: 3.0, viewpoint: 3.0, translation: 3.0}
   recon_logit_clip: 7.0
   rg_instance: batch
-  free_bits: {instance: 2.0}  # nats per instance dimension free of KL cost (validation: docs/results/modelnet10_study.md)
+  free_bits: {instance: 4.0}  # nats per instance dimension free of KL cost (2.0 before session 15; validation: docs/results/modelnet10_study.md)
   # rg_mode: {class: spread}  # hold the mean class-prior distance at δ^c instead of every pair (not pinned;
   #                           # the bundle kept the paper's hinge: docs/results/modelnet10_study.md)
 train:
-  epochs: 12
+  epochs: 10              # the bundled run's length (its first 2 epochs ran on a 12-epoch cosine: command.txt)
   batch_size: 32          # per rank: under torchrun --nproc_per_node=2 the total batch is 64
   lr: 0.001
   lr_schedule: cosine

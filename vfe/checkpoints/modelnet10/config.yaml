@@ -66,7 +66,7 @@ loss:
   recon_logit_clip: 7.0
   rg_instance: batch
   free_bits:
-    instance: 2.0
+    instance: 4.0
 train:
   epochs: 10
   batch_size: 32
@@ -89,7 +89,7 @@ train:
   num_threads: null
   log_every: 20
   progress: false
-  out_dir: resume/modelnet10_full
+  out_dir: resume/modelnet10_fbi4
 data:
   path: data/modelnet10_12v.npz
   val: val
