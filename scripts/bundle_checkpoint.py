@@ -16,7 +16,9 @@ so that the test split is read once, at a threshold it did not choose.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 from vfe.checkpoint import load_checkpoint, save_checkpoint
@@ -34,12 +36,14 @@ def main():
     ap.add_argument("--baseline", action="append", default=[], metavar="NAME=CKPT",
                     help="softmax baseline (python -m vfe.classifier) evaluated into eval.json (repeatable)")
     ap.add_argument("--eval-only", action="store_true",
-                    help="re-evaluate the bundled vfe/checkpoints/NAME/model.pt into its eval.json (weights, "
-                         "config and command.txt untouched)")
+                    help="re-evaluate the bundled vfe/checkpoints/NAME/model.pt into its eval.json (weights "
+                         "and config untouched; with --recon-threshold the threshold in model.pt's meta is "
+                         "set anew and the call is appended to command.txt)")
     ap.add_argument("--recon-threshold", default=None, metavar="val|T",
                     help="occupancy threshold stored in the checkpoint for its completed shapes and "
-                         "reconstruction IoU: 'val' = the best mean IoU on the validation split (written "
-                         "to val.json), or a number in (0, 1); default: leave it (0.5 if never set)")
+                         "reconstruction IoU: 'val' = the best mean IoU on the run's validation split "
+                         "(written to val.json), or a number in (0, 1). Default: a fresh bundle has none "
+                         "(0.5); --eval-only keeps the bundled one")
     args = ap.parse_args()
     if not args.eval_only and not args.run:
         ap.error("--run is required (or --eval-only to re-evaluate a bundled checkpoint)")
@@ -64,8 +68,14 @@ def main():
         save_checkpoint(dest / "model.pt", keep)
         atomic_write_text(dest / "config.yaml", (run / "config.yaml").read_text())
         atomic_write_text(dest / "command.txt", "\n".join(args.command) + "\n")
+        if args.recon_threshold != "val" and (dest / "val.json").exists():
+            (dest / "val.json").unlink()  # an earlier bundle's threshold choice, not this checkpoint's
     if args.recon_threshold is not None:
         set_recon_threshold(dest, args.recon_threshold, args.data)
+        if args.eval_only:
+            line = " ".join(["python scripts/bundle_checkpoint.py --eval-only", f"--name {args.name}",
+                             f"--data {args.data}", f"--recon-threshold {args.recon_threshold}"])
+            atomic_write_text(dest / "command.txt", (dest / "command.txt").read_text() + line + "\n")
     # the figures go to a fresh folder that replaces eval/ only once the evaluation succeeded: an earlier
     # bundle's figures (e.g. of baselines not evaluated now) do not stay beside these, and a failed
     # evaluation leaves the earlier eval/ and eval.json as they were
@@ -82,15 +92,25 @@ def main():
 
 def set_recon_threshold(dest: Path, how: str, data: str) -> float:
     """Store the occupancy threshold in ``dest/model.pt``'s meta: ``how`` = "val" (chosen on the
-    validation split of ``data``, whose evaluation goes to ``dest/val.json``) or a number."""
+    validation split of ``data`` that the checkpoint's training config held out, whose evaluation goes
+    to ``dest/val.json``) or a number. ``model.pt`` is written once, at the end: a failed validation
+    run leaves it as it was."""
     state = load_checkpoint(dest / "model.pt")
-    meta = dict(state.get("meta") or {})
-    for key in ("recon_threshold", "recon_threshold_source"):  # the validation run reports every threshold
-        meta.pop(key, None)
+    meta = {k: v for k, v in (state.get("meta") or {}).items()
+            if k not in ("recon_threshold", "recon_threshold_source")}
     state["meta"] = meta
-    save_checkpoint(dest / "model.pt", state)
     if how == "val":
-        val = evaluate(dest / "model.pt", data, split="val")
+        dcfg = (state.get("config") or {}).get("data") or {}
+        split_kw = {k: dcfg[k] for k in ("val_fraction", "val_seed") if dcfg.get(k) is not None}
+        # the validation run decodes a copy without a threshold, so it reports every one of the grid
+        fd, tmp = tempfile.mkstemp(suffix=".pt", prefix=".val.", dir=dest)
+        os.close(fd)
+        try:
+            save_checkpoint(tmp, state)
+            val = evaluate(tmp, data, split="val", **split_kw)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+        val["checkpoint"] = str(dest / "model.pt")
         by_thr = val["reconstruction_iou"]["by_threshold"]
         t = choose_recon_threshold(by_thr)
         source = (f"val: the best mean IoU on {val['samples']} validation views "

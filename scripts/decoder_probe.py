@@ -7,7 +7,7 @@ The run's encoder is frozen (eval mode) and every train sample (noisy copies inc
 translations) is encoded once; then only the decoder is trained, on (μ, s^f) (``--input mean``) or on
 z = μ + σ·ε (``sample``, the ELBO's input), with the paper's L^rc (weight 1: no other term depends on
 the decoder) and Adam 1e-3, batch 32. Every 250 steps it prints the validation IoU (clean views,
-centred, ``--val-samples`` of them) at ``vfe.evaluate``'s thresholds (0.2 / 0.3 / 0.5, p ≥ t).
+centred, ``--val-samples`` of them) at ``vfe.evaluate.RECON_THRESHOLDS`` (p ≥ t).
 If IoU stays low while the decoder trains alone, the latent, not the decoder's training, limits reconstruction.
 One thread; results: docs/results/modelnet10_study.md.
 """

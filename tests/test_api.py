@@ -179,8 +179,10 @@ def test_recon_threshold_comes_from_the_checkpoint_and_complete_applies_it(enc, 
     probs = enc.reconstruct(box_grids)
     assert np.array_equal(enc.complete(box_grids), probs >= 0.5)
     assert np.array_equal(enc.complete(box_grids, threshold=0.2), probs >= 0.2)
-    with pytest.raises(ValueError, match="threshold"):
-        enc.complete(box_grids, threshold=1.5)
+    assert np.array_equal(enc.complete(box_grids, threshold=np.float32(0.2)), probs >= np.float32(0.2))
+    for bad in (1.5, 0.0, True, "0.3"):
+        with pytest.raises(ValueError, match="threshold"):
+            enc.complete(box_grids, threshold=bad)
     state = load_checkpoint(resolve_checkpoint("procedural"))
     state["meta"] = dict(state.get("meta") or {}, recon_threshold=0.3, recon_threshold_source="val: test")
     save_checkpoint(tmp_path / "t.pt", state)

@@ -152,6 +152,14 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     assert tested["threshold"] == t and tested["threshold_source"].startswith("val: ")
     assert tested["mean"] == pytest.approx(tested["by_threshold"][str(t)])
     assert tested["by_threshold"]["0.5"] == pytest.approx(rec["mean"])
+    assert tested["occupied_predicted_by_threshold"][str(t)] == pytest.approx(tested["occupied_predicted_mean"])
+    assert summary_line({**saved, "reconstruction_iou": tested})["reconstruction_iou_threshold"] == t
+    # a failed validation run (here: a missing data file) leaves model.pt and its threshold as they were
+    before = (dest / "model.pt").read_bytes()
+    with pytest.raises(FileNotFoundError):
+        bundle.set_recon_threshold(dest, "val", str(tmp_path / "missing.npz"))
+    assert (dest / "model.pt").read_bytes() == before
+    assert sorted(p.name for p in dest.iterdir()) == ["model.pt", "val.json"]  # no temporary copy left
     assert bundle.set_recon_threshold(dest, "0.35", str(data)) == 0.35
     from vfe.checkpoint import load_checkpoint
 

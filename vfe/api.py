@@ -17,6 +17,7 @@ argument and the values found. Outputs are NumPy arrays.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +49,11 @@ class Encoding:
     def mu_C(self) -> np.ndarray:
         """μ^{sC} = (μ^{sc}, μ^{si}), the semantic feature of the paper's EM formulation."""
         return np.concatenate([self.mu["class"], self.mu["instance"]], axis=1)
+
+
+def _is_threshold(t) -> bool:
+    """A real number (NumPy scalars too, bool not) strictly between 0 and 1."""
+    return isinstance(t, numbers.Real) and not isinstance(t, (bool, np.bool_)) and 0.0 < float(t) < 1.0
 
 
 def bundled_checkpoints() -> dict[str, Path]:
@@ -109,7 +115,7 @@ class VFEEncoder:
         #: checkpoint's ``meta["recon_threshold"]`` (chosen on validation by ``scripts/bundle_checkpoint.py
         #: --recon-threshold val``), else 0.5
         t = self.meta.get("recon_threshold")
-        if t is not None and not (isinstance(t, (int, float)) and not isinstance(t, bool) and 0.0 < t < 1.0):
+        if t is not None and not _is_threshold(t):
             raise ValueError(f"checkpoint {source}: meta recon_threshold must be a number in (0, 1), got {t!r}")
         self.recon_threshold = 0.5 if t is None else float(t)
         self.recon_threshold_source = "default" if t is None else \
@@ -254,9 +260,9 @@ class VFEEncoder:
         """The completed full shape: :meth:`reconstruct` ≥ ``threshold`` (default
         :attr:`recon_threshold`), (N, G, G, G) bool."""
         t = self.recon_threshold if threshold is None else threshold
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 < t < 1.0:
+        if not _is_threshold(t):
             raise ValueError(f"threshold must be a number in (0, 1), got {threshold!r}")
-        return self.reconstruct(grids) >= t
+        return self.reconstruct(grids) >= float(t)
 
     def viewpoint(self, grids_or_encoding) -> np.ndarray:
         """MLE viewpoint labels argmax_v log N(μ^{sv}; μ^v_ψ, I): (N,) int64, v in [0, views)."""

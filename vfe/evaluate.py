@@ -176,7 +176,7 @@ def retrieval(features: np.ndarray, labels: np.ndarray, objects: np.ndarray, lev
 
 
 #: thresholds of ``reconstruction_iou.by_threshold``; the reported mean is at the checkpoint's
-#: ``recon_threshold`` (:attr:`vfe.api.VFE.recon_threshold`: 0.5 unless chosen on validation)
+#: ``recon_threshold`` (:attr:`vfe.api.VFEEncoder.recon_threshold`: 0.5 unless chosen on validation)
 RECON_THRESHOLDS = (0.01, 0.02, 0.03, 0.05, 0.07, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
 
 
@@ -385,12 +385,13 @@ def reconstruction_report(enc, views: np.ndarray, full: np.ndarray, labels: np.n
     threshold chosen on validation to maximise IoU instead (as Occupancy Networks choose theirs);
     ``threshold_source`` says which, and ``by_threshold["0.5"]`` is always there."""
     t_rep = float(enc.recon_threshold)
-    thresholds = tuple(sorted(set(RECON_THRESHOLDS) | {t_rep}))
+    thresholds = tuple(sorted(set(RECON_THRESHOLDS) | {0.5, t_rep}))
     ious, counts = reconstruction_ious(enc, views, full, thresholds)
     rep = ious[t_rep]
     return {"mean": float(rep.mean()), "median": float(np.median(rep)), "threshold": t_rep,
             "threshold_source": enc.recon_threshold_source,
             "by_threshold": {str(t): float(ious[t].mean()) for t in thresholds},
+            "occupied_predicted_by_threshold": {str(t): float(counts[t].mean()) for t in thresholds},
             "occupied_predicted_mean": float(counts[t_rep].mean()),
             "occupied_true_mean": float(full.reshape(len(full), -1).sum(1).mean()),
             "per_class": {c: float(rep[labels == i].mean()) for i, c in enumerate(classes) if (labels == i).any()}}
@@ -400,7 +401,9 @@ def summary_line(r: dict) -> dict:
     out = {"mle_accuracy": r["mle"]["accuracy"], "mle_ci95_objects": r["mle"].get("ci95_objects"),
            "mle_mean_class_accuracy": r["mle"]["mean_class_accuracy"],
            "retrieval_mAP": r["retrieval"]["mAP"], "retrieval_AUC": r["retrieval"]["AUC"],
-           "reconstruction_iou": r["reconstruction_iou"]["mean"], "viewpoint_accuracy": r["viewpoint_accuracy"],
+           "reconstruction_iou": r["reconstruction_iou"]["mean"],
+           "reconstruction_iou_threshold": r["reconstruction_iou"].get("threshold", 0.5),
+           "viewpoint_accuracy": r["viewpoint_accuracy"],
            "samples": r["samples"], "models": r["models"], "precision": r.get("precision")}
     if "accuracy" in r.get("mle_sC", {}):
         out["mle_sC_accuracy"] = r["mle_sC"]["accuracy"]
