@@ -6,7 +6,7 @@
 The run's encoder is frozen (eval mode) and every train sample (noisy copies included, stored
 translations) is encoded once; then only the decoder is trained, on (μ, s^f) (``--input mean``) or on
 z = μ + σ·ε (``sample``, the ELBO's input), with the paper's L^rc (weight 1: no other term depends on
-the decoder) and Adam 1e-3, batch 32. Every 250 steps it prints the validation IoU (clean views,
+the decoder) and Adam (``--lr``, default 1e-3), batch 32. Every 250 steps it prints the validation IoU (clean views,
 centred, ``--val-samples`` of them) at ``vfe.evaluate.RECON_THRESHOLDS`` (p ≥ t).
 If IoU stays low while the decoder trains alone, the latent, not the decoder's training, limits reconstruction.
 One thread; results: docs/results/modelnet10_study.md.
@@ -29,6 +29,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--val-samples", type=int, default=400)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--fresh", action="store_true",
+                    help="train a newly initialised decoder instead of the run's (same architecture unless "
+                         "--dec-channels)")
+    ap.add_argument("--dec-channels", default=None, metavar="C1,...,1",
+                    help="a fresh decoder with these ConvTranspose3d output channels (the config's "
+                         "dec_channels; the last must be 1): does a larger decoder read more from the latent?")
+    ap.add_argument("--lr", type=float, default=1e-3,
+                    help="Adam learning rate (the decoder starts from the run's weights; a finished run "
+                         "ended near 1e-5, so 1e-3 first perturbs it)")
     args = ap.parse_args(argv)
 
     from vfe.checkpoint import load_model
@@ -66,7 +75,25 @@ def main(argv: list[str] | None = None) -> None:
           f"mean posterior sigma {s_tr.mean().item():.3f}", flush=True)
     target_va = ds.full_shapes(va, translation=c)
     dec = model.decoder
-    opt = torch.optim.Adam(dec.parameters(), lr=1e-3)
+    if args.fresh or args.dec_channels:
+        import dataclasses
+
+        from vfe.model import Decoder
+
+        cfg = model.cfg
+        if args.dec_channels:
+            try:
+                chans = tuple(int(c) for c in args.dec_channels.split(","))
+            except ValueError:
+                ap.error(f"--dec-channels expects comma-separated integers, got {args.dec_channels!r}")
+            try:
+                cfg = dataclasses.replace(cfg, dec_channels=chans)
+            except ValueError as err:
+                ap.error(f"--dec-channels {args.dec_channels}: {err}")
+        dec = Decoder(cfg)
+    print(f"decoder: {'fresh' if dec is not model.decoder else 'the run'}'s, channels {dec.cfg.dec_channels}, "
+          f"{sum(p.numel() for p in dec.parameters()):,} parameters", flush=True)
+    opt = torch.optim.Adam(dec.parameters(), lr=args.lr)
 
     def val_iou() -> dict:
         dec.eval()
