@@ -286,3 +286,37 @@ def test_reconstruction_ious_match_thresholded_reconstruct_in_chunks():
         assert np.allclose(ious[t], iou(probs >= t, full))
         assert np.array_equal(counts[t], (probs >= t).reshape(5, -1).sum(1))
     assert np.all(counts[0.2] >= counts[0.5])
+
+
+def _load_script(name):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_near_duplicates_iou_by_brute_force_and_a_copied_model_is_found():
+    from vfe.dataset import pack_grids
+
+    nd = _load_script("near_duplicates")
+    rng = np.random.default_rng(3)
+    grid = 8
+    bank = rng.random((37, grid, grid, grid)) < 0.3
+    query = rng.random((5, grid, grid, grid)) < 0.3
+    query[2] = bank[29]  # an exact copy
+    best, arg = nd.nearest(pack_grids(query), pack_grids(bank), grid, chunk=10)  # chunks cross the copy
+    q, b = query.reshape(5, -1), bank.reshape(37, -1)
+    ious = (q[:, None] & b[None]).sum(-1) / (q[:, None] | b[None]).sum(-1)
+    np.testing.assert_allclose(best, ious.max(1), rtol=1e-6)
+    np.testing.assert_array_equal(arg, ious.argmax(1))
+    assert best[2] == 1.0 and arg[2] == 29
+
+    ds = make_synthetic_dataset(n_classes=3, models_per_class=6, test_per_class=1, views=4)
+    res = nd.study(ds, {}, fraction=0.2, seed=0)
+    assert res["splits"]["val"]["models"] == 3 and res["splits"]["test"]["models"] == 3
+    for rep in res["splits"].values():
+        assert all(0.0 <= v <= 1.0 for v in rep["nn_iou"])
+        # boxes of one class differ by a voxel of jitter: the nearest training box is of the same class
+        assert rep["nn_full_shape_accuracy"] == 1.0

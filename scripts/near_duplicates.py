@@ -1,0 +1,170 @@
+"""How close each held-out object is to its nearest training object, and what that does to MLE accuracy.
+
+    python scripts/near_duplicates.py --data data/modelnet10_12v.npz \
+        --predictions val=vfe/checkpoints/modelnet10/val.json test=vfe/checkpoints/modelnet10/eval.json \
+        --out docs/results/near_duplicates.json
+
+ModelNet's train split holds near-copies of many of its models (the same CAD model re-uploaded, or
+re-scaled); a validation split carved from train by object can therefore keep a near-copy of a
+validation object on the train side, while a test object has none. If so, validation accuracy is
+optimistic in a way that no choice made on it can see. This script measures it:
+
+* every model's full shapes s^f (all V views, clean, untranslated) come from the dataset file;
+* for each validation model (``vfe.splits``, the training run's split) and each test model, its view-0
+  full shape is compared with every view of every *training* model (train split minus validation):
+  ``nn_iou`` is the largest voxel IoU, ``nn_class`` the class of that training model;
+* reported per query split: quantiles of ``nn_iou``, the share of objects above 0.7 / 0.8 / 0.9 / 0.95,
+  the 1-nearest-neighbour full-shape classification accuracy, and, where ``--predictions`` gives a
+  ``vfe.evaluate`` metrics file of that split, the MLE accuracy of its views binned by ``nn_iou``.
+
+The IoU is computed as a product of 0/1 matrices in float32 (torch.mm, exact for counts < 2^24), in
+chunks of training views so that memory stays under ~1 GB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vfe.dataset import VoxelDataset, unpack_grids
+from vfe.fileio import write_json
+from vfe.splits import VAL_FRACTION, VAL_SEED, split_indices
+
+BINS = (0.0, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0001)
+THRESHOLDS = (0.7, 0.8, 0.9, 0.95)
+
+
+def model_views(ds: VoxelDataset, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(models, rows): the sorted model ids among samples ``idx`` and, per model, the full-shape row
+    of each viewpoint 0..V-1 (M, V) int."""
+    idx = np.asarray(idx)
+    models = np.unique(ds.model_index[idx])
+    pos = {int(m): i for i, m in enumerate(models)}
+    rows = np.full((len(models), ds.views), -1, np.int64)
+    for s in idx:
+        rows[pos[int(ds.model_index[s])], int(ds.label_viewpoint[s])] = int(ds.full_index[s])
+    if (rows < 0).any():
+        missing = int((rows < 0).any(1).sum())
+        raise ValueError(f"{missing} models lack a sample for some viewpoint; the dataset is inconsistent")
+    return models, rows
+
+
+def nearest(query: np.ndarray, bank: np.ndarray, grid: int, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """For packed grids ``query`` (q, G³/8) and ``bank`` (b, G³/8): the best IoU of each query over the
+    bank, and the bank row that gives it."""
+    q = torch.from_numpy(unpack_grids(query, grid).reshape(len(query), -1).astype(np.float32))
+    q_n = q.sum(1, keepdim=True)
+    best = torch.full((len(query),), -1.0)
+    arg = torch.zeros(len(query), dtype=torch.long)
+    for start in range(0, len(bank), chunk):
+        b = torch.from_numpy(unpack_grids(bank[start:start + chunk], grid).reshape(-1, grid**3).astype(np.float32))
+        inter = q @ b.T
+        union = q_n + b.sum(1)[None, :] - inter
+        iou = inter / union.clamp_min(1.0)
+        v, a = iou.max(1)
+        better = v > best
+        best[better] = v[better]
+        arg[better] = a[better] + start
+    return best.numpy(), arg.numpy()
+
+
+def load_predictions(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """(sample indices, MLE predicted class) from a ``vfe.evaluate`` metrics.json / eval.json."""
+    with open(path) as fh:
+        d = json.load(fh)
+    try:
+        return np.asarray(d["predictions"]["sample"]), np.asarray(d["predictions"]["mle"])
+    except KeyError as err:
+        raise ValueError(f"{path}: no predictions.sample / predictions.mle (a vfe.evaluate metrics file "
+                         f"was expected)") from err
+
+
+def study(ds: VoxelDataset, predictions: dict[str, str], fraction: float, seed: int) -> dict:
+    train_models, train_rows = model_views(ds, split_indices(ds, "train", fraction, seed))
+    bank = ds.full_shape[train_rows.reshape(-1)]
+    bank_model = np.repeat(train_models, ds.views)
+    first = {}
+    for s in range(len(ds)):
+        first.setdefault(int(ds.model_index[s]), int(ds.label_class[s]))
+    out = {"train_models": int(len(train_models)), "bank_views": int(len(bank)), "splits": {}}
+    for split in ("val", "test"):
+        idx = split_indices(ds, split, fraction, seed)
+        models, rows = model_views(ds, idx)
+        t = time.time()
+        nn_iou, arg = nearest(ds.full_shape[rows[:, 0]], bank, ds.grid)
+        nn_model = bank_model[arg]
+        cls = np.array([first[int(m)] for m in models])
+        nn_cls = np.array([first[int(m)] for m in nn_model])
+        rep = {
+            "models": int(len(models)),
+            "seconds": round(time.time() - t, 1),
+            "nn_iou_quantiles": {str(p): round(float(np.quantile(nn_iou, p)), 3) for p in (0.1, 0.25, 0.5, 0.75, 0.9)},
+            "nn_iou_mean": round(float(nn_iou.mean()), 3),
+            "share_above": {str(th): round(float((nn_iou >= th).mean()), 3) for th in THRESHOLDS},
+            "nn_full_shape_accuracy": round(float((nn_cls == cls).mean()), 4),
+            "per_class_nn_iou_median": {ds.classes[c]: round(float(np.median(nn_iou[cls == c])), 3)
+                                        for c in np.unique(cls)},
+        }
+        if split in predictions:
+            sample, pred = load_predictions(predictions[split])
+            if not np.isin(sample, idx).all():
+                raise ValueError(f"{predictions[split]}: its samples are not all in the {split} split of "
+                                 f"this dataset (another file, or another val fraction/seed?)")
+            pos = {int(m): i for i, m in enumerate(models)}
+            view_nn = nn_iou[[pos[int(m)] for m in ds.model_index[sample]]]
+            correct = pred == ds.label_class[sample]
+            bins = []
+            for lo, hi in zip(BINS[:-1], BINS[1:]):
+                sel = (view_nn >= lo) & (view_nn < hi)
+                bins.append({"nn_iou": [lo, min(hi, 1.0)], "views": int(sel.sum()),
+                             "models": int(len(np.unique(ds.model_index[sample][sel]))),
+                             "mle_accuracy": round(float(correct[sel].mean()), 4) if sel.any() else None})
+            rep["mle_by_nn_iou"] = bins
+            rep["mle_accuracy"] = round(float(correct.mean()), 4)
+            for th in (0.8, 0.9):
+                sel = view_nn < th
+                rep[f"mle_accuracy_nn_below_{th}"] = round(float(correct[sel].mean()), 4) if sel.any() else None
+            rep["predictions"] = predictions[split]
+        rep["nn_iou"] = [round(float(v), 4) for v in nn_iou]
+        rep["model"] = [int(m) for m in models]
+        out["splits"][split] = rep
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, help="dataset file (python -m vfe.data build)")
+    ap.add_argument("--predictions", nargs="*", default=[], metavar="SPLIT=METRICS_JSON",
+                    help="vfe.evaluate metrics of the val or test split, for MLE accuracy by nn_iou")
+    ap.add_argument("--val-fraction", type=float, default=VAL_FRACTION)
+    ap.add_argument("--val-seed", type=int, default=VAL_SEED)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", help="write the JSON here (atomically) as well as to stdout")
+    args = ap.parse_args(argv)
+    preds = {}
+    for item in args.predictions:
+        split, sep, path = item.partition("=")
+        if not sep or split not in ("val", "test") or not Path(path).is_file():
+            ap.error(f"--predictions expects val=FILE or test=FILE with an existing file, got {item!r}")
+        preds[split] = path
+    torch.set_num_threads(args.threads)
+    ds = VoxelDataset.load(args.data)
+    res = {"data": args.data, "val_fraction": args.val_fraction, "val_seed": args.val_seed,
+           **study(ds, preds, args.val_fraction, args.val_seed)}
+    if args.out:
+        write_json(args.out, res)
+    brief = {k: ({s: {kk: vv for kk, vv in r.items() if kk not in ("nn_iou", "model")} for s, r in v.items()}
+                 if k == "splits" else v) for k, v in res.items()}
+    json.dump(brief, sys.stdout, indent=1)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
