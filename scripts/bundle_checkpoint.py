@@ -10,7 +10,10 @@ dataset's test split, with its PNGs beside it; ``--baseline NAME=CKPT`` adds sof
 ``--eval-only`` re-evaluates an already bundled checkpoint). ``--recon-threshold val`` first evaluates
 the checkpoint on the validation split (``val.json``) and stores the occupancy threshold of the best
 mean IoU there in the checkpoint (``meta["recon_threshold"]``, :func:`vfe.evaluate.choose_recon_threshold`),
-so that the test split is read once, at a threshold it did not choose.
+so that the test split is read once, at a threshold it did not choose. ``--refit-class-priors spread``
+first refits the class prior means with the encoder held fixed (:func:`vfe.priors.refit_class_priors`,
+on the run's train views; validation MLE before and after in ``meta["class_priors_refit"]``), so that
+the threshold choice and both evaluations see the priors that ship.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from vfe.checkpoint import load_checkpoint, save_checkpoint
+from vfe.checkpoint import load_checkpoint, load_model, save_checkpoint
 from vfe.evaluate import choose_recon_threshold, evaluate, parse_baselines, summary_line
 from vfe.fileio import atomic_write_text, write_json
 
@@ -44,7 +47,12 @@ def main():
                          "reconstruction IoU: 'val' = the best mean IoU on the run's validation split "
                          "(written to val.json), or a number in (0, 1). Default: a fresh bundle has none "
                          "(0.5); --eval-only keeps the bundled one")
+    ap.add_argument("--refit-class-priors", choices=("spread", "hinge"), default=None,
+                    help="refit the class prior means with the encoder fixed (vfe.priors): 'spread' holds only "
+                         "their mean distance at δ^c, so they are not pinned at the hinge; not with --eval-only")
     args = ap.parse_args()
+    if args.eval_only and args.refit_class_priors:
+        ap.error("--refit-class-priors changes the weights: bundle from --run, not with --eval-only")
     if not args.eval_only and not args.run:
         ap.error("--run is required (or --eval-only to re-evaluate a bundled checkpoint)")
     if args.recon_threshold not in (None, "val"):
@@ -65,6 +73,8 @@ def main():
         dest.mkdir(parents=True, exist_ok=True)
         keep = {k: state[k] for k in ("model", "model_config", "config", "epoch", "step", "meta", "metrics")
                 if k in state}
+        if args.refit_class_priors:
+            keep = refit_priors(run / args.which, keep, args.refit_class_priors, args.data)
         save_checkpoint(dest / "model.pt", keep)
         atomic_write_text(dest / "config.yaml", (run / "config.yaml").read_text())
         atomic_write_text(dest / "command.txt", "\n".join(args.command) + "\n")
@@ -88,6 +98,20 @@ def main():
     tmp.rename(dest / "eval")
     write_json(dest / "eval.json", {"summary": summary_line(result), **result})
     print(summary_line(result))
+
+
+def refit_priors(source: Path, state: dict, mode: str, data: str) -> dict:
+    """``state`` with its class prior means refitted by :func:`vfe.priors.refit_class_priors` on
+    ``data`` (the fit reads the checkpoint file ``source``), the report in ``meta["class_priors_refit"]``."""
+    from vfe.priors import refit_class_priors, set_prior_means
+
+    means, report = refit_class_priors(source, data, mode=mode)
+    model, _ = load_model(source)
+    report["residual"] = set_prior_means(model, "class", means)
+    b, a = report["before"]["val_mle_accuracy"], report["after"]["val_mle_accuracy"]
+    print(f"class priors refitted ({mode}): validation MLE {b:.4f} -> {a:.4f}, pairs within 0.1 of δ^c "
+          f"{report['before']['pairs_within_0.1_of_delta']} -> {report['after']['pairs_within_0.1_of_delta']}")
+    return {**state, "model": model.state_dict(), "meta": {**(state.get("meta") or {}), "class_priors_refit": report}}
 
 
 def set_recon_threshold(dest: Path, how: str, data: str) -> float:

@@ -36,31 +36,11 @@ from vfe.dataset import VoxelDataset
 from vfe.evaluate import plot_prior_distances, prior_distances
 from vfe.losses import LossConfig, prior_separation_loss, prior_spread_loss
 from vfe.model import gaussian_class_loglik
+from vfe.priors import fit_prior_means
 from vfe.protocol import centre_translation, test_samples
 from vfe.splits import VAL_FRACTION, VAL_SEED
 
 PAIRS = [("desk", "table"), ("night_stand", "dresser"), ("bed", "monitor")]
-
-
-def fit_priors(mu: np.ndarray, labels: np.ndarray, n_classes: int, init: np.ndarray, reg,
-               steps: int = 3000, lr: float = 0.02, kl_weight: float = 1.0) -> np.ndarray:
-    """argmin_m kl_weight·mean_s ½‖μ_s − m_{c(s)}‖² + reg(m), by Adam from ``init`` (the prior net taken
-    as free parameters): the class KL's μ-term is quadratic in m, so the mean over samples is
-    Σ_c (n_c / N)·½‖m_c − centroid_c‖² + a constant."""
-    missing = sorted(set(range(n_classes)) - set(np.unique(labels).tolist()))
-    if missing:
-        raise ValueError(f"classes {missing} have no views to fit their priors on")
-    cent = np.stack([mu[labels == c].mean(0) for c in range(n_classes)])
-    w = torch.tensor(np.bincount(labels, minlength=n_classes) / len(labels), dtype=torch.float64)
-    cent_t = torch.tensor(cent, dtype=torch.float64)
-    m = torch.tensor(init, dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.Adam([m], lr=lr)
-    for _ in range(steps):
-        opt.zero_grad()
-        loss = kl_weight * (w * 0.5 * (m - cent_t).pow(2).sum(1)).sum() + reg(m)
-        loss.backward()
-        opt.step()
-    return m.detach().numpy()
 
 
 def describe(means: np.ndarray, mu_val: np.ndarray, y_val: np.ndarray, classes: list[str], delta: float) -> dict:
@@ -122,11 +102,11 @@ def main():
     kw = {"kl_weight": loss_cfg.kl_weight}
     regs = {"hinge": lambda m: loss_cfg.rg_weight * prior_separation_loss(m, delta),
             "spread": lambda m: loss_cfg.rg_weight * prior_spread_loss(m, delta, floor)}
-    fits = {k: fit_priors(mu_tr, y_tr, C, learned, r, **kw) for k, r in regs.items()}
+    fits = {k: fit_prior_means(mu_tr, y_tr, C, learned, r, **kw) for k, r in regs.items()}
     own_mode = loss_cfg.rg_mode.get("class", "hinge")
     # the checkpoint's own class L^rg (the probe's check: it should land near the checkpoint's priors);
     # it is one of the two fits above unless --floor differs from the checkpoint's rg_floor
-    own = fits[own_mode] if own_mode == "hinge" or floor == loss_cfg.rg_floor else fit_priors(
+    own = fits[own_mode] if own_mode == "hinge" or floor == loss_cfg.rg_floor else fit_prior_means(
         mu_tr, y_tr, C, learned, lambda m: loss_cfg.rg_weight * prior_spread_loss(m, delta, loss_cfg.rg_floor), **kw)
     sets = {"checkpoint": learned, "own_regulariser": own, **fits,
             "centroids": np.stack([mu_tr[y_tr == c].mean(0) for c in range(C)])}
