@@ -10,7 +10,8 @@ validation object on the train side, while a test object has none. If so, valida
 optimistic in a way that no choice made on it can see. This script measures it:
 
 * every model's full shapes s^f (all V views, clean, untranslated) come from the dataset file;
-* for each validation model (``vfe.splits``, the training run's split) and each test model, its view-0
+* for each validation model (:mod:`vfe.splits` with ``--val-fraction`` / ``--val-seed``, whose defaults
+  are the training configs') and each test model, its view-0
   full shape is compared with every view of every *training* model (train split minus validation):
   ``nn_iou`` is the largest voxel IoU, ``nn_class`` the class of that training model;
 * reported per query split: quantiles of ``nn_iou``, the share of objects above 0.7 / 0.8 / 0.9 / 0.95,
@@ -147,6 +148,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", help="write the JSON here (atomically) as well as to stdout")
     args = ap.parse_args(argv)
+    if not 0.0 < args.val_fraction < 1.0:
+        ap.error(f"--val-fraction must lie in (0, 1), got {args.val_fraction}")
     preds = {}
     for item in args.predictions:
         split, sep, path = item.partition("=")

@@ -297,7 +297,7 @@ def _load_script(name):
     return mod
 
 
-def test_near_duplicates_iou_by_brute_force_and_a_copied_model_is_found():
+def test_near_duplicates_iou_by_brute_force_and_a_copied_model_is_found(tmp_path):
     from vfe.dataset import pack_grids
 
     nd = _load_script("near_duplicates")
@@ -317,6 +317,22 @@ def test_near_duplicates_iou_by_brute_force_and_a_copied_model_is_found():
     res = nd.study(ds, {}, fraction=0.2, seed=0)
     assert res["splits"]["val"]["models"] == 3 and res["splits"]["test"]["models"] == 3
     for rep in res["splits"].values():
-        assert all(0.0 <= v <= 1.0 for v in rep["nn_iou"])
         # boxes of one class differ by a voxel of jitter: the nearest training box is of the same class
         assert rep["nn_full_shape_accuracy"] == 1.0
+    # with a predictions file: the views are binned by their object's nn_iou, and every view is counted
+    val = res["splits"]["val"]
+    from vfe.splits import split_indices
+
+    idx = split_indices(ds, "val", 0.2, 0)
+    idx = idx[~ds.noisy[idx]]
+    pred = ds.label_class[idx].copy()
+    pred[:4] = (pred[:4] + 1) % 3  # 4 wrong views
+    pfile = tmp_path / "val_metrics.json"
+    pfile.write_text(json.dumps({"predictions": {"sample": idx.tolist(), "mle": pred.tolist()}}))
+    rep = nd.study(ds, {"val": str(pfile)}, fraction=0.2, seed=0)["splits"]["val"]
+    assert rep["nn_iou"] == val["nn_iou"]
+    assert sum(b["views"] for b in rep["mle_by_nn_iou"]) == len(idx)
+    assert rep["mle_accuracy"] == pytest.approx(1 - 4 / len(idx), abs=1e-4)
+    pfile.write_text(json.dumps({"predictions": {"sample": [int(ds.indices("test")[0])], "mle": [0]}}))
+    with pytest.raises(ValueError, match="not all in the val split"):
+        nd.study(ds, {"val": str(pfile)}, fraction=0.2, seed=0)

@@ -35,6 +35,19 @@ def test_set_prior_means_is_exact_and_touches_only_that_factor():
     assert changed == {"priors.nets.class.fc2.weight", "priors.nets.class.fc2.bias"}
     with pytest.raises(ValueError, match=r"must be \(5, 4\)"):
         set_prior_means(model, "class", np.zeros((4, 4)))
+    with pytest.raises(ValueError, match="factor must be one of"):
+        set_prior_means(model, "colour", target)
+
+
+def test_set_prior_means_refuses_what_the_net_cannot_give_and_changes_nothing():
+    model = _tiny_model()
+    net = model.priors.nets["class"]
+    net.fc1 = torch.nn.Linear(5, 2)  # 2 hidden units cannot give 5 arbitrary means
+    net.fc2 = torch.nn.Linear(2, 4)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    with pytest.raises(ValueError, match="2 hidden units for 5 labels"):
+        set_prior_means(model, "class", np.random.default_rng(2).normal(size=(5, 4)))
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
 
 
 def test_fit_prior_means_centroids_hinge_pins_spread_does_not():
@@ -53,6 +66,8 @@ def test_fit_prior_means_centroids_hinge_pins_spread_does_not():
     assert 2.9 < d_spread < 4.0         # free down to the floor 0.5·δ = 3
     with pytest.raises(ValueError, match=r"classes \[3\] have no views"):
         fit_prior_means(mu[labels < 3], labels[labels < 3], 4, init, lambda m: m.sum() * 0.0)
+    with pytest.raises(ValueError, match=r"labels must be integers in \[0, 4\)"):
+        fit_prior_means(mu, labels + 1, 4, init, lambda m: m.sum() * 0.0)
 
 
 def test_refit_class_priors_and_the_bundled_checkpoint_carries_them(tmp_path):
@@ -71,8 +86,17 @@ def test_refit_class_priors_and_the_bundled_checkpoint_carries_them(tmp_path):
     assert means.shape == (3, 4) and np.isfinite(means).all()
     assert report["mode"] == "spread" and report["delta_class"] == 3.0 and report["train_views"] == 20
     assert report["val_fraction"] == 0.25 and report["val_views"] == 3 * 1 * 4
-    for k in ("before", "after"):
-        assert 0.0 <= report[k]["val_mle_accuracy"] <= 1.0 and report[k]["pairs_within_0.1_of_delta"] <= 3
+    assert report["precision"] == "fp32" and report["data"] == str(data)
+    # "before" scores the checkpoint's own priors: the same as the encoder's MLE on those views
+    from vfe.api import load_encoder as _load
+    from vfe.dataset import VoxelDataset
+    from vfe.protocol import centre_translation, test_samples
+
+    ds = VoxelDataset.load(data)
+    va = test_samples(ds, "val", val_fraction=0.25, val_seed=0)
+    enc0 = _load(out / "last.pt", precision="fp32")
+    pred = enc0.classify(ds.single_views(va, translation=np.full(len(va), centre_translation(ds))))
+    assert report["before"]["val_mle_accuracy"] == pytest.approx(float((pred == ds.label_class[va]).mean()), abs=1e-4)
     # the bundler (its default of 6,000 train views: here all 36 clean ones) writes the means into the
     # prior net and records the report; the fit is deterministic
     means, report = refit_class_priors(out / "last.pt", str(data), mode="spread")
@@ -91,3 +115,8 @@ def test_refit_class_priors_and_the_bundled_checkpoint_carries_them(tmp_path):
     assert load_checkpoint(tmp_path / "bundled.pt")["meta"]["class_priors_refit"]["after"] == report["after"]
     with pytest.raises(ValueError, match="mode must be"):
         refit_class_priors(out / "last.pt", str(data), mode="centroids")
+    # a run that held nothing out (data.val: test) has no validation split to judge a refit on
+    state["config"]["data"]["val"] = "test"
+    save_checkpoint(tmp_path / "no_val.pt", state)
+    with pytest.raises(ValueError, match="data.val: test"):
+        refit_class_priors(tmp_path / "no_val.pt", str(data))

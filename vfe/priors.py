@@ -6,11 +6,13 @@ classes' posteriors sit closer than δ the pair comes to rest at δ, and the pri
 say which classes are alike (the paper's Fig. 5 finding). :func:`vfe.losses.prior_spread_loss` holds
 only the mean pairwise distance at δ. Trained with it from the start it cost validation accuracy
 (``docs/results/modelnet10_study.md``, "A prior regulariser that does not pin"); applied *after*
-training, with the encoder fixed, it moves only the ten prior means:
+training, with the encoder fixed, it moves only the C class prior means:
 
-* :func:`fit_prior_means` minimises the part of the training loss that depends on the class prior
+* :func:`fit_prior_means` minimises the terms of the training loss that depend on the class prior
   means, kl_weight · mean_s ½‖μ^{sc}_s − m_{c(s)}‖² (the class KL's μ-term, Σ^c = I) + the regulariser,
-  over the means as free parameters;
+  over the means as free parameters. The mean runs over clean, centred train views (training also
+  saw noisy and translated copies), so it is this objective on the views the protocol scores, not
+  the training loss exactly;
 * :func:`set_prior_means` makes the prior network output those means exactly, by the minimum-norm
   change of its last layer;
 * :func:`refit_class_priors` does both for a checkpoint and a dataset file, and scores the old and the
@@ -43,6 +45,9 @@ def fit_prior_means(mu: np.ndarray, labels: np.ndarray, n_classes: int, init: np
     labels = np.asarray(labels)
     if mu.ndim != 2 or labels.shape != (len(mu),):
         raise ValueError(f"mu must be (N, Z) and labels (N,), got shapes {mu.shape} and {labels.shape}")
+    if not np.issubdtype(labels.dtype, np.integer) or (len(labels) and (labels.min() < 0 or labels.max() >= n_classes)):
+        raise ValueError(f"labels must be integers in [0, {n_classes}), got dtype {labels.dtype} and range "
+                         f"[{labels.min() if len(labels) else None}, {labels.max() if len(labels) else None}]")
     init = np.asarray(init, dtype=np.float64)
     if init.shape != (n_classes, mu.shape[1]):
         raise ValueError(f"init must be ({n_classes}, {mu.shape[1]}), got {init.shape}")
@@ -70,6 +75,8 @@ def set_prior_means(model, factor: str, means) -> float:
     bias take the minimum-norm change Δ that solves [h, 1] Δ = means − current (least squares: L equations,
     H + 1 unknowns per output, exact when h has full row rank). Returns the largest absolute residual;
     raises ValueError above :data:`SET_TOLERANCE` (nothing is changed then)."""
+    if factor not in model.priors.nets:
+        raise ValueError(f"factor must be one of {list(model.priors.nets)}, got {factor!r}")
     net = model.priors.nets[factor]
     target = torch.as_tensor(np.asarray(means), dtype=torch.float64)
     current = net().double()
@@ -82,8 +89,9 @@ def set_prior_means(model, factor: str, means) -> float:
     new_b = net.fc2.bias.double() + delta[-1]
     residual = float((h @ new_w.t() + new_b - target).abs().max())
     if residual > SET_TOLERANCE:
-        raise ValueError(f"the {factor!r} prior network cannot give these means (residual {residual:.2e}; "
-                         f"its hidden codes are rank-deficient)")
+        why = (f"{a.shape[1] - 1} hidden units for {len(a)} labels" if a.shape[1] < len(a)
+               else "its hidden codes are rank-deficient")
+        raise ValueError(f"the {factor!r} prior network cannot give these means (residual {residual:.2e}; {why})")
     net.fc2.weight.copy_(new_w.to(net.fc2.weight.dtype))
     net.fc2.bias.copy_(new_b.to(net.fc2.bias.dtype))
     return residual
@@ -93,7 +101,9 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
                        floor: float | None = None, delta: float | None = None) -> tuple[np.ndarray, dict]:
     """Refit the class prior means of ``checkpoint`` on clean, centred train views of ``data`` (a
     dataset file or :class:`vfe.dataset.VoxelDataset`), the train/validation split of the checkpoint's
-    own training config. ``mode``: "spread" (:func:`vfe.losses.prior_spread_loss`, ``floor`` default the
+    own training config (a run trained with ``data.val: test`` held nothing out, so there is no
+    validation split to judge the refit on: ValueError). The encoder runs in fp32, so the fit does not
+    depend on the CPU's bf16 support. ``mode``: "spread" (:func:`vfe.losses.prior_spread_loss`, ``floor`` default the
     checkpoint's ``loss.rg_floor``) or "hinge" (the paper's L^rg); δ^c and the weights are the
     checkpoint's. Returns (means (C, Z_c), report): the report has the setting and, for the checkpoint's
     means and the new ones, the MLE accuracy on the validation split's clean views and the distances."""
@@ -110,13 +120,19 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
         raise ValueError(f"mode must be 'spread' or 'hinge', got {mode!r}")
     if not (isinstance(train_samples, int) and train_samples > 0):
         raise ValueError(f"train_samples must be a positive integer, got {train_samples!r}")
-    enc = load_encoder(checkpoint)
+    enc = load_encoder(checkpoint, precision="fp32")
     ds = data if isinstance(data, VoxelDataset) else VoxelDataset.load(data)
     if ds.classes != enc.classes:
         raise ValueError(f"checkpoint {checkpoint} has classes {enc.classes}, the data {ds.classes}")
     cfg = load_checkpoint(enc.source).get("config") or {}
     loss_cfg = LossConfig.from_dict(cfg.get("loss") or {})
     dcfg = cfg.get("data") or {}
+    if dcfg.get("val", "val") == "test":
+        raise ValueError(f"checkpoint {checkpoint} was trained with data.val: test (the whole train split, "
+                         f"nothing held out): there is no validation split to judge a refit of its priors on")
+    if (loss_cfg.free_bits or {}).get("class"):
+        raise ValueError(f"checkpoint {checkpoint} was trained with free bits on the class factor; the refit "
+                         f"objective (the full class KL's μ-term) would not be its training objective")
     split = {"val_fraction": float(dcfg.get("val_fraction", VAL_FRACTION)),
              "val_seed": int(dcfg.get("val_seed", VAL_SEED))}
     d_c = float(loss_cfg.delta["class"]) if delta is None else float(delta)
@@ -127,6 +143,10 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
     va = test_samples(ds, "val", **split)
     if len(va) == 0:
         raise ValueError(f"the data {data} has no validation views for the checkpoint's split {split}")
+    absent = sorted(set(range(len(ds.classes))) - set(np.unique(ds.label_class[tr]).tolist()))
+    if absent:
+        raise ValueError(f"the {len(tr)} sampled train views of {data} hold no view of class(es) "
+                         f"{[ds.classes[c] for c in absent]}; raise train_samples or check the file")
 
     def mu_of(idx):
         views = ds.single_views(idx, translation=np.full(len(idx), centre_translation(ds)))
@@ -151,7 +171,8 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
                 "pairs_within_0.1_of_delta": int((np.abs(d[iu] - d_c) < 0.1).sum()),
                 "distance_min_median_max": [round(float(x), 3) for x in (d[iu].min(), np.median(d[iu]), d[iu].max())]}
 
-    report = {"mode": mode, "delta_class": d_c, "floor": f if mode == "spread" else None,
+    report = {"checkpoint": str(enc.source), "data": None if isinstance(data, VoxelDataset) else str(data),
+              "precision": enc.precision, "mode": mode, "delta_class": d_c, "floor": f if mode == "spread" else None,
               "rg_weight": float(loss_cfg.rg_weight), "kl_weight": float(loss_cfg.kl_weight),
               "train_views": int(len(tr)), "val_views": int(len(va)), "seed": int(seed), **split,
               "before": score(old), "after": score(new)}
