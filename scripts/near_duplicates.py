@@ -132,9 +132,50 @@ def study(ds: VoxelDataset, predictions: dict[str, str], fraction: float, seed: 
                 sel = view_nn < th
                 rep[f"mle_accuracy_nn_below_{th}"] = round(float(correct[sel].mean()), 4) if sel.any() else None
             rep["predictions"] = predictions[split]
+            # per object: MLE accuracy over its views, for the comparison between the splits
+            objs, inv = np.unique(ds.model_index[sample], return_inverse=True)
+            acc = np.bincount(inv, weights=correct.astype(float)) / np.bincount(inv)
+            rep["_objects"] = {"accuracy": acc, "nn_iou": nn_iou[[pos[int(m)] for m in objs]]}
+        rep["_nn_hits"] = int((nn_cls == cls).sum())
         rep["nn_iou"] = [round(float(v), 4) for v in nn_iou]
         rep["model"] = [int(m) for m in models]
         out["splits"][split] = rep
+    out["val_minus_test"] = compare(out["splits"]["val"], out["splits"]["test"])
+    for rep in out["splits"].values():
+        rep.pop("_objects", None)
+        rep.pop("_nn_hits", None)
+    return out
+
+
+def compare(val: dict, test: dict, seed: int = 0) -> dict:
+    """Validation minus test: the 1-NN full-shape accuracy (Fisher's exact test on the object counts)
+    and, where both splits have predictions, the MLE accuracy over all objects and over those with
+    nn_iou < 0.5, each with a 95 % percentile bootstrap interval that resamples objects within each
+    split (the splits are independent samples; an object's views are not)."""
+    from scipy import stats
+
+    n_v, n_t = val["models"], test["models"]
+    table = [[val["_nn_hits"], n_v - val["_nn_hits"]], [test["_nn_hits"], n_t - test["_nn_hits"]]]
+    out = {"nn_full_shape_accuracy": {
+        "difference": round(val["_nn_hits"] / n_v - test["_nn_hits"] / n_t, 4),
+        "fisher_p": round(float(stats.fisher_exact(table).pvalue), 4)}}
+    if "_objects" in val and "_objects" in test:
+        for name, lim in (("mle_all_objects", 2.0), ("mle_objects_nn_below_0.5", 0.5)):
+            a = val["_objects"]["accuracy"][val["_objects"]["nn_iou"] < lim]
+            b = test["_objects"]["accuracy"][test["_objects"]["nn_iou"] < lim]
+            na = val["_objects"]["nn_iou"][val["_objects"]["nn_iou"] < lim]
+            nb = test["_objects"]["nn_iou"][test["_objects"]["nn_iou"] < lim]
+            rep = {"objects": [int(len(a)), int(len(b))],
+                   "mean_nn_iou": [round(float(na.mean()), 3) if len(na) else None,
+                                   round(float(nb.mean()), 3) if len(nb) else None]}
+            if len(a) >= 2 and len(b) >= 2:
+                res = stats.bootstrap((a, b), lambda x, y, axis=-1: x.mean(axis) - y.mean(axis), paired=False,
+                                      vectorized=True, n_resamples=5000, confidence_level=0.95,
+                                      method="percentile", random_state=seed)
+                rep.update(difference=round(float(a.mean() - b.mean()), 4),
+                           ci95=[round(float(res.confidence_interval.low), 4),
+                                 round(float(res.confidence_interval.high), 4)])
+            out[name] = rep
     return out
 
 
