@@ -239,8 +239,9 @@ def test_free_bits_floor_each_dimensions_batch_mean_kl():
 
 
 def test_prior_geometry_probe_fits_the_priors_the_loss_asks_for():
-    """scripts/prior_geometry.py: with no regulariser the fit lands on the class centroids of μ^{sc};
-    with the paper's hinge it keeps every pair at ≥ δ (held near δ where the centroids are closer)."""
+    """scripts/prior_geometry.py (its fit is vfe.priors.fit_prior_means): with no regulariser the fit
+    lands on the class centroids of μ^{sc}; with the paper's hinge it keeps every pair at ≥ δ (held
+    near δ where the centroids are closer)."""
     import importlib.util
     from pathlib import Path
 
@@ -253,9 +254,9 @@ def test_prior_geometry_probe_fits_the_priors_the_loss_asks_for():
     labels = np.repeat(np.arange(3), 200)
     mu = cent[labels] + rng.normal(0, 0.3, (600, 2))
     init = rng.normal(0, 1, (3, 2))
-    free = pg.fit_priors(mu, labels, 3, init, lambda m: m.sum() * 0.0, steps=1500, lr=0.05)
+    free = pg.fit_prior_means(mu, labels, 3, init, lambda m: m.sum() * 0.0, steps=1500, lr=0.05)
     np.testing.assert_allclose(free, np.stack([mu[labels == c].mean(0) for c in range(3)]), atol=1e-3)
-    hinged = pg.fit_priors(mu, labels, 3, init, lambda m: prior_separation_loss(m, 4.0), steps=1500, lr=0.05)
+    hinged = pg.fit_prior_means(mu, labels, 3, init, lambda m: prior_separation_loss(m, 4.0), steps=1500, lr=0.05)
     d = np.linalg.norm(hinged[:, None] - hinged[None], axis=-1)
     assert 3.5 < d[0, 1] < 4.0 and d[0, 2] > 7.0
     info = pg.describe(hinged, mu, labels, ["a", "b", "c"], 4.0)

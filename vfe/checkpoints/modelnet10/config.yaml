@@ -68,12 +68,12 @@ loss:
   free_bits:
     instance: 4.0
 train:
-  epochs: 10
-  batch_size: 32
-  lr: 0.001
+  epochs: 3
+  batch_size: 64
+  lr: 0.0003
   lr_schedule: cosine
   lr_min: 1.0e-05
-  init_from: null
+  init_from: vfe/checkpoints/modelnet10/model.pt
   betas:
   - 0.9
   - 0.999
@@ -86,10 +86,10 @@ train:
   device: cpu
   bf16: false
   channels_last: auto
-  num_threads: null
+  num_threads: 1
   log_every: 20
   progress: false
-  out_dir: resume/modelnet10_fbi4
+  out_dir: runs/vae/wr_rc002
 data:
   path: data/modelnet10_12v.npz
   val: val
