@@ -18,8 +18,9 @@ training, with the encoder fixed, it moves only the C class prior means:
 * :func:`refit_class_priors` does both for a checkpoint and a dataset file, and scores the old and the
   new means by MLE accuracy on the validation split (where the choice to keep them is made).
 
-The class log-likelihood log p_ψ(μ^{sC} | l^c) then uses the refitted means everywhere (MLE,
-retrieval, EM association); the encoder, decoder and the other factors' priors are unchanged.
+The class log-likelihood log p_ψ(μ^{sC} | l^c) then uses the refitted means everywhere (MLE, the
+EM association's class evidence); retrieval (L2 on μ^{sC}), the encoder, the decoder and the other
+factors' priors are unchanged.
 """
 
 from __future__ import annotations
