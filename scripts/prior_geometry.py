@@ -36,8 +36,7 @@ from vfe.dataset import VoxelDataset
 from vfe.evaluate import plot_prior_distances, prior_distances
 from vfe.losses import LossConfig, prior_separation_loss, prior_spread_loss
 from vfe.model import gaussian_class_loglik
-from vfe.priors import fit_prior_means
-from vfe.protocol import centre_translation, test_samples
+from vfe.priors import class_posteriors, fit_prior_means
 from vfe.splits import VAL_FRACTION, VAL_SEED
 
 PAIRS = [("desk", "table"), ("night_stand", "dresser"), ("bed", "monitor")]
@@ -81,22 +80,10 @@ def main():
     floor = loss_cfg.rg_floor if args.floor is None else args.floor
     split = {"val_fraction": float(data_cfg.get("val_fraction", VAL_FRACTION)),
              "val_seed": int(data_cfg.get("val_seed", VAL_SEED))}
-    rng = np.random.default_rng(args.seed)
-    tr = test_samples(ds, "train", **split)
-    tr = np.sort(rng.choice(tr, min(args.train_samples, len(tr)), replace=False))
-    va = test_samples(ds, "val", **split)
-    for name, idx in (("train", tr), ("validation", va)):
-        absent = sorted(set(range(len(ds.classes))) - set(np.unique(ds.label_class[idx]).tolist()))
-        if absent:
-            raise SystemExit(f"--data {args.data}: the {name} views hold no view of class(es) "
-                             f"{[ds.classes[c] for c in absent]}; raise --train-samples or check the file")
-
-    def mu_of(idx):
-        views = ds.single_views(idx, translation=np.full(len(idx), centre_translation(ds)))
-        return enc.encode(views).mu["class"].astype(np.float64)
-
-    mu_tr, y_tr = mu_of(tr), ds.label_class[tr].astype(np.int64)
-    mu_va, y_va = mu_of(va), ds.label_class[va].astype(np.int64)
+    try:
+        (tr, mu_tr, y_tr), (va, mu_va, y_va) = class_posteriors(enc, ds, split, args.train_samples, args.seed)
+    except ValueError as err:
+        raise SystemExit(f"--data {args.data}: {err}") from err
     C = len(ds.classes)
     learned = enc.prior_means("class").astype(np.float64)
     kw = {"kl_weight": loss_cfg.kl_weight}

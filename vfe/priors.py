@@ -98,6 +98,31 @@ def set_prior_means(model, factor: str, means) -> float:
     return residual
 
 
+def class_posteriors(enc, ds, split: dict, train_samples: int, seed: int = 0):
+    """μ^{sc} of clean, centred views: ((idx, μ, labels) of a seeded sample of ``train_samples`` train
+    views, (idx, μ, labels) of every validation view), for the split ``split`` ({val_fraction,
+    val_seed}) of :class:`vfe.dataset.VoxelDataset` ``ds``; ValueError naming the classes when either
+    side lacks one (nothing to fit or score a prior on)."""
+    from vfe.protocol import centre_translation, test_samples
+
+    rng = np.random.default_rng(seed)
+    tr = test_samples(ds, "train", **split)
+    tr = np.sort(rng.choice(tr, min(train_samples, len(tr)), replace=False))
+    va = test_samples(ds, "val", **split)
+    for name, idx in (("sampled train", tr), ("validation", va)):
+        absent = sorted(set(range(len(ds.classes))) - set(np.unique(ds.label_class[idx]).tolist()))
+        if absent:
+            raise ValueError(f"the {len(idx)} {name} views (split {split}) hold no view of class(es) "
+                             f"{[ds.classes[c] for c in absent]}; raise the train sample or check the data file")
+
+    def mu_of(idx):
+        views = ds.single_views(idx, translation=np.full(len(idx), centre_translation(ds)))
+        return enc.encode(views).mu["class"].astype(np.float64)
+
+    return ((tr, mu_of(tr), ds.label_class[tr].astype(np.int64)),
+            (va, mu_of(va), ds.label_class[va].astype(np.int64)))
+
+
 def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: int = 6000, seed: int = 0,
                        floor: float | None = None, delta: float | None = None) -> tuple[np.ndarray, dict]:
     """Refit the class prior means of ``checkpoint`` on clean, centred train views of ``data`` (a
@@ -114,7 +139,6 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
     from vfe.evaluate import prior_distances
     from vfe.losses import LossConfig, prior_separation_loss, prior_spread_loss
     from vfe.model import gaussian_class_loglik
-    from vfe.protocol import centre_translation, test_samples
     from vfe.splits import VAL_FRACTION, VAL_SEED
 
     if mode not in ("spread", "hinge"):
@@ -138,23 +162,7 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
              "val_seed": int(dcfg.get("val_seed", VAL_SEED))}
     d_c = float(loss_cfg.delta["class"]) if delta is None else float(delta)
     f = float(loss_cfg.rg_floor) if floor is None else float(floor)
-    rng = np.random.default_rng(seed)
-    tr = test_samples(ds, "train", **split)
-    tr = np.sort(rng.choice(tr, min(train_samples, len(tr)), replace=False))
-    va = test_samples(ds, "val", **split)
-    if len(va) == 0:
-        raise ValueError(f"the data {data} has no validation views for the checkpoint's split {split}")
-    absent = sorted(set(range(len(ds.classes))) - set(np.unique(ds.label_class[tr]).tolist()))
-    if absent:
-        raise ValueError(f"the {len(tr)} sampled train views of {data} hold no view of class(es) "
-                         f"{[ds.classes[c] for c in absent]}; raise train_samples or check the file")
-
-    def mu_of(idx):
-        views = ds.single_views(idx, translation=np.full(len(idx), centre_translation(ds)))
-        return enc.encode(views).mu["class"].astype(np.float64)
-
-    mu_tr, y_tr = mu_of(tr), ds.label_class[tr].astype(np.int64)
-    mu_va, y_va = mu_of(va), ds.label_class[va].astype(np.int64)
+    (tr, mu_tr, y_tr), (va, mu_va, y_va) = class_posteriors(enc, ds, split, train_samples, seed)
     old = enc.prior_means("class").astype(np.float64)
     if mode == "spread":
         def reg(m):
