@@ -45,11 +45,9 @@ def model_views(ds: VoxelDataset, idx: np.ndarray) -> tuple[np.ndarray, np.ndarr
     """(models, rows): the sorted model ids among samples ``idx`` and, per model, the full-shape row
     of each viewpoint 0..V-1 (M, V) int."""
     idx = np.asarray(idx)
-    models = np.unique(ds.model_index[idx])
-    pos = {int(m): i for i, m in enumerate(models)}
+    models, inv = np.unique(ds.model_index[idx], return_inverse=True)
     rows = np.full((len(models), ds.views), -1, np.int64)
-    for s in idx:
-        rows[pos[int(ds.model_index[s])], int(ds.label_viewpoint[s])] = int(ds.full_index[s])
+    rows[inv, ds.label_viewpoint[idx]] = ds.full_index[idx]  # noisy copies share their clean view's row
     if (rows < 0).any():
         missing = int((rows < 0).any(1).sum())
         raise ValueError(f"{missing} models lack a sample for some viewpoint; the dataset is inconsistent")
@@ -58,7 +56,8 @@ def model_views(ds: VoxelDataset, idx: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def nearest(query: np.ndarray, bank: np.ndarray, grid: int, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
     """For packed grids ``query`` (q, G³/8) and ``bank`` (b, G³/8): the best IoU of each query over the
-    bank, and the bank row that gives it."""
+    bank, and the bank row that gives it. (:func:`vfe.evaluate.iou` scores aligned pairs; this needs
+    every query × bank pair, so it counts intersections as one matrix product.)"""
     q = torch.from_numpy(unpack_grids(query, grid).reshape(len(query), -1).astype(np.float32))
     q_n = q.sum(1, keepdim=True)
     best = torch.full((len(query),), -1.0)
@@ -90,9 +89,8 @@ def study(ds: VoxelDataset, predictions: dict[str, str], fraction: float, seed: 
     train_models, train_rows = model_views(ds, split_indices(ds, "train", fraction, seed))
     bank = ds.full_shape[train_rows.reshape(-1)]
     bank_model = np.repeat(train_models, ds.views)
-    first = {}
-    for s in range(len(ds)):
-        first.setdefault(int(ds.model_index[s]), int(ds.label_class[s]))
+    class_of = np.full(int(ds.model_index.max()) + 1, -1, np.int64)  # model id -> class
+    class_of[ds.model_index] = ds.label_class
     out = {"train_models": int(len(train_models)), "bank_views": int(len(bank)), "splits": {}}
     for split in ("val", "test"):
         idx = split_indices(ds, split, fraction, seed)
@@ -100,8 +98,7 @@ def study(ds: VoxelDataset, predictions: dict[str, str], fraction: float, seed: 
         t = time.time()
         nn_iou, arg = nearest(ds.full_shape[rows[:, 0]], bank, ds.grid)
         nn_model = bank_model[arg]
-        cls = np.array([first[int(m)] for m in models])
-        nn_cls = np.array([first[int(m)] for m in nn_model])
+        cls, nn_cls = class_of[models], class_of[nn_model]
         rep = {
             "models": int(len(models)),
             "seconds": round(time.time() - t, 1),

@@ -28,15 +28,13 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from vfe.api import load_encoder
 from vfe.checkpoint import load_checkpoint
 from vfe.dataset import VoxelDataset
 from vfe.evaluate import plot_prior_distances, prior_distances
 from vfe.losses import LossConfig, prior_separation_loss, prior_spread_loss
-from vfe.model import gaussian_class_loglik
-from vfe.priors import class_posteriors, fit_prior_means
+from vfe.priors import class_posteriors, fit_prior_means, score_prior_means
 from vfe.splits import VAL_FRACTION, VAL_SEED
 
 PAIRS = [("desk", "table"), ("night_stand", "dresser"), ("bed", "monitor")]
@@ -45,12 +43,8 @@ PAIRS = [("desk", "table"), ("night_stand", "dresser"), ("bed", "monitor")]
 def describe(means: np.ndarray, mu_val: np.ndarray, y_val: np.ndarray, classes: list[str], delta: float) -> dict:
     d = np.asarray(prior_distances(means)["euclidean"])
     iu = np.triu_indices(len(classes), 1)
-    ll = gaussian_class_loglik(torch.from_numpy(mu_val), torch.from_numpy(means)).numpy()
     idx = {c: i for i, c in enumerate(classes)}
-    return {"val_mle_accuracy": float((ll.argmax(1) == y_val).mean()),
-            "pairs_within_0.1_of_delta": int((np.abs(d[iu] - delta) < 0.1).sum()),
-            "pairs": int(len(iu[0])),
-            "distance_min_median_max": [float(d[iu].min()), float(np.median(d[iu])), float(d[iu].max())],
+    return {**score_prior_means(means, mu_val, y_val, delta), "pairs": int(len(iu[0])),
             "named_pairs": {f"{a}-{b}": float(d[idx[a], idx[b]]) for a, b in PAIRS if a in idx and b in idx},
             "closest_pairs": [f"{classes[i]}-{classes[j]} {d[i, j]:.2f}"
                               for i, j in sorted(zip(*iu), key=lambda p: d[p])[:5]],

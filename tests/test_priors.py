@@ -88,13 +88,12 @@ def test_refit_class_priors_and_the_bundled_checkpoint_carries_them(tmp_path):
     assert report["val_fraction"] == 0.25 and report["val_views"] == 3 * 1 * 4
     assert report["precision"] == "fp32" and report["data"] == str(data)
     # "before" scores the checkpoint's own priors: the same as the encoder's MLE on those views
-    from vfe.api import load_encoder as _load
     from vfe.dataset import VoxelDataset
     from vfe.protocol import centre_translation, test_samples
 
     ds = VoxelDataset.load(data)
     va = test_samples(ds, "val", val_fraction=0.25, val_seed=0)
-    enc0 = _load(out / "last.pt", precision="fp32")
+    enc0 = load_encoder(out / "last.pt", precision="fp32")
     pred = enc0.classify(ds.single_views(va, translation=np.full(len(va), centre_translation(ds))))
     assert report["before"]["val_mle_accuracy"] == pytest.approx(float((pred == ds.label_class[va]).mean()), abs=1e-4)
     # the bundler (its default of 6,000 train views: here all 36 clean ones) writes the means into the

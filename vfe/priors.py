@@ -98,6 +98,22 @@ def set_prior_means(model, factor: str, means) -> float:
     return residual
 
 
+def score_prior_means(means: np.ndarray, mu_val: np.ndarray, y_val: np.ndarray, delta: float) -> dict:
+    """How class prior means (C, Z) do: MLE accuracy of the validation posteriors ``mu_val`` (N, Z) with
+    labels ``y_val``, the number of class pairs within 0.1 of ``delta`` (pinned at the hinge) and the
+    min / median / max pair distance."""
+    from vfe.evaluate import prior_distances
+    from vfe.model import gaussian_class_loglik
+
+    ll = gaussian_class_loglik(torch.from_numpy(np.asarray(mu_val, np.float64)),
+                               torch.from_numpy(np.asarray(means, np.float64))).numpy()
+    d = np.asarray(prior_distances(means)["euclidean"])
+    iu = np.triu_indices(len(means), 1)
+    return {"val_mle_accuracy": round(float((ll.argmax(1) == y_val).mean()), 5),
+            "pairs_within_0.1_of_delta": int((np.abs(d[iu] - delta) < 0.1).sum()),
+            "distance_min_median_max": [round(float(x), 3) for x in (d[iu].min(), np.median(d[iu]), d[iu].max())]}
+
+
 def class_posteriors(enc, ds, split: dict, train_samples: int, seed: int = 0):
     """μ^{sc} of clean, centred views: ((idx, μ, labels) of a seeded sample of ``train_samples`` train
     views, (idx, μ, labels) of every validation view), for the split ``split`` ({val_fraction,
@@ -136,9 +152,7 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
     from vfe.api import load_encoder
     from vfe.checkpoint import load_checkpoint
     from vfe.dataset import VoxelDataset
-    from vfe.evaluate import prior_distances
     from vfe.losses import LossConfig, prior_separation_loss, prior_spread_loss
-    from vfe.model import gaussian_class_loglik
     from vfe.splits import VAL_FRACTION, VAL_SEED
 
     if mode not in ("spread", "hinge"):
@@ -172,17 +186,10 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
             return loss_cfg.rg_weight * prior_separation_loss(m, d_c)
     new = fit_prior_means(mu_tr, y_tr, len(ds.classes), old, reg, kl_weight=loss_cfg.kl_weight)
 
-    def score(means):
-        ll = gaussian_class_loglik(torch.from_numpy(mu_va), torch.from_numpy(means)).numpy()
-        d = np.asarray(prior_distances(means)["euclidean"])
-        iu = np.triu_indices(len(means), 1)
-        return {"val_mle_accuracy": round(float((ll.argmax(1) == y_va).mean()), 5),
-                "pairs_within_0.1_of_delta": int((np.abs(d[iu] - d_c) < 0.1).sum()),
-                "distance_min_median_max": [round(float(x), 3) for x in (d[iu].min(), np.median(d[iu]), d[iu].max())]}
-
     report = {"checkpoint": str(enc.source), "data": None if isinstance(data, VoxelDataset) else str(data),
               "precision": enc.precision, "mode": mode, "delta_class": d_c, "floor": f if mode == "spread" else None,
               "rg_weight": float(loss_cfg.rg_weight), "kl_weight": float(loss_cfg.kl_weight),
               "train_views": int(len(tr)), "val_views": int(len(va)), "seed": int(seed), **split,
-              "before": score(old), "after": score(new)}
+              "before": score_prior_means(old, mu_va, y_va, d_c),
+              "after": score_prior_means(new, mu_va, y_va, d_c)}
     return new, report
