@@ -117,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--deterministic", dest="deterministic", action="store_true", help="argmax actions")
     ap.add_argument("--add-results", action="append", default=[], metavar="FILE",
                     help="results.json of an earlier run on the same episodes: its agents join the report")
+    ap.add_argument("--suffix", default="", metavar="TEXT",
+                    help="appended to the name of every agent this run plays (e.g. '+size'), so that its rows can "
+                         "be merged with an earlier file's rows of the same agents in another env")
     ap.add_argument("--video", default=None, help="record the first episode of the first agent here")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
@@ -179,6 +182,9 @@ def _main(args) -> None:
                   file=sys.stderr)
     for b in args.baseline:
         agents[b] = make_agent(b, args.seed)
+    if args.suffix:
+        agents = {f"{n}{args.suffix}": a for n, a in agents.items()}
+        agent_kwargs = {f"{n}{args.suffix}": kw for n, kw in agent_kwargs.items()}
     meta = {"task": args.task, "split": kwargs["split"], "seed": args.seed, "episodes": args.episodes,
             "features": kwargs.get("features", "vfe"), "env": kwargs, "policies": args.policy,
             "baselines": args.baseline, "deterministic": deterministic, "agent_env": agent_kwargs}

@@ -545,6 +545,11 @@ def test_evaluate_add_results_merges_earlier_runs_on_the_same_episodes(tmp_path,
     with pytest.raises(SystemExit, match="'random' is already in the report"):
         evaluate.main(["--baseline", "random", *common, "--add-results", str(a / "results.json"),
                        "--out", str(tmp_path / "x")])
+    # --suffix: the same agent in another env joins under its own name, paired with the first
+    evaluate.main(["--baseline", "random", *common, "--env", "step_penalty=0.02", "--suffix", "+pen",
+                   "--add-results", str(a / "results.json"), "--out", str(tmp_path / "s")])
+    rep = json.loads((tmp_path / "s" / "results.json").read_text())
+    assert list(rep["results"]) == ["random+pen", "random"] and "random+pen - random" in rep["paired"]
     bad = json.loads((a / "results.json").read_text())
     bad["results"]["random"]["episodes"][1]["geodesic_start_distance"] += 1.0
     (tmp_path / "bad.json").write_text(json.dumps(bad))

@@ -145,12 +145,34 @@ class GridFrame:
 @dataclass(frozen=True)
 class SingleView:
     """A single-view grid s° (G, G, G) bool, its frame, the number of points it came from and their
-    centroid (3,) in the camera pose's world frame (the detection position s^p uses it)."""
+    centroid (3,) in the camera pose's world frame (the detection position s^p uses it), and the
+    visible points' metric size (:func:`visible_size`: height above z = 0, horizontal span; metres),
+    which the grid's scale-normalised frame leaves out."""
 
     grid: np.ndarray
     frame: GridFrame
     n_points: int
     centroid: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    size: tuple[float, float] = (0.0, 0.0)
+
+
+#: directions over which :func:`visible_size` measures the horizontal span (every 15°)
+_SPAN_DIRECTIONS = np.stack([np.cos(np.arange(12) * np.pi / 12), np.sin(np.arange(12) * np.pi / 12)], axis=1)
+
+
+def visible_size(points: np.ndarray) -> tuple[float, float]:
+    """(height, span) in metres of (n, 3) points in a gravity-aligned frame whose z = 0 is the floor:
+    the highest point's z, and the largest extent of the points' horizontal projection over 12
+    directions (the footprint's diameter as far as it is visible, within 1 - cos 7.5° ≈ 0.9 %).
+
+    A single view's grid is scaled by its own extent (:func:`frame_from_points`), so the encoder never
+    sees how large an object is; these two numbers carry it (``vfe_env``'s size likelihood uses them).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise ValueError(f"visible_size: points must be a non-empty (n, 3) array, got shape {pts.shape}")
+    proj = pts[:, :2] @ _SPAN_DIRECTIONS.T
+    return float(max(pts[:, 2].max(), 0.0)), float((proj.max(axis=0) - proj.min(axis=0)).max())
 
 
 def occupancy(coords: np.ndarray, grid: int) -> np.ndarray:
@@ -278,11 +300,12 @@ def single_view(depth: np.ndarray, mask: np.ndarray, camera: Camera, world_from_
     pose = np.asarray(world_from_camera, dtype=np.float64)
     frame = frame_from_points(pts, pose[:3, 3], grid=grid, pad=pad, scale=scale)
     centroid = tuple(float(v) for v in pts.mean(axis=0))
+    size = visible_size(pts)
     factor = subpixel_factor(pts, camera, pose, frame.voxel_size, max_pixel_spacing)
     if factor > 1:
         pts = backproject_subpixel(depth, camera, pose, mask, factor=factor)
     return SingleView(grid=occupancy(frame.world_to_grid(pts), grid), frame=frame, n_points=n_points,
-                      centroid=centroid)
+                      centroid=centroid, size=size)
 
 
 def pixel_spacing(points: np.ndarray, camera: Camera, world_from_camera: np.ndarray, voxel_size: float) -> float:

@@ -162,6 +162,12 @@ class EnvConfig:
     min_pixels: int = 60
     semantic_views: str = "complete"  # "complete": class evidence only from whole, unoccluded views; "all"
     loglik_clip: float = 30.0
+    # a class-conditional size likelihood p(size | c) (vfe.size_prior): a bundled name ("procedural")
+    # or a JSON path; with features="vfe" each complete view's log p(visible size | c) is added to the
+    # encoder's class log-likelihood (its grid is scale-normalised: it never sees size). None = off
+    # (every result before session 17); ignored by "oracle" and "geometry"; refused with modelnet_root
+    # (meshes there are scaled to one nominal size per class: size would leak the label)
+    size_likelihood: str | None = None
     placement_clearance: float = 0.45
     # "best_effort" (default): n_objects is a maximum: an object that does not fit in 50 tries is left
     # out (info["n_objects_placed"] counts those placed; a warning says so once per env). The rule
@@ -201,6 +207,15 @@ class EnvConfig:
             raise ValueError(f"split must be 'train' or 'eval', got {self.split!r}")
         if self.semantic_views not in ("complete", "all"):
             raise ValueError(f"semantic_views must be 'complete' or 'all', got {self.semantic_views!r}")
+        if self.size_likelihood is not None and not (isinstance(self.size_likelihood, str) and self.size_likelihood):
+            raise ValueError("size_likelihood must be None, a bundled name ('procedural') or a JSON path, got "
+                             f"{self.size_likelihood!r}")
+        if self.size_likelihood is not None and self.modelnet_root is not None:
+            # vfe.catalogue.to_object_frame scales every ModelNet mesh to its class's nominal size, so a
+            # view's size would all but name its class: a label leak, not perception
+            raise ValueError("size_likelihood needs procedural objects (modelnet_root=None): ModelNet meshes are "
+                             "scaled to one nominal size per class (vfe.catalogue.NOMINAL_SIZE), so their size "
+                             "would give the class away")
         if self.placement not in PLACEMENTS:
             raise ValueError(f"placement must be one of {PLACEMENTS}, got {self.placement!r}")
         if self.mesh_check not in MESH_CHECKS:
@@ -421,7 +436,8 @@ class VFEObjectSearchEnv(gym.Env):
         self.camera = cfg.robot.camera
         self.perception = Perception(self.encoder, self.camera, features=cfg.features,
                                      min_pixels=cfg.min_pixels, n_classes=self.n_classes,
-                                     semantic_views=cfg.semantic_views)
+                                     semantic_views=cfg.semantic_views,
+                                     size_likelihood=self._size_likelihood())
         mapper_cfg = replace(cfg.mapper, use_semantics=cfg.features != "geometry",
                              sensor_range=cfg.mapper.sensor_range or cfg.robot.depth_max,
                              sensor_fov=cfg.mapper.sensor_fov or math.radians(self.camera.fov_x))
@@ -778,6 +794,19 @@ class VFEObjectSearchEnv(gym.Env):
         if self.occupancy is not None:  # the map memory, from what the agent could know: depth, pose estimate
             self.occupancy.update(self._occ, self._depth_obs, np.asarray(self.mapper.pose, float), blocked)
             self.timings["map"] = time.perf_counter() - t3
+
+    def _size_likelihood(self):
+        """The loaded ``size_likelihood`` for the vfe features (None when off or unused)."""
+        cfg = self.cfg
+        if cfg.size_likelihood is None or cfg.features != "vfe":
+            return None
+        from vfe.size_prior import load_size_likelihood
+
+        model = load_size_likelihood(cfg.size_likelihood)
+        if tuple(model.classes) != tuple(self.classes):
+            raise ValueError(f"size_likelihood {cfg.size_likelihood!r} knows classes {model.classes}, the env "
+                             f"uses {tuple(self.classes)}")
+        return model
 
     def _depth_small(self) -> np.ndarray:
         """(h, w) depth / depth_max of the camera image, nearest-pixel downsampled to depth_obs_size."""

@@ -32,6 +32,7 @@ class ObjectView:
     grid: np.ndarray  # (G, G, G) bool
     position: np.ndarray  # (2,) centroid of the visible points in the robot frame (x fwd, y left)
     n_pixels: int
+    size: tuple[float, float] = (0.0, 0.0)  # visible (height, horizontal span) in metres (vfe.voxel.visible_size)
     truncated: bool = False  # the object touches the image border (only part of it is in view)
     occluded: bool = False  # a nearer object hides part of it
 
@@ -76,11 +77,16 @@ class Perception:
             not cut by the image border, not hidden behind a nearer object — because the VAE was
             trained on whole-object views; other views become geometry-only detections. "all" gives
             every view class evidence.
+        size_likelihood: a :class:`vfe.size_prior.SizeLikelihood` over the encoder's classes, or None.
+            With ``features="vfe"`` its log p(size | c) of each view's visible size is added to the
+            encoder's class log-likelihood (the grid's frame is scale-normalised, so the encoder never
+            sees size); ignored by "oracle" (already exact) and "geometry" (no class evidence).
     """
 
     def __init__(self, encoder, camera, features: str = "vfe", min_pixels: int = 60,
                  position_sigma: float = 0.15, position_sigma_per_m: float = 0.05,
-                 oracle_margin: float = 20.0, n_classes: int | None = None, semantic_views: str = "complete"):
+                 oracle_margin: float = 20.0, n_classes: int | None = None, semantic_views: str = "complete",
+                 size_likelihood=None):
         if features not in FEATURE_MODES:
             raise ValueError(f"features must be one of {FEATURE_MODES}, got {features!r}")
         if features != "geometry" and encoder is None:
@@ -102,6 +108,11 @@ class Perception:
         self.feature_dim = 0 if encoder is None else encoder.cfg.latent_sizes["class"]
         if encoder is not None and features == "oracle":
             self._prior_means = encoder.prior_means("class")
+        if size_likelihood is not None and encoder is not None and \
+                tuple(size_likelihood.classes) != tuple(encoder.classes):
+            raise ValueError(f"size_likelihood knows classes {size_likelihood.classes}, the encoder "
+                             f"{tuple(encoder.classes)}")
+        self.size_likelihood = size_likelihood
         self.timings = {"voxelize": 0.0, "encode": 0.0}
         self.last_views: list[ObjectView] = []  # the last frame's views and class log-likelihoods,
         self.last_loglik: np.ndarray | None = None  # kept for evaluation (benchmarks/bench_env_consistency.py)
@@ -128,7 +139,7 @@ class Perception:
                 cols.max() == mask.shape[1] - 1
             hiders = (wanted | occluders) - {body}
             out.append(ObjectView(body=body, grid=sv.grid, position=np.asarray(sv.centroid[:2]), n_pixels=sv.n_points,
-                                  truncated=bool(border), occluded=_occluded(depth, seg, mask, hiders)))
+                                  size=sv.size, truncated=bool(border), occluded=_occluded(depth, seg, mask, hiders)))
         return out
 
     def detect(self, depth, seg, cam_pose_robot, bodies: list[int], true_class: dict[int, int],
@@ -146,6 +157,8 @@ class Perception:
             enc = self.encoder.encode(np.stack([views[k].grid for k in sem]))
             feats = enc.mu_class
             loglik = self.encoder.class_log_likelihood(enc)
+            if self.size_likelihood is not None:
+                loglik = loglik + self.size_likelihood.log_likelihood(np.array([views[k].size for k in sem]))
         elif sem and self.features == "oracle":
             cls = np.array([true_class[views[k].body] for k in sem])
             loglik = np.full((len(sem), self.n_classes), -self.oracle_margin)

@@ -1,0 +1,144 @@
+"""Fit the class-conditional size likelihood p(size | c) (vfe.size_prior) on the env's training split.
+
+    python scripts/fit_size_likelihood.py --task multiroom --episodes 120 --workers 2 \
+        --out vfe/size_models/procedural.json
+
+The frontier baseline (agents/frontier.py) plays ``--episodes`` episodes of ``--task`` on the
+**train** split (object instances disjoint from the eval split's; seeds ``--seed``, ``--seed`` + 1, …),
+and every complete view the env gives class evidence for (``semantic_views="complete"``: not cut by the
+image border, not occluded) yields its visible size (:func:`vfe.voxel.visible_size`: height above the
+floor, horizontal span) and the true class of its body. A Gaussian in log size per class is fitted
+on them (:meth:`vfe.size_prior.SizeLikelihood.fit`) and written atomically as JSON with its
+provenance. The views follow the frontier agent's viewpoints, the ones an object-search agent sees.
+
+``--eval-episodes N`` also plays N eval-split episodes (seeds ``--eval-seed`` + i) and reports the
+per-view class accuracy of the encoder alone, the size likelihood alone and both (the env's
+``size_likelihood`` rule) on them: a held-out check, not used by the fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+
+import numpy as np
+
+
+def _views(job: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sizes (n, 2), true classes (n,), encoder class log-likelihoods (n, C)) of a chunk of episodes."""
+    task, split, seeds, overrides = job
+    import gymnasium as gym
+
+    import vfe_env  # noqa: F401  (registers the env)
+    from agents.frontier import FrontierAgent
+    from vfe_env.tasks import load_task
+
+    kw = {**load_task(task), **overrides, "split": split, "size_likelihood": None}
+    env = gym.make("VFEObjectSearch-v0", **kw)
+    u = env.unwrapped
+    if u.cfg.features != "vfe":
+        raise SystemExit(f"fit_size_likelihood.py: the task must use features='vfe', got {u.cfg.features!r}")
+    agent = FrontierAgent(robot=kw.get("robot"))
+    sizes, labels, logliks = [], [], []
+    for seed in seeds:
+        obs, _ = env.reset(seed=int(seed))
+        agent.reset(seed=int(seed))
+        cls = {o.body: o.class_id for o in u.room.objects}
+        start, done = True, False
+        while not done:
+            action, _ = agent.predict(obs, episode_start=np.array([start]), deterministic=True)
+            start = False
+            obs, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+            per = u.perception
+            if per.last_loglik is None:
+                continue
+            for view, ll in zip(per.last_views, per.last_loglik):
+                if view.body in cls:
+                    sizes.append(view.size)
+                    labels.append(cls[view.body])
+                    logliks.append(ll)
+    env.close()
+    c = len(u.classes)
+    return (np.array(sizes, np.float64).reshape(-1, 2), np.array(labels, np.int64),
+            np.array(logliks, np.float64).reshape(-1, c))
+
+
+def collect(task: str, split: str, seed: int, episodes: int, workers: int, overrides: dict):
+    """Views of ``episodes`` seeded episodes, split over ``workers`` processes (spawned)."""
+    seeds = np.arange(seed, seed + episodes)
+    chunks = [list(c) for c in np.array_split(seeds, max(1, min(workers, episodes))) if len(c)]
+    jobs = [(task, split, c, overrides) for c in chunks]
+    if len(jobs) == 1:
+        parts = [_views(jobs[0])]
+    else:
+        with mp.get_context("spawn").Pool(len(jobs)) as pool:
+            parts = pool.map(_views, jobs)
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    ap.add_argument("--task", default="multiroom", help="a task of configs/tasks (default: multiroom)")
+    ap.add_argument("--episodes", type=int, default=120, help="train-split episodes to fit on")
+    ap.add_argument("--seed", type=int, default=300000, help="first train-split episode seed")
+    ap.add_argument("--eval-episodes", type=int, default=0, help="eval-split episodes for the held-out check")
+    ap.add_argument("--eval-seed", type=int, default=310000, help="first eval-split episode seed of the check")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--outlier", type=float, default=0.05, help="ε, the outlier weight (vfe.size_prior)")
+    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="env overrides, e.g. modelnet_root=PATH checkpoint=modelnet10")
+    ap.add_argument("--out", required=True, help="the JSON file to write")
+    args = ap.parse_args(argv)
+    if args.episodes < 1 or args.eval_episodes < 0 or args.workers < 1:
+        ap.error("--episodes and --workers must be >= 1, --eval-episodes >= 0")
+    from agents.evaluate import parse_env_overrides
+    from vfe.size_prior import SizeLikelihood
+    from vfe_env.tasks import load_task
+
+    try:
+        load_task(args.task)
+        overrides = parse_env_overrides(args.env)
+    except ValueError as err:
+        ap.error(str(err))
+    if overrides.get("modelnet_root") is not None:
+        ap.error("--env modelnet_root: ModelNet meshes are scaled to one nominal size per class "
+                 "(vfe.catalogue.NOMINAL_SIZE), so a size likelihood fitted on them would give the class away; "
+                 "the env refuses size_likelihood with modelnet_root for the same reason")
+    t0 = time.time()
+    sizes, labels, logliks = collect(args.task, "train", args.seed, args.episodes, args.workers, overrides)
+    from vfe_env.env import EnvConfig
+
+    classes = tuple(overrides.get("classes", EnvConfig().classes))
+    meta = {"task": args.task, "split": "train", "episodes": args.episodes, "seed": args.seed,
+            "env_overrides": overrides, "views": int(len(labels)), "agent": "frontier",
+            "command": "python scripts/fit_size_likelihood.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+    try:
+        model = SizeLikelihood.fit(sizes, labels, classes, outlier=args.outlier, meta=meta)
+    except ValueError as err:
+        sys.exit(f"fit_size_likelihood.py: {err}")
+    print(f"{len(labels)} train-split views from {args.episodes} episodes in {time.time() - t0:.0f} s")
+    for k, name in enumerate(classes):
+        h, w = np.exp(model.mean[k])
+        sh, sw = np.sqrt(np.diag(model.cov[k]))
+        print(f"  {name:12s} {model.counts[k]:5d} views  height {h:.2f} m (log sd {sh:.2f})  "
+              f"span {w:.2f} m (log sd {sw:.2f})")
+    if args.eval_episodes:
+        s, y, ll = collect(args.task, "eval", args.eval_seed, args.eval_episodes, args.workers, overrides)
+        sl = model.log_likelihood(s)
+        acc = {"encoder": float((ll.argmax(1) == y).mean()), "size": float((sl.argmax(1) == y).mean()),
+               "encoder+size": float(((ll + sl).argmax(1) == y).mean())}
+        model.meta["eval_check"] = {"episodes": args.eval_episodes, "seed": args.eval_seed, "views": int(len(y)),
+                                    "per_view_accuracy": acc}
+        print(f"eval split, {len(y)} views of {args.eval_episodes} episodes: per-view accuracy "
+              + ", ".join(f"{k} {v:.3f}" for k, v in acc.items()))
+    model.save(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
