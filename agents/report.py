@@ -40,6 +40,28 @@ def paired_table(paired: dict) -> str:
     return "\n".join(rows) + "\n"
 
 
+def failure_counts(results: dict, meta: dict) -> dict:
+    """{agent: {"time_outs": n, "wrong_stops": n}}: failed episodes that ran out of steps (length =
+    the env's ``max_steps``) and those that ended earlier, i.e. by a STOP farther than the success
+    distance from every target object (STOP is the only way an episode ends before its budget)."""
+    from vfe_env import EnvConfig
+
+    out = {}
+    for name, r in results.items():
+        env = (meta.get("agent_env") or {}).get(name) or meta.get("env") or {}
+        max_steps = int(env.get("max_steps", EnvConfig.max_steps))
+        failed = [e for e in r.get("episodes", []) if not e["success"]]
+        timeouts = sum(1 for e in failed if e["episode_length"] >= max_steps)
+        out[name] = {"time_outs": timeouts, "wrong_stops": len(failed) - timeouts}
+    return out
+
+
+def failure_table(failures: dict) -> str:
+    rows = ["| agent | time-outs | wrong STOPs |", "|---|---|---|"]
+    rows += [f"| {name} | {f['time_outs']} | {f['wrong_stops']} |" for name, f in failures.items()]
+    return "\n".join(rows) + "\n"
+
+
 def write_report(results: dict, out: str | os.PathLike, meta: dict, paired: dict | None = None) -> tuple[Path, Path]:
     """results.json and results.md in ``out``; ``paired`` defaults to :func:`agents.stats.paired_differences`.
     The meta's ``ci`` says which interval each metric has."""
@@ -47,7 +69,8 @@ def write_report(results: dict, out: str | os.PathLike, meta: dict, paired: dict
     n = next(iter(results.values()))["summary"]["n_episodes"] if results else 0
     if paired is None:
         paired = paired_differences(results)
-    payload = {"meta": {**meta, "ci": CI_DESCRIPTION}, "results": results, "paired": paired}
+    failures = failure_counts(results, meta)
+    payload = {"meta": {**meta, "ci": CI_DESCRIPTION}, "results": results, "paired": paired, "failures": failures}
     atomic_write_text(out / "results.json", json.dumps(payload, indent=2))
     md = (f"# Evaluation on split={meta.get('split', 'eval')} ({n} episodes, seeds {meta.get('seed')}…, "
           f"features={meta.get('features')})\n\nmean [95% interval: Wilson for Success, Student-t for the others]\n\n"
@@ -55,5 +78,8 @@ def write_report(results: dict, out: str | os.PathLike, meta: dict, paired: dict
     if paired:
         md += ("\nPaired differences on the same episodes (mean [95% t-interval], paired t-test p):\n\n"
                + paired_table(paired))
+    if results:
+        md += "\nFailed episodes: time-outs (the step budget ran out) and wrong STOPs (away from every target):\n\n"
+        md += failure_table(failures)
     atomic_write_text(out / "results.md", md)
     return out / "results.json", out / "results.md"

@@ -535,6 +535,12 @@ def test_evaluate_add_results_merges_earlier_runs_on_the_same_episodes(tmp_path,
     assert list(rep["results"]) == ["heuristic", "random"] and "heuristic - random" in rep["paired"]
     assert rep["results"]["random"] == json.loads((a / "results.json").read_text())["results"]["random"]
     assert rep["meta"]["added_results"] == [str(a / "results.json")]
+    # failures split by how they ended: episodes of 4 steps (max_steps) are time-outs, shorter ones STOPs
+    for name, f in rep["failures"].items():
+        eps = rep["results"][name]["episodes"]
+        assert f["time_outs"] == sum(not e["success"] and e["episode_length"] == 4 for e in eps)
+        assert f["time_outs"] + f["wrong_stops"] == sum(not e["success"] for e in eps)
+    assert "wrong STOPs" in (b / "results.md").read_text()
     # merge only
     evaluate.main(["--add-results", str(b / "results.json"), "--out", str(m)])
     assert list(json.loads((m / "results.json").read_text())["results"]) == ["heuristic", "random"]
