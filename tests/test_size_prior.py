@@ -138,3 +138,27 @@ def test_env_option_loads_the_bundled_model_and_refuses_bad_values(tiny_checkpoi
         gym.make(vfe_env.ENV_ID, features="geometry", size_likelihood=3)
     with pytest.raises(FileNotFoundError, match="nope.json"):
         gym.make(vfe_env.ENV_ID, checkpoint=str(tiny_checkpoint), size_likelihood="nope.json")
+
+
+def test_belief_calibration_temperature_scaling_by_hand():
+    """scripts/belief_calibration.py: τ scales the log-belief before renormalising; precision / recall of
+    b(target) > threshold counted by hand on three landmark snapshots."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "belief_calibration.py"
+    spec = importlib.util.spec_from_file_location("belief_calibration", path)
+    bc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bc)
+    # two classes; snapshot 0: confident and right, 1: confident and wrong, 2: unsure and right
+    lb = np.log(np.array([[0.99, 0.01], [0.99, 0.01], [0.4, 0.6]]))
+    cls, tgt = np.array([0, 1, 1]), np.array([0, 0, 1])
+    rows = bc.calibration(lb, cls, tgt, [1.0, 0.5], threshold=0.5)
+    r1, r05 = rows
+    assert r1["passed"] == 3 and r1["precision"] == pytest.approx(2 / 3) and r1["recall"] == 1.0
+    assert r1["nll"] == pytest.approx(-(math.log(0.99) + math.log(0.01) + math.log(0.6)) / 3)
+    assert r1["accuracy"] == pytest.approx(2 / 3)
+    p = np.sqrt([0.99, 0.01]) / np.sqrt([0.99, 0.01]).sum()  # τ = 0.5: b^τ renormalised
+    assert r05["nll"] > 0 and r05["nll"] < r1["nll"]  # the wrong confident snapshot costs less
+    assert r05["nll"] == pytest.approx(-(math.log(p[0]) + math.log(p[1]) + math.log(
+        np.sqrt(0.6) / (np.sqrt(0.4) + np.sqrt(0.6)))) / 3)
