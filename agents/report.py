@@ -41,9 +41,11 @@ def paired_table(paired: dict) -> str:
 
 
 def failure_counts(results: dict, meta: dict) -> dict:
-    """{agent: {"time_outs": n, "wrong_stops": n}}: failed episodes that ran out of steps (length =
-    the env's ``max_steps``) and those that ended earlier, i.e. by a STOP farther than the success
-    distance from every target object (STOP is the only way an episode ends before its budget)."""
+    """{agent: {"time_outs": n, "wrong_stops": n}}: failed episodes that ran out of the step budget, and
+    those that ended by a STOP farther than the success distance from every target object (STOP is the
+    only way an episode ends before its budget). Episodes record ``stopped`` since session 17; for older
+    files a failure shorter than the env's ``max_steps`` is a wrong STOP (a wrong STOP on the very last
+    step then counts as a time-out)."""
     from vfe_env import EnvConfig
 
     out = {}
@@ -51,8 +53,8 @@ def failure_counts(results: dict, meta: dict) -> dict:
         env = (meta.get("agent_env") or {}).get(name) or meta.get("env") or {}
         max_steps = int(env.get("max_steps", EnvConfig.max_steps))
         failed = [e for e in r.get("episodes", []) if not e["success"]]
-        timeouts = sum(1 for e in failed if e["episode_length"] >= max_steps)
-        out[name] = {"time_outs": timeouts, "wrong_stops": len(failed) - timeouts}
+        stops = sum(1 for e in failed if (e["stopped"] if "stopped" in e else e["episode_length"] < max_steps))
+        out[name] = {"time_outs": len(failed) - stops, "wrong_stops": stops}
     return out
 
 

@@ -216,7 +216,8 @@ def _play(agent, env: gym.Env, seed: int, deterministic: bool, on_step) -> dict:
     return {"seed": int(seed), "success": float(info["is_success"]), "spl": float(info["spl"]),
             "soft_spl": float(info["soft_spl"]), "distance_to_goal": float(info["distance_to_goal"]),
             "episode_length": float(length), "return": ret, "target_class": info["target_class"],
-            "geodesic_start_distance": float(info["geodesic_start_distance"])}
+            "geodesic_start_distance": float(info["geodesic_start_distance"]),
+            "stopped": bool(term)}  # the episode ended by STOP (else by the step budget)
 
 
 def episode_seeds(n: int, seed: int) -> list[int]:

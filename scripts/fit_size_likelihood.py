@@ -35,11 +35,10 @@ def _views(job: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from agents.frontier import FrontierAgent
     from vfe_env.tasks import load_task
 
-    kw = {**load_task(task), **overrides, "split": split, "size_likelihood": None}
+    # complete views only (the ones the env adds the size term to), and the encoder's evidence alone
+    kw = {**load_task(task), **overrides, "split": split, "size_likelihood": None, "semantic_views": "complete"}
     env = gym.make("VFEObjectSearch-v0", **kw)
     u = env.unwrapped
-    if u.cfg.features != "vfe":
-        raise SystemExit(f"fit_size_likelihood.py: the task must use features='vfe', got {u.cfg.features!r}")
     agent = FrontierAgent(robot=kw.get("robot"))
     sizes, labels, logliks = [], [], []
     for seed in seeds:
@@ -63,7 +62,7 @@ def _views(job: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     env.close()
     c = len(u.classes)
     return (np.array(sizes, np.float64).reshape(-1, 2), np.array(labels, np.int64),
-            np.array(logliks, np.float64).reshape(-1, c))
+            np.array(logliks, np.float64).reshape(-1, c), tuple(u.classes))
 
 
 def collect(task: str, split: str, seed: int, episodes: int, workers: int, overrides: dict):
@@ -76,7 +75,7 @@ def collect(task: str, split: str, seed: int, episodes: int, workers: int, overr
     else:
         with mp.get_context("spawn").Pool(len(jobs)) as pool:
             parts = pool.map(_views, jobs)
-    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+    return (*(np.concatenate([p[i] for p in parts]) for i in range(3)), parts[0][3])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,15 +103,17 @@ def main(argv: list[str] | None = None) -> int:
         overrides = parse_env_overrides(args.env)
     except ValueError as err:
         ap.error(str(err))
-    if overrides.get("modelnet_root") is not None:
+    from vfe_env.env import EnvConfig
+
+    env_cfg = {**load_task(args.task), **overrides}
+    if env_cfg.get("features", EnvConfig.features) != "vfe":
+        ap.error(f"the env must use features='vfe' (the encoder's evidence), got {env_cfg.get('features')!r}")
+    if env_cfg.get("modelnet_root") is not None:
         ap.error("--env modelnet_root: ModelNet meshes are scaled to one nominal size per class "
                  "(vfe.catalogue.NOMINAL_SIZE), so a size likelihood fitted on them would give the class away; "
                  "the env refuses size_likelihood with modelnet_root for the same reason")
     t0 = time.time()
-    sizes, labels, logliks = collect(args.task, "train", args.seed, args.episodes, args.workers, overrides)
-    from vfe_env.env import EnvConfig
-
-    classes = tuple(overrides.get("classes", EnvConfig().classes))
+    sizes, labels, logliks, classes = collect(args.task, "train", args.seed, args.episodes, args.workers, overrides)
     meta = {"task": args.task, "split": "train", "episodes": args.episodes, "seed": args.seed,
             "env_overrides": overrides, "views": int(len(labels)), "agent": "frontier",
             "command": "python scripts/fit_size_likelihood.py " + " ".join(argv if argv is not None else sys.argv[1:])}
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {name:12s} {model.counts[k]:5d} views  height {h:.2f} m (log sd {sh:.2f})  "
               f"span {w:.2f} m (log sd {sw:.2f})")
     if args.eval_episodes:
-        s, y, ll = collect(args.task, "eval", args.eval_seed, args.eval_episodes, args.workers, overrides)
+        s, y, ll, _ = collect(args.task, "eval", args.eval_seed, args.eval_episodes, args.workers, overrides)
         sl = model.log_likelihood(s)
         acc = {"encoder": float((ll.argmax(1) == y).mean()), "size": float((sl.argmax(1) == y).mean()),
                "encoder+size": float(((ll + sl).argmax(1) == y).mean())}

@@ -520,6 +520,24 @@ def test_evaluate_task_sets_every_agents_env(tmp_path, capsys):
     assert "no_such_task" in str(err.value) and "multiroom" in str(err.value)
 
 
+def test_failure_counts_split_time_outs_from_wrong_stops():
+    from agents.report import failure_counts
+
+    def ep(success, length, stopped=None):
+        e = {"success": float(success), "episode_length": float(length)}
+        return e if stopped is None else {**e, "stopped": stopped}
+
+    results = {"a": {"episodes": [ep(1, 30, True), ep(0, 40, True), ep(0, 50, True), ep(0, 50, False),
+                                  ep(0, 12, True)]},
+               "old": {"episodes": [ep(0, 20), ep(0, 100), ep(1, 10), ep(0, 99)]}}
+    meta = {"env": {"max_steps": 50}, "agent_env": {"old": {"max_steps": 100}}}
+    f = failure_counts(results, meta)
+    # "a": a wrong STOP on the last step (length 50, stopped) is a STOP, not a time-out
+    assert f["a"] == {"time_outs": 1, "wrong_stops": 3}
+    # "old" (no "stopped" key): by length against its own env's max_steps (100)
+    assert f["old"] == {"time_outs": 1, "wrong_stops": 2}
+
+
 def test_evaluate_add_results_merges_earlier_runs_on_the_same_episodes(tmp_path, capsys):
     """``--add-results``: baselines evaluated once join a later run's report with paired differences;
     other seeds, or episodes that are not the same rooms, are refused in one line."""
@@ -535,12 +553,7 @@ def test_evaluate_add_results_merges_earlier_runs_on_the_same_episodes(tmp_path,
     assert list(rep["results"]) == ["heuristic", "random"] and "heuristic - random" in rep["paired"]
     assert rep["results"]["random"] == json.loads((a / "results.json").read_text())["results"]["random"]
     assert rep["meta"]["added_results"] == [str(a / "results.json")]
-    # failures split by how they ended: episodes of 4 steps (max_steps) are time-outs, shorter ones STOPs
-    for name, f in rep["failures"].items():
-        eps = rep["results"][name]["episodes"]
-        assert f["time_outs"] == sum(not e["success"] and e["episode_length"] == 4 for e in eps)
-        assert f["time_outs"] + f["wrong_stops"] == sum(not e["success"] for e in eps)
-    assert "wrong STOPs" in (b / "results.md").read_text()
+    assert set(rep["failures"]) == {"heuristic", "random"} and "wrong STOPs" in (b / "results.md").read_text()
     # merge only
     evaluate.main(["--add-results", str(b / "results.json"), "--out", str(m)])
     assert list(json.loads((m / "results.json").read_text())["results"]) == ["heuristic", "random"]

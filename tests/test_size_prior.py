@@ -34,6 +34,23 @@ def test_fit_recovers_the_class_sizes_and_classifies_held_out_views():
     assert (ll.argmax(1) == y2).mean() > 0.97
 
 
+def test_log_likelihood_is_the_gaussian_mixture_with_the_outlier_floor():
+    from scipy.stats import multivariate_normal
+
+    mean = np.array([[-0.5, 0.2], [0.1, 0.7]])
+    cov = np.array([[[0.04, 0.03], [0.03, 0.09]], [[0.02, -0.01], [-0.01, 0.05]]])
+    m = SizeLikelihood(classes=("a", "b"), mean=mean, cov=cov, outlier=0.1)
+    sizes = np.exp(np.random.default_rng(0).normal(0, 0.5, (50, 2)))
+    area = (math.log(4.0) - math.log(0.02)) ** 2
+    for k in range(2):
+        g = multivariate_normal(mean[k], cov[k]).pdf(np.log(np.clip(sizes, 0.02, 4.0)))
+        assert np.allclose(m.log_likelihood(sizes)[:, k], np.log(0.9 * g + 0.1 / area))
+    with pytest.raises(ValueError, match="symmetric"):
+        SizeLikelihood(classes=("a",), mean=[[0.0, 0.0]], cov=[[[1.0, 0.5], [0.1, 1.0]]])
+    with pytest.raises(ValueError, match="> 0"):
+        m.log_likelihood(np.array([[0.0, 1.0]]))
+
+
 def test_the_outlier_floor_bounds_what_one_odd_view_costs():
     s, y = _synthetic()
     m = SizeLikelihood.fit(s, y, ("small", "tall", "long"), outlier=0.05)
@@ -136,8 +153,8 @@ def test_env_option_loads_the_bundled_model_and_refuses_bad_values(tiny_checkpoi
         gym.make(vfe_env.ENV_ID, features="geometry", size_likelihood="procedural", modelnet_root="/nowhere")
     with pytest.raises(ValueError, match="size_likelihood must be None"):
         gym.make(vfe_env.ENV_ID, features="geometry", size_likelihood=3)
-    with pytest.raises(FileNotFoundError, match="nope.json"):
-        gym.make(vfe_env.ENV_ID, checkpoint=str(tiny_checkpoint), size_likelihood="nope.json")
+    with pytest.raises(ValueError, match="nope.json"):  # at construction, before any worker would load it
+        gym.make(vfe_env.ENV_ID, features="geometry", size_likelihood="nope.json")
 
 
 def test_belief_calibration_temperature_scaling_by_hand():

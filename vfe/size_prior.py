@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,6 +60,8 @@ class SizeLikelihood:
     meta: dict | None = None
 
     def __post_init__(self):
+        if isinstance(self.classes, str) or not len(self.classes):
+            raise ValueError(f"SizeLikelihood: classes must be a non-empty sequence of names, got {self.classes!r}")
         self.classes = tuple(str(c) for c in self.classes)
         c = len(self.classes)
         self.mean = np.asarray(self.mean, dtype=np.float64)
@@ -71,15 +71,21 @@ class SizeLikelihood:
                              f"got {self.mean.shape} and {self.cov.shape}")
         if not (np.all(np.isfinite(self.mean)) and np.all(np.isfinite(self.cov))):
             raise ValueError("SizeLikelihood: mean and cov must be finite")
+        if not np.allclose(self.cov, self.cov.swapaxes(1, 2)):
+            raise ValueError("SizeLikelihood: every class covariance must be symmetric")
         try:
             self._chol = np.linalg.cholesky(self.cov)
         except np.linalg.LinAlgError as err:
             raise ValueError("SizeLikelihood: every class covariance must be positive definite") from err
-        if not 0.0 < float(self.outlier) < 1.0:
-            raise ValueError(f"SizeLikelihood: outlier must be in (0, 1), got {self.outlier!r}")
+        if not isinstance(self.outlier, (int, float)) or not 0.0 < float(self.outlier) < 1.0:
+            raise ValueError(f"SizeLikelihood: outlier must be a number in (0, 1), got {self.outlier!r}")
         self.outlier = float(self.outlier)
         if self.counts is not None:
-            self.counts = np.asarray(self.counts, dtype=np.int64).reshape(c)
+            counts = np.asarray(self.counts, dtype=np.int64)
+            if counts.shape != (c,):
+                raise ValueError(f"SizeLikelihood: counts must have one entry per class ({c}), "
+                                 f"got shape {counts.shape}")
+            self.counts = counts
 
     @classmethod
     def fit(cls, sizes, labels, classes, outlier: float = 0.05, min_std: float = 0.05,
@@ -90,6 +96,8 @@ class SizeLikelihood:
             sizes: (N, 2) (height, span) in metres.  labels: (N,) class ids into ``classes``.
             min_count: every class needs at least this many views (a clear error names those short).
         """
+        if isinstance(classes, str) or not len(classes):
+            raise ValueError(f"SizeLikelihood.fit: classes must be a non-empty sequence of names, got {classes!r}")
         s = _log_sizes(sizes, "sizes")
         y = np.asarray(labels)
         if y.shape != (len(s),) or not np.issubdtype(y.dtype, np.integer):
@@ -123,33 +131,30 @@ class SizeLikelihood:
                 "counts": None if self.counts is None else self.counts.tolist(), "meta": self.meta or {}}
 
     def save(self, path) -> None:
-        """Write as JSON, atomically (a temporary file in the same folder, then renamed)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_dict(), f, indent=1)
-                f.write("\n")
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        """Write as JSON, atomically (:func:`vfe.fileio.write_json`: a temporary file, then renamed)."""
+        from vfe.fileio import write_json
+
+        write_json(path, self.to_dict(), indent=1)
 
 
 def _log_sizes(sizes, name: str) -> np.ndarray:
     s = np.asarray(sizes, dtype=np.float64)
     if s.ndim != 2 or s.shape[1] != 2:
         raise ValueError(f"{name} must be (N, 2) (height, span) in metres, got shape {s.shape}")
-    if not np.all(np.isfinite(s)):
-        raise ValueError(f"{name} must be finite")
+    if not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise ValueError(f"{name} must be finite and > 0 (metres)")
     return np.log(np.clip(s, *SIZE_RANGE))
+
+
+def size_likelihood_path(name: str) -> Path:
+    """The file of a bundled name, else ``name`` as a path."""
+    return Path(__file__).parent / "size_models" / BUNDLED[name] if name in BUNDLED else Path(name)
 
 
 def load_size_likelihood(spec) -> SizeLikelihood:
     """A bundled model by name (:data:`BUNDLED`) or a JSON file written by :meth:`SizeLikelihood.save`."""
     name = str(spec)
-    path = Path(__file__).parent / "size_models" / BUNDLED[name] if name in BUNDLED else Path(name)
+    path = size_likelihood_path(name)
     if not path.is_file():
         raise FileNotFoundError(f"size likelihood {name!r}: no such file {path} (a bundled name is one of "
                                 f"{sorted(BUNDLED)}, or a JSON path written by scripts/fit_size_likelihood.py)")

@@ -282,7 +282,8 @@ def single_view(depth: np.ndarray, mask: np.ndarray, camera: Camera, world_from_
         depth: (H, W) z-depth in metres (:mod:`vfe.camera` conventions).
         mask: (H, W) bool, the object's pixels.
         camera: the camera intrinsics.
-        world_from_camera: (4, 4) OpenCV camera pose in a gravity-aligned (z up) world frame.
+        world_from_camera: (4, 4) OpenCV camera pose in a gravity-aligned (z up) world frame; the
+            returned ``size`` takes its z = 0 as the floor (true for the env and the dataset builder).
         grid, pad: grid size and margin (module docstring).
         scale: "extent", "footprint" or "footprint:A": how the voxel size is set (module docstring).
         min_points: fewer valid pixels raise :class:`EmptyViewError`.

@@ -210,6 +210,15 @@ class EnvConfig:
         if self.size_likelihood is not None and not (isinstance(self.size_likelihood, str) and self.size_likelihood):
             raise ValueError("size_likelihood must be None, a bundled name ('procedural') or a JSON path, got "
                              f"{self.size_likelihood!r}")
+        if self.size_likelihood is not None:
+            from vfe.size_prior import BUNDLED, size_likelihood_path
+
+            path = size_likelihood_path(self.size_likelihood)
+            if not path.is_file():
+                raise ValueError(f"size_likelihood {self.size_likelihood!r}: no such file {path} (a bundled name is "
+                                 f"one of {sorted(BUNDLED)}, or a JSON path from scripts/fit_size_likelihood.py)")
+            if self.size_likelihood not in BUNDLED:  # a path: absolute, so that workers elsewhere find it
+                self.size_likelihood = str(path.resolve())
         if self.size_likelihood is not None and self.modelnet_root is not None:
             # vfe.catalogue.to_object_frame scales every ModelNet mesh to its class's nominal size, so a
             # view's size would all but name its class: a label leak, not perception
@@ -328,6 +337,11 @@ class VFEObjectSearchEnv(gym.Env):
     border, not hidden behind a nearer object — carry class evidence, because the VAE was trained on
     whole-object views (``benchmarks/bench_env_consistency.py`` compares the two; numbers in
     docs/results/environment.md); partial views still update landmark positions.
+
+    ``size_likelihood="procedural"`` (or a JSON path; :mod:`vfe.size_prior`) adds log p(size | c) of each
+    complete view's visible height and span to the encoder's class log-likelihood: the grid is
+    scale-normalised, so the encoder never sees size. Procedural scenes only (refused with
+    ``modelnet_root``: those meshes are scaled to one nominal size per class).
 
     ``features="oracle"`` replaces the encoded evidence by the true class of each detection
     (log-likelihood 0 for it, −20 for the others; feature = that class's prior mean), and

@@ -78,8 +78,8 @@ class Perception:
             trained on whole-object views; other views become geometry-only detections. "all" gives
             every view class evidence.
         size_likelihood: a :class:`vfe.size_prior.SizeLikelihood` over the encoder's classes, or None.
-            With ``features="vfe"`` its log p(size | c) of each view's visible size is added to the
-            encoder's class log-likelihood (the grid's frame is scale-normalised, so the encoder never
+            With ``features="vfe"`` its log p(size | c) of each complete view's visible size is added
+            to the encoder's class log-likelihood (the grid's frame is scale-normalised, so the encoder never
             sees size); ignored by "oracle" (already exact) and "geometry" (no class evidence).
     """
 
@@ -158,7 +158,13 @@ class Perception:
             feats = enc.mu_class
             loglik = self.encoder.class_log_likelihood(enc)
             if self.size_likelihood is not None:
-                loglik = loglik + self.size_likelihood.log_likelihood(np.array([views[k].size for k in sem]))
+                # complete views only: a view cut by the border or hidden in part shows less than the
+                # object's size (the model is fitted on complete views; with semantic_views="all" the
+                # other views keep the encoder's evidence alone)
+                whole = [i for i, k in enumerate(sem) if views[k].complete]
+                if whole:
+                    loglik = loglik.copy()
+                    loglik[whole] += self.size_likelihood.log_likelihood(np.array([views[sem[i]].size for i in whole]))
         elif sem and self.features == "oracle":
             cls = np.array([true_class[views[k].body] for k in sem])
             loglik = np.full((len(sem), self.n_classes), -self.oracle_margin)
