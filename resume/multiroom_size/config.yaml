@@ -1,14 +1,13 @@
 seed: 0
-n_envs: 2
+n_envs: 1
 total_timesteps: 40000
 torch_threads: 1
 device: cpu
 progress_bar: false
 verbose: 0
-out: runs/ppo/multiroom_prior
+out: runs/ppo/multiroom_size
+task: multiroom
 env:
-  features: vfe
-  checkpoint: null
   room_size:
   - 10.0
   - 8.0
@@ -25,11 +24,18 @@ env:
   max_steps: 500
   success_distance: 1.0
   include_depth: true
+  robot:
+    forward_step: 0.25
+    turn_angle: 30.0
+  features: vfe
+  checkpoint: null
   success_reward: 10.0
   step_penalty: 0.01
   shaping_weight: 1.0
   collision_penalty: 0.0
   n_slots: 8
+  size_likelihood: procedural
+  include_time: true
 options:
   max_option_steps: 20
   view_distance:
@@ -56,7 +62,7 @@ policy:
     - 64
   activation: Tanh
   teacher_prior:
-    prior_logit: 5.0
+    prior_logit: 3.0
     belief_threshold: 0.5
   extractor:
     features_dim: 128
@@ -83,4 +89,5 @@ eval:
   deterministic: true
 checkpoint:
   freq: 2500
-command: train_ppo.py --config configs/ppo/multiroom_prior.yaml --resume
+command: train_ppo.py --config configs/ppo/multiroom_prior.yaml n_envs=1 env.size_likelihood=procedural
+  env.include_time=true policy.teacher_prior.prior_logit=3.0 out=runs/ppo/multiroom_size
