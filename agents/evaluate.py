@@ -83,7 +83,7 @@ __all__ = [  # the re-exported library names, then this CLI's own
     "env_kwargs", "episode_seeds", "evaluate_agent", "evaluate_agents", "load_policy", "make_agent", "make_env",
     "markdown_table", "paired_differences", "paired_table", "policy_obs_keys", "proportion_interval",
     "record_video", "run_config_of", "run_episode", "summarise", "write_report",
-    "main", "parse_env_overrides",
+    "main", "parse_env_overrides", "task_env_kwargs",
 ]
 
 
@@ -95,6 +95,14 @@ def parse_env_overrides(items: list[str]) -> dict:
     from vfe_env import EnvConfig
 
     return apply_overrides({}, [f"env.{it}" for it in items], {"env": EnvConfig}).get("env", {})
+
+
+def task_env_kwargs(task: str, items: list[str]) -> dict:
+    """The env kwargs of task ``task`` (configs/tasks) with ``--env KEY=VALUE`` ``items`` on top; a bad
+    task or key is a ValueError naming it."""
+    from vfe_env.tasks import load_task
+
+    return {**load_task(task), **parse_env_overrides(items)}
 
 
 def main(argv: list[str] | None = None) -> int:

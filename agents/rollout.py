@@ -220,6 +220,42 @@ def _play(agent, env: gym.Env, seed: int, deterministic: bool, on_step) -> dict:
             "stopped": bool(term)}  # the episode ended by STOP (else by the step budget)
 
 
+def frontier_rollouts(worker, env_kw: dict, seeds, workers: int = 1) -> list:
+    """Play the frontier baseline (:class:`agents.frontier.FrontierAgent`) on the episodes ``seeds`` of the
+    env ``env_kw``, split over ``workers`` spawned processes (SB3's and the env's own start method):
+    each process builds one env and calls ``worker(env, play)``, where ``play(on_step)`` plays the
+    process's episodes in seed order with :func:`run_episode` (``on_step()`` after every env step).
+    ``worker`` (a module-level function, so it pickles) reads what it needs from ``env.unwrapped`` in
+    ``on_step`` and returns it; the results come back in seed order, one per process. For analysis
+    scripts that need the env's ground truth (scripts/fit_size_likelihood.py, scripts/belief_calibration.py)."""
+    seeds = [int(s) for s in seeds]
+    if not seeds or int(workers) < 1:
+        raise ValueError(f"frontier_rollouts needs seeds and workers >= 1, got {len(seeds)} seeds, {workers} workers")
+    jobs = [(worker, env_kw, [int(s) for s in c]) for c in np.array_split(seeds, min(int(workers), len(seeds)))]
+    if len(jobs) == 1:
+        return [_frontier_chunk(jobs[0])]
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(len(jobs)) as pool:
+        return pool.map(_frontier_chunk, jobs)
+
+
+def _frontier_chunk(job):
+    from agents.frontier import FrontierAgent
+
+    worker, env_kw, seeds = job
+    env = make_env(env_kw)
+    agent = FrontierAgent(robot=env_kw.get("robot"))
+    try:
+        def play(on_step=None):
+            for seed in seeds:
+                run_episode(agent, env, seed, on_step=on_step)
+
+        return worker(env, play)
+    finally:
+        env.close()
+
+
 def episode_seeds(n: int, seed: int) -> list[int]:
     """The reset seeds of ``n`` evaluation episodes starting at ``seed``."""
     return [int(seed) + i for i in range(n)]

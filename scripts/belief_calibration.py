@@ -4,7 +4,7 @@
         --env size_likelihood=procedural --out docs/results/belief_calibration_multiroom.json
 
 The frontier baseline plays ``--episodes`` **train-split** episodes of ``--task`` (seeds ``--seed`` + i);
-every ``--every`` steps each landmark with class evidence is recorded with its normalised class
+after every ``--every``-th step each landmark with class evidence is recorded with its normalised class
 log-belief log b_j(c) and the class of the nearest placed object, when one lies within ``--radius`` m
 of it (else it is left out: a landmark of a wall, or one whose position is off). A landmark's belief
 sums the log-likelihoods of every view associated with it; views of one object from neighbouring
@@ -25,54 +25,41 @@ It reads the env's ground truth (object positions and classes), so it is an anal
 from __future__ import annotations
 
 import argparse
+import functools
 import math
-import multiprocessing as mp
 import sys
 import time
 
 import numpy as np
 
 
-def _snapshots(job: tuple) -> dict:
-    task, seeds, overrides, every, radius = job
-    import gymnasium as gym
-
-    import vfe_env  # noqa: F401  (registers the env)
-    from agents.frontier import FrontierAgent
-    from vfe_env.tasks import load_task
-
-    kw = {**load_task(task), **overrides, "split": "train"}
-    env = gym.make("VFEObjectSearch-v0", **kw)
+def _snapshots(env, play, every: int, radius: float) -> dict:
+    """Landmark snapshots (log-beliefs, true class, target, n_obs) of the episodes
+    :func:`agents.rollout.frontier_rollouts` plays in this process: after every ``every``-th step."""
     u = env.unwrapped
-    agent = FrontierAgent(robot=kw.get("robot"))
     lb, cls, tgt, nobs = [], [], [], []
-    for seed in seeds:
-        obs, _ = env.reset(seed=int(seed))
-        agent.reset(seed=int(seed))
+
+    def on_step():
+        if u._steps % every:
+            return
         x0, y0, yaw0 = (float(v) for v in u._pose_start)  # the mapper's frame is the start pose's
         c0, s0 = math.cos(yaw0), math.sin(yaw0)
         opos = np.array([o.position for o in u.room.objects])
         ocls = np.array([o.class_id for o in u.room.objects])
-        start, done = True, False
-        while not done:
-            action, _ = agent.predict(obs, episode_start=np.array([start]))
-            start = False
-            if u._steps % every == 0:
-                for lm in u.mapper.landmarks:
-                    if lm.class_logbelief is None or np.ptp(lm.class_logbelief) < 1e-9:
-                        continue  # no class evidence yet
-                    px, py = lm.position
-                    w = np.array([x0 + c0 * px - s0 * py, y0 + s0 * px + c0 * py])
-                    d = np.linalg.norm(opos - w, axis=1)
-                    k = int(d.argmin())
-                    if d[k] < radius:
-                        lb.append(lm.class_logbelief)
-                        cls.append(ocls[k])
-                        tgt.append(u.target)
-                        nobs.append(lm.n_obs)
-            obs, _, terminated, truncated, _ = env.step(action)
-            done = terminated or truncated
-    env.close()
+        for lm in u.mapper.landmarks:
+            if lm.class_logbelief is None or np.ptp(lm.class_logbelief) < 1e-9:
+                continue  # no class evidence yet
+            px, py = lm.position
+            w = np.array([x0 + c0 * px - s0 * py, y0 + s0 * px + c0 * py])
+            d = np.linalg.norm(opos - w, axis=1)
+            k = int(d.argmin())
+            if d[k] < radius:
+                lb.append(lm.class_logbelief)
+                cls.append(ocls[k])
+                tgt.append(u.target)
+                nobs.append(lm.n_obs)
+
+    play(on_step)
     c = len(u.classes)
     return {"lb": np.array(lb, np.float64).reshape(-1, c), "cls": np.array(cls, np.int64),
             "tgt": np.array(tgt, np.int64), "n_obs": np.array(nobs, np.float64)}
@@ -112,24 +99,18 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--episodes, --workers and --every must be >= 1 and --radius > 0")
     if any(not t > 0 for t in args.temperatures):
         ap.error("--temperatures must be > 0")
-    from agents.evaluate import parse_env_overrides
+    from agents.evaluate import parse_env_overrides, task_env_kwargs
+    from agents.rollout import frontier_rollouts
     from vfe.fileio import write_json
-    from vfe_env.tasks import load_task
 
     try:
-        load_task(args.task)
-        overrides = parse_env_overrides(args.env)
+        env_kw, overrides = task_env_kwargs(args.task, args.env), parse_env_overrides(args.env)
     except ValueError as err:
         ap.error(str(err))
     t0 = time.time()
-    seeds = np.arange(args.seed, args.seed + args.episodes)
-    jobs = [(args.task, list(c), overrides, args.every, args.radius)
-            for c in np.array_split(seeds, min(args.workers, args.episodes)) if len(c)]
-    if len(jobs) == 1:
-        parts = [_snapshots(jobs[0])]
-    else:
-        with mp.get_context("spawn").Pool(len(jobs)) as pool:
-            parts = pool.map(_snapshots, jobs)
+    worker = functools.partial(_snapshots, every=args.every, radius=args.radius)
+    parts = frontier_rollouts(worker, {**env_kw, "split": "train"}, range(args.seed, args.seed + args.episodes),
+                              args.workers)
     d = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     if not len(d["cls"]):
         sys.exit("belief_calibration.py: no landmark with class evidence was recorded; play more episodes")

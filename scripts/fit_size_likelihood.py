@@ -19,62 +19,42 @@ per-view class accuracy of the encoder alone, the size likelihood alone and both
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import sys
 import time
 
 import numpy as np
 
 
-def _views(job: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(sizes (n, 2), true classes (n,), encoder class log-likelihoods (n, C)) of a chunk of episodes."""
-    task, split, seeds, overrides = job
-    import gymnasium as gym
-
-    import vfe_env  # noqa: F401  (registers the env)
-    from agents.frontier import FrontierAgent
-    from vfe_env.tasks import load_task
-
-    # complete views only (the ones the env adds the size term to), and the encoder's evidence alone
-    kw = {**load_task(task), **overrides, "split": split, "size_likelihood": None, "semantic_views": "complete"}
-    env = gym.make("VFEObjectSearch-v0", **kw)
+def _views(env, play) -> tuple:
+    """(sizes (n, 2), true classes (n,), encoder class log-likelihoods (n, C), classes) of the complete
+    views of the episodes :func:`agents.rollout.frontier_rollouts` plays in this process."""
     u = env.unwrapped
-    agent = FrontierAgent(robot=kw.get("robot"))
     sizes, labels, logliks = [], [], []
-    for seed in seeds:
-        obs, _ = env.reset(seed=int(seed))
-        agent.reset(seed=int(seed))
+
+    def on_step():
+        per = u.perception
+        if per.last_loglik is None:
+            return
         cls = {o.body: o.class_id for o in u.room.objects}
-        start, done = True, False
-        while not done:
-            action, _ = agent.predict(obs, episode_start=np.array([start]), deterministic=True)
-            start = False
-            obs, _, terminated, truncated, _ = env.step(action)
-            done = terminated or truncated
-            per = u.perception
-            if per.last_loglik is None:
-                continue
-            for view, ll in zip(per.last_views, per.last_loglik):
-                if view.body in cls:
-                    sizes.append(view.size)
-                    labels.append(cls[view.body])
-                    logliks.append(ll)
-    env.close()
+        for view, ll in zip(per.last_views, per.last_loglik):
+            if view.body in cls:
+                sizes.append(view.size)
+                labels.append(cls[view.body])
+                logliks.append(ll)
+
+    play(on_step)
     c = len(u.classes)
     return (np.array(sizes, np.float64).reshape(-1, 2), np.array(labels, np.int64),
             np.array(logliks, np.float64).reshape(-1, c), tuple(u.classes))
 
 
-def collect(task: str, split: str, seed: int, episodes: int, workers: int, overrides: dict):
-    """Views of ``episodes`` seeded episodes, split over ``workers`` processes (spawned)."""
-    seeds = np.arange(seed, seed + episodes)
-    chunks = [list(c) for c in np.array_split(seeds, max(1, min(workers, episodes))) if len(c)]
-    jobs = [(task, split, c, overrides) for c in chunks]
-    if len(jobs) == 1:
-        parts = [_views(jobs[0])]
-    else:
-        with mp.get_context("spawn").Pool(len(jobs)) as pool:
-            parts = pool.map(_views, jobs)
+def collect(env_kw: dict, split: str, seed: int, episodes: int, workers: int):
+    """Views of ``episodes`` seeded episodes of ``split``, over ``workers`` processes."""
+    from agents.rollout import frontier_rollouts
+
+    # complete views only (the ones the env adds the size term to), and the encoder's evidence alone
+    kw = {**env_kw, "split": split, "size_likelihood": None, "semantic_views": "complete"}
+    parts = frontier_rollouts(_views, kw, range(seed, seed + episodes), workers)
     return (*(np.concatenate([p[i] for p in parts]) for i in range(3)), parts[0][3])
 
 
@@ -89,31 +69,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--outlier", type=float, default=0.05, help="ε, the outlier weight (vfe.size_prior)")
     ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="env overrides, e.g. modelnet_root=PATH checkpoint=modelnet10")
+                    help="env overrides, e.g. n_objects=8 (modelnet_root is refused: one mesh size per class)")
     ap.add_argument("--out", required=True, help="the JSON file to write")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.eval_episodes < 0 or args.workers < 1:
         ap.error("--episodes and --workers must be >= 1, --eval-episodes >= 0")
-    from agents.evaluate import parse_env_overrides
+    from agents.evaluate import parse_env_overrides, task_env_kwargs
     from vfe.size_prior import SizeLikelihood
-    from vfe_env.tasks import load_task
-
-    try:
-        load_task(args.task)
-        overrides = parse_env_overrides(args.env)
-    except ValueError as err:
-        ap.error(str(err))
     from vfe_env.env import EnvConfig
 
-    env_cfg = {**load_task(args.task), **overrides}
-    if env_cfg.get("features", EnvConfig.features) != "vfe":
-        ap.error(f"the env must use features='vfe' (the encoder's evidence), got {env_cfg.get('features')!r}")
-    if env_cfg.get("modelnet_root") is not None:
+    try:
+        env_kw, overrides = task_env_kwargs(args.task, args.env), parse_env_overrides(args.env)
+    except ValueError as err:
+        ap.error(str(err))
+    if env_kw.get("features", EnvConfig.features) != "vfe":
+        ap.error(f"the env must use features='vfe' (the encoder's evidence), got {env_kw.get('features')!r}")
+    if env_kw.get("modelnet_root") is not None:
         ap.error("--env modelnet_root: ModelNet meshes are scaled to one nominal size per class "
                  "(vfe.catalogue.NOMINAL_SIZE), so a size likelihood fitted on them would give the class away; "
                  "the env refuses size_likelihood with modelnet_root for the same reason")
     t0 = time.time()
-    sizes, labels, logliks, classes = collect(args.task, "train", args.seed, args.episodes, args.workers, overrides)
+    sizes, labels, logliks, classes = collect(env_kw, "train", args.seed, args.episodes, args.workers)
     meta = {"task": args.task, "split": "train", "episodes": args.episodes, "seed": args.seed,
             "env_overrides": overrides, "views": int(len(labels)), "agent": "frontier",
             "command": "python scripts/fit_size_likelihood.py " + " ".join(argv if argv is not None else sys.argv[1:])}
@@ -128,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {name:12s} {model.counts[k]:5d} views  height {h:.2f} m (log sd {sh:.2f})  "
               f"span {w:.2f} m (log sd {sw:.2f})")
     if args.eval_episodes:
-        s, y, ll, _ = collect(args.task, "eval", args.eval_seed, args.eval_episodes, args.workers, overrides)
+        s, y, ll, _ = collect(env_kw, "eval", args.eval_seed, args.eval_episodes, args.workers)
         sl = model.log_likelihood(s)
         acc = {"encoder": float((ll.argmax(1) == y).mean()), "size": float((sl.argmax(1) == y).mean()),
                "encoder+size": float(((ll + sl).argmax(1) == y).mean())}

@@ -520,6 +520,22 @@ def test_evaluate_task_sets_every_agents_env(tmp_path, capsys):
     assert "no_such_task" in str(err.value) and "multiroom" in str(err.value)
 
 
+def _count_steps(env, play):
+    steps = []
+    play(lambda: steps.append(env.unwrapped._steps))
+    return steps
+
+
+def test_frontier_rollouts_play_each_seed_and_call_on_step_after_every_step(tiny_checkpoint):
+    from agents.rollout import frontier_rollouts
+
+    kw = {"checkpoint": str(tiny_checkpoint), "max_steps": 3, "include_depth": True}
+    parts = frontier_rollouts(_count_steps, kw, [0, 1], workers=1)
+    assert len(parts) == 1 and parts[0] == [1, 2, 3, 1, 2, 3]  # two episodes of 3 steps (the scan turns)
+    with pytest.raises(ValueError, match="needs seeds"):
+        frontier_rollouts(_count_steps, kw, [], workers=1)
+
+
 def test_failure_counts_split_time_outs_from_wrong_stops():
     from agents.report import failure_counts
 

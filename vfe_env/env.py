@@ -816,11 +816,7 @@ class VFEObjectSearchEnv(gym.Env):
             return None
         from vfe.size_prior import load_size_likelihood
 
-        model = load_size_likelihood(cfg.size_likelihood)
-        if tuple(model.classes) != tuple(self.classes):
-            raise ValueError(f"size_likelihood {cfg.size_likelihood!r} knows classes {model.classes}, the env "
-                             f"uses {tuple(self.classes)}")
-        return model
+        return load_size_likelihood(cfg.size_likelihood)  # Perception checks its classes against the encoder's
 
     def _depth_small(self) -> np.ndarray:
         """(h, w) depth / depth_max of the camera image, nearest-pixel downsampled to depth_obs_size."""

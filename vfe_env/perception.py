@@ -162,8 +162,7 @@ class Perception:
                 # object's size (the model is fitted on complete views; with semantic_views="all" the
                 # other views keep the encoder's evidence alone)
                 whole = [i for i, k in enumerate(sem) if views[k].complete]
-                if whole:
-                    loglik = loglik.copy()
+                if whole:  # class_log_likelihood returns a fresh array
                     loglik[whole] += self.size_likelihood.log_likelihood(np.array([views[sem[i]].size for i in whole]))
         elif sem and self.features == "oracle":
             cls = np.array([true_class[views[k].body] for k in sem])
