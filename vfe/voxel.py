@@ -167,12 +167,14 @@ def visible_size(points: np.ndarray) -> tuple[float, float]:
 
     A single view's grid is scaled by its own extent (:func:`frame_from_points`), so the encoder never
     sees how large an object is; these two numbers carry it (``vfe_env``'s size likelihood uses them).
+    Not :func:`footprint_diameter` (exact, a convex hull per view): it costs over 10x as much per view and
+    :func:`single_view` runs this for every view (``benchmarks/bench_visible_size.py``).
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
         raise ValueError(f"visible_size: points must be a non-empty (n, 3) array, got shape {pts.shape}")
-    proj = pts[:, :2] @ _SPAN_DIRECTIONS.T
-    return float(max(pts[:, 2].max(), 0.0)), float((proj.max(axis=0) - proj.min(axis=0)).max())
+    proj = _SPAN_DIRECTIONS @ pts[:, :2].T  # (12, n): reductions along contiguous rows, ~4x faster than (n, 12)
+    return float(max(pts[:, 2].max(), 0.0)), float((proj.max(axis=1) - proj.min(axis=1)).max())
 
 
 def occupancy(coords: np.ndarray, grid: int) -> np.ndarray:
