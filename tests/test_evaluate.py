@@ -336,3 +336,15 @@ def test_near_duplicates_iou_by_brute_force_and_a_copied_model_is_found(tmp_path
     pfile.write_text(json.dumps({"predictions": {"sample": [int(ds.indices("test")[0])], "mle": [0]}}))
     with pytest.raises(ValueError, match="not all in the val split"):
         nd.study(ds, {"val": str(pfile)}, fraction=0.2, seed=0)
+
+
+def test_viewpoint_labels_map_into_a_finer_checkpoints_bins():
+    """A 24-view checkpoint scored on 12-view data: data view v (azimuth 2πv/12) is the model's view
+    2v; a count that does not nest has no exact correspondence (None: the metric is skipped)."""
+    from vfe.evaluate import viewpoint_labels_for
+
+    labels = np.arange(12)
+    assert np.array_equal(viewpoint_labels_for(labels, 12, 24), 2 * labels)
+    assert np.array_equal(viewpoint_labels_for(labels, 12, 12), labels)
+    assert viewpoint_labels_for(labels, 24, 12) is None
+    assert viewpoint_labels_for(labels, 12, 18) is None

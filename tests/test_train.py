@@ -149,6 +149,39 @@ def test_init_from_starts_fresh_with_loaded_weights(data_path, tmp_path):
         train(_cfg(data_path, tmp_path / "c", f"train.init_from={tmp_path / 'missing.pt'}"))
 
 
+def test_init_from_resamples_viewpoints_to_a_multiple(data_path, tmp_path):
+    """A checkpoint of 4-view data warm-starts a run on 8-view data (as 12 -> 24): view 2i keeps old
+    view i's prior column, view 2i + 1 gets the mean of old views i and i + 1; every other weight is
+    loaded as is. Counts that do not nest, and any other config difference, are refused."""
+    from vfe.checkpoint import VIEWPOINT_PRIOR_WEIGHT, resample_viewpoints
+
+    a = tmp_path / "a"
+    train(_cfg(data_path, a))
+    p8 = tmp_path / "v8.npz"
+    make_synthetic_dataset(n_classes=3, models_per_class=2, test_per_class=1, views=8).save(p8)
+    b = tmp_path / "b"
+    s = train(_cfg(p8, b, f"train.init_from={a / 'last.pt'}", "train.lr=0", "train.max_steps=1"))
+    assert s["step"] == 1
+    wa, wb = load_checkpoint(a / "last.pt")["model"], load_checkpoint(b / "last.pt")["model"]
+    old, new = wa[VIEWPOINT_PRIOR_WEIGHT], wb[VIEWPOINT_PRIOR_WEIGHT]
+    assert old.shape[1] == 4 and new.shape == (old.shape[0], 8)
+    for i in range(4):
+        assert torch.equal(new[:, 2 * i], old[:, i])
+        assert torch.allclose(new[:, 2 * i + 1], (old[:, i] + old[:, (i + 1) % 4]) / 2)
+    convs = [k for k in wa if k.endswith("weight") and wa[k].dim() == 5]
+    assert convs and all(torch.equal(wa[k], wb[k]) for k in convs)
+    with pytest.raises(CheckpointError, match="multiple"):
+        resample_viewpoints(wa, 4, 6)
+    p6 = tmp_path / "v6.npz"
+    make_synthetic_dataset(n_classes=3, models_per_class=2, test_per_class=1, views=6).save(p6)
+    with pytest.raises(CheckpointError, match="multiple"):
+        train(_cfg(p6, tmp_path / "c", f"train.init_from={a / 'last.pt'}"))
+    p4 = tmp_path / "c4.npz"  # 4 classes: a difference resampling does not cover
+    make_synthetic_dataset(n_classes=4, models_per_class=2, test_per_class=1, views=8).save(p4)
+    with pytest.raises(CheckpointError, match="n_classes"):
+        train(_cfg(p4, tmp_path / "d", f"train.init_from={a / 'last.pt'}"))
+
+
 def test_time_budget_stops_and_saves(data_path, tmp_path):
     out = tmp_path / "budget"
     s = train(_cfg(data_path, out, "train.epochs=5", "train.time_budget_s=0"))

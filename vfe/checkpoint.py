@@ -171,6 +171,56 @@ def check_model_config(found: dict, expected: dict | VFEConfig, where: str) -> N
         raise CheckpointError(f"checkpoint {where} was trained with a different model config ({lines})")
 
 
+#: The one weight whose shape depends on the number of viewpoints: the viewpoint prior's first layer,
+#: (prior_hidden, n_viewpoints); a one-hot l^v selects one of its columns.
+VIEWPOINT_PRIOR_WEIGHT = "priors.nets.viewpoint.fc1.weight"
+
+
+def resample_viewpoints(weights: dict, n_from: int, n_to: int) -> dict:
+    """``weights`` (a VFE state dict trained with ``n_from`` viewpoints) for a model with ``n_to``, where
+    ``n_to`` is a multiple of ``n_from`` (12 -> 24: the paper's two training sets). View v of V sits at
+    azimuth 2πv/V (:func:`vfe.data.view_poses`), so view k·i of the new set is view i of the old one and
+    keeps its column; the k − 1 views between old views i and i + 1 (cyclically) get the linear
+    interpolation of their two columns. Only the viewpoint prior's first layer changes; a new dict is
+    returned. Raises :class:`CheckpointError` for counts that do not nest."""
+    if not (isinstance(n_from, int) and isinstance(n_to, int) and n_from >= 1 and n_to >= 1
+            and n_to % n_from == 0):
+        raise CheckpointError(f"cannot resample {n_from} viewpoints to {n_to}: the new count must be a "
+                              f"multiple of the old one (e.g. 12 -> 24)")
+    w = weights.get(VIEWPOINT_PRIOR_WEIGHT)
+    if w is None or w.dim() != 2 or w.shape[1] != n_from:
+        got = None if w is None else tuple(w.shape)
+        raise CheckpointError(f"{VIEWPOINT_PRIOR_WEIGHT} should have shape (hidden, {n_from}), got {got}")
+    k = n_to // n_from
+    frac = torch.arange(n_to, dtype=torch.float64) / k          # position of each new view in old units
+    lo = frac.floor().long()
+    t = (frac - lo).to(w.dtype)
+    new = w[:, lo] * (1 - t) + w[:, (lo + 1) % n_from] * t
+    out = dict(weights)
+    out[VIEWPOINT_PRIOR_WEIGHT] = new.contiguous()
+    return out
+
+
+def load_init_weights(path: str | os.PathLike, model_config: VFEConfig) -> tuple[dict, str | None]:
+    """(state dict for ``model_config``, a note or None): the weights of checkpoint ``path`` to start a
+    fresh run (``train.init_from``). The configs must agree, except that a checkpoint trained with
+    fewer viewpoints whose count divides the new one is resampled by :func:`resample_viewpoints`
+    (e.g. a 12-view checkpoint warm-starting a run on 24-view data); anything else raises
+    :class:`CheckpointError` naming the differing fields."""
+    state = load_checkpoint(path)
+    found = VFEConfig.from_dict(state["model_config"])
+    weights, note = state["model"], None
+    if found.n_viewpoints != model_config.n_viewpoints:
+        same_otherwise = VFEConfig.from_dict({**found.to_dict(), "n_viewpoints": model_config.n_viewpoints})
+        check_model_config(same_otherwise.to_dict(), model_config, where=str(path))
+        weights = resample_viewpoints(weights, found.n_viewpoints, model_config.n_viewpoints)
+        note = (f"viewpoint prior resampled from {found.n_viewpoints} to {model_config.n_viewpoints} views "
+                f"(vfe.checkpoint.resample_viewpoints)")
+    else:
+        check_model_config(state["model_config"], model_config, where=str(path))
+    return weights, note
+
+
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[VFE, dict]:
     """(VFE in eval mode, checkpoint dict) from a checkpoint file."""
     state = load_checkpoint(path)

@@ -281,6 +281,16 @@ def plot_pr(curves: dict[str, dict], path: Path) -> None:
     plt.close(fig)
 
 
+def viewpoint_labels_for(labels: np.ndarray, data_views: int, model_views: int) -> np.ndarray | None:
+    """The data's viewpoint labels (of ``data_views`` views at azimuths 2πv/V) in a model's
+    ``model_views`` bins: v · model_views / data_views when the model's count is a multiple of the
+    data's (a 24-view checkpoint scored on 12-view data), else None (no exact correspondence)."""
+    labels = np.asarray(labels)
+    if model_views % data_views:
+        return None
+    return labels * (model_views // data_views)
+
+
 # -- the evaluation ----------------------------------------------------------------------------------
 def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None = None,
              baselines: dict[str, str] | None = None, split: str = "test", device: str = "cpu",
@@ -337,8 +347,14 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
                                            "N(mu_si; mu_i, I) over the class's training instances")
         result["mle_sC"]["minus_mle"] = paired_hits(pred_sc == labels, pred == labels, ds.model_index[idx])
         result["predictions"]["mle_sC"] = pred_sc.tolist()
-    vp = enc.viewpoint(code)
-    result["viewpoint_accuracy"] = float((vp == ds.label_viewpoint[idx]).mean())
+    vp_true = viewpoint_labels_for(ds.label_viewpoint[idx], ds.views, enc.views)
+    if vp_true is None:
+        why = (f"the checkpoint's {enc.views} viewpoints are not a multiple of the data's {ds.views}: "
+               f"its bins do not contain the data's views")
+        log.warning("viewpoint_accuracy skipped: %s", why)
+        result["viewpoint_accuracy"] = {"skipped": why}
+    else:
+        result["viewpoint_accuracy"] = float((enc.viewpoint(code) == vp_true).mean())
     prior = enc.prior_means("class")
     result["prior_distances"] = prior_distances(prior)
     objects = ds.model_index[idx]

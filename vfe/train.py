@@ -57,7 +57,7 @@ import torch.distributed as dist
 import yaml
 from torch import nn
 
-from vfe.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from vfe.checkpoint import CheckpointError, load_checkpoint, load_init_weights, save_checkpoint
 from vfe.config import ConfigError, Key, apply_overrides, check_values, defaults_of, load_yaml, merge
 from vfe.dataset import VoxelDataset
 from vfe.fileio import atomic_write_text
@@ -78,7 +78,9 @@ TRAIN_KEYS: dict[str, Key] = {
                        "the global step (so --resume continues it exactly)", choices=("constant", "cosine")),
     "lr_min": Key(0.0, float, "final learning rate of the cosine schedule", lo=0),
     "init_from": Key(None, str, "checkpoint whose model weights start a fresh run (not a resume: the "
-                     "optimizer, step and epoch start anew); ignored with --resume"),
+                     "optimizer, step and epoch start anew); ignored with --resume. A checkpoint with "
+                     "fewer viewpoints that divide the data's (12 -> 24) has its viewpoint prior "
+                     "resampled (vfe.checkpoint.load_init_weights)"),
     "betas": Key([0.9, 0.999], list, "Adam betas", length=2, item=Key(0.9, float, lo=0, hi=1, hi_open=True)),
     "weight_decay": Key(0.0, float, "decoupled (AdamW) weight decay when > 0", lo=0),
     "augment_translation": Key(False, bool, "draw a fresh translation label l^t (and shift s° and s^f "
@@ -623,10 +625,10 @@ class _Trainer:
                       f"continuing with fresh seeds (not bit-identical)", file=sys.stderr)
             return state
         if self.tc.get("init_from"):
-            init = load_checkpoint(self.tc["init_from"], expected_model_config=self.mcfg)
-            self.model.load_state_dict(init["model"])
+            weights, note = load_init_weights(self.tc["init_from"], self.mcfg)
+            self.model.load_state_dict(weights)
             if dd.main:
-                print(f"vfe.train: model weights from {self.tc['init_from']} (step {init.get('step', '?')})",
+                print(f"vfe.train: model weights from {self.tc['init_from']}" + (f"; {note}" if note else ""),
                       file=sys.stderr)
         return None
 
