@@ -152,5 +152,13 @@ def FrontierViewAgent(seed: int = 0):  # noqa: N802 (a factory named like the cl
     return frontier_options_agent(seed=seed, view_unclassified=True)
 
 
+def RelaxedFrontierAgent(seed: int = 0):  # noqa: N802
+    """``frontier_relaxed``: the frontier baseline that, where no frontier or goal cell is reachable on
+    its inflated grid, plans again with obstacles inflated by the robot radius alone
+    (``relaxed_inflation=0``) before it wanders."""
+    return FrontierAgent(seed=seed, relaxed_inflation=0.0)
+
+
 BASELINES = {"random": RandomAgent, "heuristic": HeuristicAgent, "heuristic_scan": ScanHeuristicAgent,
-             "frontier": FrontierAgent, "frontier_options": frontier_options_agent, "frontier_view": FrontierViewAgent}
+             "frontier": FrontierAgent, "frontier_relaxed": RelaxedFrontierAgent,
+             "frontier_options": frontier_options_agent, "frontier_view": FrontierViewAgent}

@@ -58,20 +58,33 @@ class FrontierAgent:
             in the camera's blind zone around the robot).
         scan_turns: TURN_LEFT steps at the start of an episode (12 × 30° = a full look around).
         seed: the generator of the exploration fallback's turns.
+        relaxed_inflation: None (the default): off. A margin (m), e.g. 0.0: when no frontier (or no
+            cell near the goal landmark) is reachable on the grid inflated by ``inflation``, plan again
+            with obstacles inflated by the robot radius plus this margin, before falling back to
+            wandering. The env's free space is the floor eroded by the radius alone, so passages
+            it lets the robot through can be closed by the planning margin and the cell rounding
+            (scripts/timeout_study.py: a robot boxed into a pocket wanders for the rest of the episode).
     """
 
     def __init__(self, robot: dict | RobotConfig | None = None, cell: float = 0.1, extent: float = 21.0,
                  belief_threshold: float = 0.5, stop_distance: float = 0.8, blocked_stop_distance: float = 1.4,
                  inflation: float = 0.05, floor_height: float = 0.08, obstacle_height: float = 2.0,
                  free_range: float = 4.0, lookahead: float = 0.5, min_frontier_distance: float = 0.6,
-                 scan_turns: int = 12, seed: int | None = 0):
+                 scan_turns: int = 12, seed: int | None = 0, relaxed_inflation: float | None = None):
         self.robot = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         self.mapper = OccupancyMapper(self.robot, cell=cell, extent=extent, floor_height=floor_height,
                                       obstacle_height=obstacle_height, free_range=free_range)
         self.belief_threshold = belief_threshold
         self.stop_distance = stop_distance
         self.blocked_stop_distance = blocked_stop_distance
-        self.inflate_cells = int(math.ceil((self.robot.radius + inflation) / self.cell))
+        self.inflate_cells = self._cells(self.robot.radius + inflation)
+        if relaxed_inflation is not None and not (isinstance(relaxed_inflation, (int, float))
+                                                  and 0.0 <= float(relaxed_inflation) <= inflation):
+            raise ConfigError(f"relaxed_inflation must be None or a margin in [0, inflation={inflation}] m, "
+                              f"got {relaxed_inflation!r}")
+        self.relaxed_cells = None if relaxed_inflation is None else self._cells(self.robot.radius + relaxed_inflation)
+        if self.relaxed_cells is not None and self.relaxed_cells >= self.inflate_cells:
+            self.relaxed_cells = None  # the same grid: nothing to relax
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
         self.scan_turns = int(scan_turns)
@@ -79,6 +92,10 @@ class FrontierAgent:
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self._memory: list[dict] = []
+
+    def _cells(self, metres: float) -> int:
+        """Grid cells covering ``metres`` (ceil, tolerant of float error: 0.2 m at 0.1 m is 2 cells)."""
+        return int(math.ceil(metres / self.cell - 1e-9))
 
     # the grid's geometry is the mapper's (one source of truth)
     cell = property(lambda self: self.mapper.cell)
@@ -121,9 +138,10 @@ class FrontierAgent:
         return self.mapper.to_xy(ij)
 
     # -- planning ------------------------------------------------------------------------------------
-    def _plan(self, mem: dict, start: np.ndarray):
-        """Dijkstra from the robot's cell over the non-inflated cells of a crop of the grid:
-        (distance (crop), predecessors (crop), crop offset, traversable crop)."""
+    def _plan(self, mem: dict, start: np.ndarray, inflate: int | None = None):
+        """Dijkstra from the robot's cell over the non-inflated cells of a crop of the grid (obstacles
+        inflated by ``inflate`` cells, default ``inflate_cells``): (distance (crop), predecessors
+        (crop), crop offset, traversable crop)."""
         known = mem["free"] | mem["occ"]
         ii, jj = np.nonzero(known)
         margin = int(1.5 / self.cell)
@@ -132,7 +150,7 @@ class FrontierAgent:
         j0 = max(0, min(int(jj.min()) if len(jj) else start[1], start[1]) - margin)
         j1 = min(self.n, max(int(jj.max()) if len(jj) else start[1], start[1]) + margin + 1)
         occ = mem["occ"][i0:i1, j0:j1]
-        r = self.inflate_cells
+        r = self.inflate_cells if inflate is None else int(inflate)
         yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
         blocked = ndimage.binary_dilation(occ, structure=xx**2 + yy**2 <= r * r) if occ.any() else occ.copy()
         si, sj = start[0] - i0, start[1] - j0
@@ -229,11 +247,15 @@ class FrontierAgent:
             mem["scanned"] += 1
             return TURN_LEFT
         plan = self._plan(mem, start)
+        relaxed = _Lazy(lambda: self._plan(mem, start, self.relaxed_cells)) if self.relaxed_cells is not None else None
         if target is not None:
             a = self._approach(target, pose, mem, plan, start, blocked)
+            if a is None and relaxed is not None and not np.isfinite(
+                    self._goal_field(plan, target)):  # the landmark unreachable on the inflated grid
+                a = self._approach(target, pose, mem, relaxed(), start, blocked)
             if a is not None:
                 return a
-        return self._explore(pose, mem, plan, blocked)
+        return self._explore(pose, mem, plan, blocked, relaxed)
 
     def _approach(self, target: np.ndarray, pose: np.ndarray, mem: dict, plan, start: np.ndarray,
                   blocked: bool) -> int | None:
@@ -261,6 +283,13 @@ class FrontierAgent:
             return None
         return self._steer(pose, mem, plan, goal, blocked)
 
+    def _goal_field(self, plan, target: np.ndarray) -> float:
+        """Path length (m) on ``plan`` to the reachable cell nearest to ``target`` (inf when none is
+        within ``stop_distance`` of it)."""
+        field = plan[0]
+        near = self._cell_distances(plan, target) <= self.stop_distance
+        return float(field[near].min()) if near.any() else math.inf
+
     def _cell_distances(self, plan, target: np.ndarray) -> np.ndarray:
         """Distance (m) from every cell centre of the plan's crop to the map point ``target``."""
         field, _, _, (i0, j0), _ = plan
@@ -276,26 +305,31 @@ class FrontierAgent:
             return TURN_LEFT if bearing > 0 else TURN_RIGHT
         return None
 
-    def _explore(self, pose: np.ndarray, mem: dict, plan, blocked: bool) -> int:
-        """The step towards the current (else the nearest) frontier; with none left (or no path), move
-        forward and turn on collisions."""
-        field, _, _, (i0, j0), _ = plan
-        goal = mem["goal"]
-        if goal is not None:  # keep the current frontier while it is one and not reached
-            gi, gj = goal[0] - i0, goal[1] - j0
-            fronts = self._frontiers(mem, plan)
-            still = len(fronts) and bool(np.any((fronts[:, 0] == gi) & (fronts[:, 1] == gj)))
-            if np.hypot(*(self._to_xy(goal) - pose[:2])) < 0.4 or not still:
+    def _explore(self, pose: np.ndarray, mem: dict, plan, blocked: bool, relaxed=None) -> int:
+        """The step towards the current (else the nearest) frontier, on ``plan`` or, where it reaches
+        none, on the ``relaxed`` one (a :class:`_Lazy` plan, or None); with none left (or no path),
+        move forward and turn on collisions."""
+        plans = [plan] if relaxed is None else [plan, relaxed]
+        goal, use = mem["goal"], plan
+        if goal is not None:  # keep the current frontier while it is one (on either plan) and not reached
+            use = next((p for p in plans if self._is_frontier(mem, _get(p), goal)), None)
+            if np.hypot(*(self._to_xy(goal) - pose[:2])) < 0.4 or use is None:
                 self._visit(mem, goal)
-                goal = None
+                goal, use = None, plan
         if goal is None:
-            fronts = self._frontiers(mem, plan)
-            if len(fronts):
-                d = field[fronts[:, 0], fronts[:, 1]]
-                goal = fronts[int(np.argmin(d))] + np.array([i0, j0])
+            for p in plans:
+                pl = _get(p)
+                fronts = self._frontiers(mem, pl)
+                if len(fronts):
+                    field, _, _, (i0, j0), _ = pl
+                    d = field[fronts[:, 0], fronts[:, 1]]
+                    goal, use = fronts[int(np.argmin(d))] + np.array([i0, j0]), p
+                    break
         mem["goal"] = goal
+        use = _get(use)
         if goal is not None:
-            a = self._steer(pose, mem, plan, np.array([goal - np.array([i0, j0])]), blocked)
+            i0, j0 = use[3]
+            a = self._steer(pose, mem, use, np.array([goal - np.array([i0, j0])]), blocked)
             if a is not None:
                 return a
             self._visit(mem, goal)
@@ -304,6 +338,12 @@ class FrontierAgent:
         if blocked:
             return int(self.rng.choice([TURN_LEFT, TURN_RIGHT]))
         return MOVE_FORWARD
+
+    def _is_frontier(self, mem: dict, plan, goal: np.ndarray) -> bool:
+        """Whether the grid cell ``goal`` is one of ``plan``'s reachable frontier cells."""
+        i0, j0 = plan[3]
+        fronts = self._frontiers(mem, plan)
+        return bool(len(fronts)) and bool(np.any((fronts[:, 0] == goal[0] - i0) & (fronts[:, 1] == goal[1] - j0)))
 
     def _visit(self, mem: dict, goal: np.ndarray) -> None:
         r = int(0.6 / self.cell)
@@ -326,3 +366,20 @@ class FrontierAgent:
         x, y = (float(v) for v in o["landmark_position"][j])
         c, s = math.cos(pose[2]), math.sin(pose[2])
         return pose[:2] + np.array([c * x - s * y, s * x + c * y])
+
+
+class _Lazy:
+    """A value computed on the first call and kept (the relaxed plan: one more Dijkstra, only on the
+    steps that need it)."""
+
+    def __init__(self, make):
+        self._make, self._value, self._done = make, None, False
+
+    def __call__(self):
+        if not self._done:
+            self._value, self._done = self._make(), True
+        return self._value
+
+
+def _get(plan):
+    return plan() if isinstance(plan, _Lazy) else plan

@@ -220,18 +220,20 @@ def _play(agent, env: gym.Env, seed: int, deterministic: bool, on_step) -> dict:
             "stopped": bool(term)}  # the episode ended by STOP (else by the step budget)
 
 
-def frontier_rollouts(worker, env_kw: dict, seeds, workers: int = 1) -> list:
+def frontier_rollouts(worker, env_kw: dict, seeds, workers: int = 1, agent_kw: dict | None = None) -> list:
     """Play the frontier baseline (:class:`agents.frontier.FrontierAgent`) on the episodes ``seeds`` of the
     env ``env_kw``, split over ``workers`` spawned processes (SB3's and the env's own start method):
     each process builds one env and calls ``worker(env, play)``, where ``play(on_step)`` plays the
     process's episodes in seed order with :func:`run_episode` (``on_step()`` after every env step).
     ``worker`` (a module-level function, so it pickles) reads what it needs from ``env.unwrapped`` in
     ``on_step`` and returns it; the results come back in seed order, one per process. For analysis
-    scripts that need the env's ground truth (scripts/fit_size_likelihood.py, scripts/belief_calibration.py)."""
+    scripts that need the env's ground truth (scripts/fit_size_likelihood.py, scripts/belief_calibration.py,
+    scripts/timeout_study.py). ``agent_kw``: keyword arguments of the agent (e.g. ``relaxed_inflation``)."""
     seeds = [int(s) for s in seeds]
     if not seeds or int(workers) < 1:
         raise ValueError(f"frontier_rollouts needs seeds and workers >= 1, got {len(seeds)} seeds, {workers} workers")
-    jobs = [(worker, env_kw, [int(s) for s in c]) for c in np.array_split(seeds, min(int(workers), len(seeds)))]
+    jobs = [(worker, env_kw, [int(s) for s in c], dict(agent_kw or {}))
+            for c in np.array_split(seeds, min(int(workers), len(seeds)))]
     if len(jobs) == 1:
         return [_frontier_chunk(jobs[0])]
     import multiprocessing as mp
@@ -243,9 +245,9 @@ def frontier_rollouts(worker, env_kw: dict, seeds, workers: int = 1) -> list:
 def _frontier_chunk(job):
     from agents.frontier import FrontierAgent
 
-    worker, env_kw, seeds = job
+    worker, env_kw, seeds, agent_kw = job
     env = make_env(env_kw)
-    agent = FrontierAgent(robot=env_kw.get("robot"))
+    agent = FrontierAgent(robot=env_kw.get("robot"), **agent_kw)
     try:
         def play(on_step=None):
             for seed in seeds:

@@ -22,7 +22,7 @@ from agents.options import (
 )
 from vfe.config import ConfigError
 from vfe_env.occupancy import OccupancyMapper
-from vfe_env.robot import MOVE_FORWARD, STOP, RobotConfig
+from vfe_env.robot import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, RobotConfig
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = dict(room_size=(3.0, 3.0), n_objects=2, max_steps=40, robot={"image_width": 64, "image_height": 48},
@@ -282,3 +282,44 @@ def test_option_baselines_follow_the_env_slots_and_configs_check_values(tiny_che
         load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.view_distance=[1, 2, 3]"])
     with pytest.raises(ConfigError, match="options keys"):
         load_config(REPO / "configs/ppo/multiroom_options.yaml", ["options.cell=0.2"])
+
+
+def test_relaxed_inflation_finds_the_frontier_through_a_narrow_passage():
+    """A pocket whose only exit is 0.5 m wide: the planning grid (radius 0.2 + margin 0.05 m, 3 cells)
+    closes it, so the plain agent finds no reachable frontier and wanders (MOVE_FORWARD); with
+    ``relaxed_inflation=0`` (2 cells) the exit opens and the agent turns towards the frontier beyond
+    it. The plain agent's choice is unchanged by the option's existence (None: off)."""
+    def world(fa):
+        mem = fa._new_memory()
+        # known free: a 2 m square pocket around the origin and a corridor beyond its exit at x ≈ 1.0
+        xy = np.stack(np.meshgrid(np.arange(-1.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05), indexing="ij"), -1).reshape(-1, 2)
+        ij = fa._to_cell(xy)
+        mem["free"][ij[:, 0], ij[:, 1]] = True
+        # walls of the pocket, with an exit in the east wall at y ∈ [0.3, 0.8): 5 cells (0.5 m)
+        ring = [(x, y) for x in np.arange(-1.0, 1.05, 0.05) for y in (-1.0, 0.95)]
+        ring += [(x, y) for y in np.arange(-1.0, 1.0, 0.05) for x in (-1.0,)]
+        ring += [(1.0, y) for y in np.arange(-1.0, 1.0, 0.05) if not 0.3 <= y < 0.8]
+        w = fa._to_cell(np.array(ring))
+        mem["occ"][w[:, 0], w[:, 1]] = True
+        mem["free"][w[:, 0], w[:, 1]] = False
+        mem["scanned"] = fa.scan_turns
+        return mem
+
+    pose = np.array([0.0, 0.0, math.pi])  # facing west, away from the exit
+    plain, relaxed = FrontierAgent(cell=0.1, extent=5.0), FrontierAgent(cell=0.1, extent=5.0, relaxed_inflation=0.0)
+    assert plain.inflate_cells == 3 and relaxed.relaxed_cells == 2 and plain.relaxed_cells is None
+    for fa in (plain, relaxed):
+        mem = world(fa)
+        start = fa._to_cell(pose[:2])
+        assert len(fa._frontiers(mem, fa._plan(mem, start))) == 0  # the inflated grid reaches no frontier
+    mem = world(plain)
+    assert plain._choose({"landmark_mask": np.zeros(4)}, pose, mem, blocked=False) == MOVE_FORWARD  # wanders
+    assert mem["goal"] is None
+    mem = world(relaxed)
+    fronts = relaxed._frontiers(mem, relaxed._plan(mem, relaxed._to_cell(pose[:2]), relaxed.relaxed_cells))
+    assert len(fronts) > 0
+    a = relaxed._choose({"landmark_mask": np.zeros(4)}, pose, mem, blocked=False)
+    assert a in (TURN_LEFT, TURN_RIGHT) and mem["goal"] is not None  # heads for the frontier past the exit
+    assert relaxed._to_xy(mem["goal"])[0] > 0.9
+    with pytest.raises(ValueError, match="relaxed_inflation"):
+        FrontierAgent(relaxed_inflation=0.5)
