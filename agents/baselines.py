@@ -12,6 +12,8 @@ from a VecEnv (dict of (N, ...) arrays -> (N,) actions).
 * ``heuristic_scan`` (:func:`ScanHeuristicAgent`): the same with a full turn on the spot first.
 * ``frontier`` (:class:`agents.frontier.FrontierAgent`): frontier exploration on an occupancy grid
   built from the depth observation (needs ``include_depth=True``), then the most likely target landmark.
+* ``frontier_relaxed`` (:func:`RelaxedFrontierAgent`): the same, replanning on the grid inflated by the
+  robot radius alone where its own grid reaches no frontier, before it wanders (docs/results/agents.md).
 * ``frontier_options`` / ``frontier_view`` (:mod:`agents.options`): the frontier rule decided once per
   option (explore, approach landmark k) on the same map and planner; ``frontier_view`` first takes a
   whole view of each unclassified landmark within 5 m. Single env (one episode at a time).
