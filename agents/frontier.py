@@ -13,7 +13,8 @@ move) marks the cells ahead as occupied. Then each step:
    step brings it nearer (blocked, the nearest such cell less than a step away), explore instead;
 2. otherwise the goal is the nearest frontier (a known-free cell next to unknown space, in a
    cluster of at least 3 cells and not in a disc already reached), by geodesic distance on the grid;
-3. no frontier left: move forward, turn on collisions.
+3. no frontier left: move forward, turn on collisions (with ``relaxed_inflation`` set, the grid
+   inflated by the robot radius alone is searched for a frontier first).
 
 Plans are 8-connected Dijkstra paths (:func:`scipy.sparse.csgraph.dijkstra`) on the grid with
 obstacles inflated by the robot radius plus a margin; unknown cells count as traversable (the usual
@@ -58,10 +59,14 @@ class FrontierAgent:
             in the camera's blind zone around the robot).
         scan_turns: TURN_LEFT steps at the start of an episode (12 × 30° = a full look around).
         seed: the generator of the exploration fallback's turns.
-        relaxed_inflation: None (the default): off. A margin (m), e.g. 0.0: when no frontier (or no
-            cell near the goal landmark) is reachable on the grid inflated by ``inflation``, plan again
-            with obstacles inflated by the robot radius plus this margin, before falling back to
-            wandering. The env's free space is the floor eroded by the radius alone, so passages
+        relaxed_inflation: None (the default): off. A margin (m), e.g. 0.0: when no frontier is
+            reachable on the grid inflated by ``inflation``, plan again with obstacles inflated by the
+            robot radius plus this margin (rounded up to cells) before falling back to wandering, and
+            keep a frontier chosen there while it stays one on either grid; when the approach to the
+            goal landmark gives up on the inflated grid and no cell within ``stop_distance`` of the
+            landmark is reachable there, that step's approach is planned on the relaxed grid (one
+            step at a time: the next step tries the inflated grid first again). The env's free space
+            is the floor eroded by the radius alone, so passages
             it lets the robot through can be closed by the planning margin and the cell rounding
             (scripts/timeout_study.py: a robot boxed into a pocket wanders for the rest of the episode).
     """
@@ -77,7 +82,7 @@ class FrontierAgent:
         self.belief_threshold = belief_threshold
         self.stop_distance = stop_distance
         self.blocked_stop_distance = blocked_stop_distance
-        self.inflate_cells = self._cells(self.robot.radius + inflation)
+        self.inflate_cells = int(math.ceil((self.robot.radius + inflation) / self.cell))  # as before the fallback
         if relaxed_inflation is not None and not (isinstance(relaxed_inflation, (int, float))
                                                   and 0.0 <= float(relaxed_inflation) <= inflation):
             raise ConfigError(f"relaxed_inflation must be None or a margin in [0, inflation={inflation}] m, "
@@ -284,8 +289,8 @@ class FrontierAgent:
         return self._steer(pose, mem, plan, goal, blocked)
 
     def _goal_field(self, plan, target: np.ndarray) -> float:
-        """Path length (m) on ``plan`` to the reachable cell nearest to ``target`` (inf when none is
-        within ``stop_distance`` of it)."""
+        """The shortest path length (m) on ``plan`` to a cell within ``stop_distance`` of ``target``
+        (inf when no such cell is reachable)."""
         field = plan[0]
         near = self._cell_distances(plan, target) <= self.stop_distance
         return float(field[near].min()) if near.any() else math.inf

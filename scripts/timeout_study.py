@@ -1,4 +1,4 @@
-"""Why the frontier baseline runs out of steps: each failed episode put in one of four classes.
+"""Why the frontier baseline fails: each failed episode put in one of five classes.
 
     python scripts/timeout_study.py --task multiroom --episodes 120 --seed 90000 --features oracle \
         --workers 2 --out docs/results/timeout_study_multiroom.json
@@ -7,7 +7,8 @@ The frontier baseline (agents/frontier.py) plays ``--episodes`` **train-split** 
 ``--seed``, ``--seed`` + 1, …; no eval episode is read). After every env step the script reads the env's
 ground truth (``env.unwrapped``): the robot's geodesic distance to the success region, whether the
 mapper holds a landmark whose nearest object is a target-class one, within ``--radius``, and that
-landmark's belief in the target class. A failed episode is then
+landmark's belief in the target class. A failed episode is then ``wrong_stop`` when it ended by a STOP
+(away from every target), else a time-out of one of four kinds:
 
 * ``never_mapped``: no landmark ever formed at a target object (exploration did not find it);
 * ``mapped_below_threshold``: a landmark formed there, but its belief in the target class never reached
@@ -16,12 +17,13 @@ landmark's belief in the target class. A failed episode is then
   border, not occluded), so an object never seen whole keeps a uniform belief;
 * ``mapped_not_reached``: the belief passed the threshold, but the robot never came within the success
   distance (navigation failed);
-* ``reached_no_stop``: the belief passed, the robot was inside the success region (within the success
-  distance of a target) and did not STOP there in time.
+* ``reached_no_stop``: the belief passed, and after that the robot was within the success distance of
+  a target (the env's own test) and did not STOP there in time.
 
-Per class it reports the episodes, their start distance, the share of steps that turned in place,
-that were blocked forward moves (the pose did not change), and that revisited a 0.5 m cell already
-visited; for ``never_mapped`` also whether any visited pose had a line of sight to a target
+Per class it reports the episodes, their start distance, and the shares of all steps that turned in
+place, that were blocked forward moves (the env's collision flag), and that entered a 0.5 m cell
+visited before (moves within one cell do not count); for ``never_mapped`` also whether any visited
+pose had a line of sight to a target
 (``env.target_visible_from``: walls only, no camera field of view or range), i.e. whether the robot
 passed where it could have seen it. With ``--features oracle`` the classes are exact, so the time-outs
 left are the planner's, not perception's.
@@ -36,7 +38,7 @@ import time
 
 import numpy as np
 
-KINDS = ("never_mapped", "mapped_below_threshold", "mapped_not_reached", "reached_no_stop")
+KINDS = ("wrong_stop", "never_mapped", "mapped_below_threshold", "mapped_not_reached", "reached_no_stop")
 
 
 def _trace(env, play, radius: float, threshold: float, los_every: int) -> list[dict]:
@@ -49,8 +51,9 @@ def _trace(env, play, radius: float, threshold: float, los_every: int) -> list[d
 
     def start():
         cur.clear()
-        cur.update(steps=0, turns=0, blocked=0, revisits=0, cells=set(), first_mapped=None, first_passed=None,
-                   min_geo=math.inf, los=False, start_geo=float(u._geodesic(u._pose_start)),
+        cur.update(steps=0, turns=0, blocked=0, revisits=0, cells=set(), cell=None, first_mapped=None,
+                   first_passed=None, reached=False, stopped=False, min_geo=math.inf, los=False,
+                   start_geo=float(u._geodesic(u._pose_start)),
                    objects=np.array([o.position for o in u.room.objects]),
                    classes=np.array([o.class_id for o in u.room.objects]))
 
@@ -63,9 +66,11 @@ def _trace(env, play, radius: float, threshold: float, los_every: int) -> list[d
         cur["steps"] = int(u._steps)
         cur["turns"] += int(a in (2, 3))
         cur["blocked"] += int(a == 1 and bool(u._collided))
+        cur["stopped"] = a == 0
         cell = tuple(np.floor(np.asarray(u._pose[:2], float) / 0.5).astype(int))
-        cur["revisits"] += int(a == 1 and cell in cur["cells"])
+        cur["revisits"] += int(cell != cur["cell"] and cell in cur["cells"])
         cur["cells"].add(cell)
+        cur["cell"] = cell
         cur["min_geo"] = min(cur["min_geo"], float(u._geodesic(u._pose)))
         if los_every and not cur["los"] and u._steps % los_every == 0:
             cur["los"] = bool(u.target_visible_from(np.asarray(u._pose[:2], float)))
@@ -83,7 +88,9 @@ def _trace(env, play, radius: float, threshold: float, los_every: int) -> list[d
             lb = lm.class_logbelief
             if cur["first_passed"] is None and lb is not None and math.exp(float(lb[u.target])) >= threshold:
                 cur["first_passed"] = int(u._steps)
-        cur["success"] = bool(u._success) if hasattr(u, "_success") else None
+        if cur["first_passed"] is not None and not cur["reached"]:  # reached only once the belief passed
+            cur["reached"] = u._target_distance(u._pose) <= u.cfg.success_distance
+        cur["success"] = bool(u._success)
         cur["max_steps"] = int(u.cfg.max_steps)
 
     play(on_step)
@@ -99,13 +106,15 @@ def _finish(cur: dict) -> dict:
             "first_mapped": cur["first_mapped"], "first_passed": cur["first_passed"],
             "line_of_sight": cur["los"], "turn_share": cur["turns"] / n, "blocked_share": cur["blocked"] / n,
             "revisit_share": cur["revisits"] / n, "cells": len(cur["cells"]),
-            "reached": cur["min_geo"] <= 1e-9}  # the geodesic field is 0 inside the success region
+            "reached": bool(cur["reached"]), "stopped": bool(cur["stopped"])}
 
 
 def classify(ep: dict) -> str | None:
     """The failure class of one episode record (None for a success)."""
     if ep["success"]:
         return None
+    if ep["stopped"]:
+        return "wrong_stop"
     if ep["first_mapped"] is None:
         return "never_mapped"
     if ep["first_passed"] is None:
@@ -152,6 +161,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--episodes and --workers must be >= 1, --los-every >= 0 and --radius > 0")
     if not 0 < args.threshold < 1:
         ap.error("--threshold must lie in (0, 1)")
+    if args.relaxed_inflation is not None and not 0 <= args.relaxed_inflation <= 0.05:
+        ap.error("--relaxed-inflation must be a margin in [0, 0.05] m (the agent's inflation)")
+    if any(item.split("=", 1)[0] == "features" for item in args.env):
+        ap.error("give the features with --features, not --env features=...")
     from agents.evaluate import parse_env_overrides, task_env_kwargs
     from agents.rollout import frontier_rollouts
     from vfe.fileio import write_json

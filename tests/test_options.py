@@ -292,7 +292,8 @@ def test_relaxed_inflation_finds_the_frontier_through_a_narrow_passage():
     def world(fa):
         mem = fa._new_memory()
         # known free: a 2 m square pocket around the origin and a corridor beyond its exit at x ≈ 1.0
-        xy = np.stack(np.meshgrid(np.arange(-1.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05), indexing="ij"), -1).reshape(-1, 2)
+        grid = np.meshgrid(np.arange(-1.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05), indexing="ij")
+        xy = np.stack(grid, -1).reshape(-1, 2)
         ij = fa._to_cell(xy)
         mem["free"][ij[:, 0], ij[:, 1]] = True
         # walls of the pocket, with an exit in the east wall at y ∈ [0.3, 0.8): 5 cells (0.5 m)

@@ -170,11 +170,19 @@ def test_init_from_resamples_viewpoints_to_a_multiple(data_path, tmp_path):
         assert torch.allclose(new[:, 2 * i + 1], (old[:, i] + old[:, (i + 1) % 4]) / 2)
     convs = [k for k in wa if k.endswith("weight") and wa[k].dim() == 5]
     assert convs and all(torch.equal(wa[k], wb[k]) for k in convs)
+    # vfe.evaluate scores the 8-view model's viewpoints on the 4-view data (view v is its view 2v);
+    # the 4-view model on 8-view data has no exact bins: the metric is skipped with its reason
+    from vfe.evaluate import evaluate
+
+    fine = evaluate(b / "last.pt", data_path, precision="fp32")
+    assert isinstance(fine["viewpoint_accuracy"], float) and 0.0 <= fine["viewpoint_accuracy"] <= 1.0
+    coarse = evaluate(a / "last.pt", p8, precision="fp32")
+    assert "not a multiple" in coarse["viewpoint_accuracy"]["skipped"]
     with pytest.raises(CheckpointError, match="multiple"):
         resample_viewpoints(wa, 4, 6)
     p6 = tmp_path / "v6.npz"
     make_synthetic_dataset(n_classes=3, models_per_class=2, test_per_class=1, views=6).save(p6)
-    with pytest.raises(CheckpointError, match="multiple"):
+    with pytest.raises(CheckpointError, match=r"init_from checkpoint .*last\.pt .*multiple"):
         train(_cfg(p6, tmp_path / "c", f"train.init_from={a / 'last.pt'}"))
     p4 = tmp_path / "c4.npz"  # 4 classes: a difference resampling does not cover
     make_synthetic_dataset(n_classes=4, models_per_class=2, test_per_class=1, views=8).save(p4)

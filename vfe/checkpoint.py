@@ -201,24 +201,32 @@ def resample_viewpoints(weights: dict, n_from: int, n_to: int) -> dict:
     return out
 
 
-def load_init_weights(path: str | os.PathLike, model_config: VFEConfig) -> tuple[dict, str | None]:
-    """(state dict for ``model_config``, a note or None): the weights of checkpoint ``path`` to start a
+def load_init_weights(path: str | os.PathLike, model_config: VFEConfig) -> tuple[dict, str | None, object]:
+    """(state dict for ``model_config``, a note or None, the checkpoint's step or "?"): the weights of
+    checkpoint ``path`` to start a
     fresh run (``train.init_from``). The configs must agree, except that a checkpoint trained with
     fewer viewpoints whose count divides the new one is resampled by :func:`resample_viewpoints`
     (e.g. a 12-view checkpoint warm-starting a run on 24-view data); anything else raises
     :class:`CheckpointError` naming the differing fields."""
     state = load_checkpoint(path)
-    found = VFEConfig.from_dict(state["model_config"])
+    try:
+        found = VFEConfig.from_dict(state["model_config"])
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {path}: invalid model_config: {err}") from err
     weights, note = state["model"], None
     if found.n_viewpoints != model_config.n_viewpoints:
         same_otherwise = VFEConfig.from_dict({**found.to_dict(), "n_viewpoints": model_config.n_viewpoints})
         check_model_config(same_otherwise.to_dict(), model_config, where=str(path))
-        weights = resample_viewpoints(weights, found.n_viewpoints, model_config.n_viewpoints)
+        try:
+            weights = resample_viewpoints(weights, found.n_viewpoints, model_config.n_viewpoints)
+        except CheckpointError as err:
+            raise CheckpointError(f"train.init_from checkpoint {path} ({found.n_viewpoints} viewpoints) for data "
+                                  f"with {model_config.n_viewpoints}: {err}") from None
         note = (f"viewpoint prior resampled from {found.n_viewpoints} to {model_config.n_viewpoints} views "
                 f"(vfe.checkpoint.resample_viewpoints)")
     else:
         check_model_config(state["model_config"], model_config, where=str(path))
-    return weights, note
+    return weights, note, state.get("step", "?")
 
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[VFE, dict]:

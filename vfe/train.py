@@ -625,11 +625,11 @@ class _Trainer:
                       f"continuing with fresh seeds (not bit-identical)", file=sys.stderr)
             return state
         if self.tc.get("init_from"):
-            weights, note = load_init_weights(self.tc["init_from"], self.mcfg)
+            weights, note, step = load_init_weights(self.tc["init_from"], self.mcfg)
             self.model.load_state_dict(weights)
             if dd.main:
-                print(f"vfe.train: model weights from {self.tc['init_from']}" + (f"; {note}" if note else ""),
-                      file=sys.stderr)
+                print(f"vfe.train: model weights from {self.tc['init_from']} (step {step})"
+                      + (f"; {note}" if note else ""), file=sys.stderr)
         return None
 
     def _plan_batches(self, state: dict | None) -> None:
