@@ -252,15 +252,27 @@ class FrontierAgent:
             mem["scanned"] += 1
             return TURN_LEFT
         plan = self._plan(mem, start)
-        relaxed = _Lazy(lambda: self._plan(mem, start, self.relaxed_cells)) if self.relaxed_cells is not None else None
+        relaxed = self._relaxed_plan(mem, start)
         if target is not None:
-            a = self._approach(target, pose, mem, plan, start, blocked)
-            if a is None and relaxed is not None and not np.isfinite(
-                    self._goal_field(plan, target)):  # the landmark unreachable on the inflated grid
-                a = self._approach(target, pose, mem, relaxed(), start, blocked)
+            a = self._approach_relaxed(target, pose, mem, plan, relaxed, start, blocked)
             if a is not None:
                 return a
         return self._explore(pose, mem, plan, blocked, relaxed)
+
+    def _relaxed_plan(self, mem: dict, start: np.ndarray):
+        """The plan on the grid inflated by ``relaxed_cells``, computed on first use (None when off)."""
+        if self.relaxed_cells is None:
+            return None
+        return _Lazy(lambda: self._plan(mem, start, self.relaxed_cells))
+
+    def _approach_relaxed(self, target: np.ndarray, pose: np.ndarray, mem: dict, plan, relaxed, start: np.ndarray,
+                          blocked: bool) -> int | None:
+        """:meth:`_approach` on ``plan``; where it gives up and no cell near the landmark is reachable
+        there, the same on the ``relaxed`` plan (when there is one)."""
+        a = self._approach(target, pose, mem, plan, start, blocked)
+        if a is None and relaxed is not None and not np.isfinite(self._goal_field(plan, target)):
+            a = self._approach(target, pose, mem, relaxed(), start, blocked)
+        return a
 
     def _approach(self, target: np.ndarray, pose: np.ndarray, mem: dict, plan, start: np.ndarray,
                   blocked: bool) -> int | None:

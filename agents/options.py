@@ -192,11 +192,12 @@ class OptionExecutor:
             return TURN_LEFT
         start = fa._to_cell(pose[:2])
         plan = self._plan(mem)
+        relaxed = fa._relaxed_plan(mem, start)  # None unless frontier.relaxed_inflation is set
         if option == OPT_EXPLORE:
-            return fa._explore(pose, mem, plan, blocked)
+            return fa._explore(pose, mem, plan, blocked, relaxed)
         target = mem["opt_target"]
         if option - 2 < self.n_slots:  # APPROACH: STOP where the frontier agent would
-            return fa._approach(target, pose, mem, plan, start, blocked)
+            return fa._approach_relaxed(target, pose, mem, plan, relaxed, start, blocked)
         return self._view(target, pose, mem, plan, blocked)
 
     def _view(self, target: np.ndarray, pose: np.ndarray, mem: dict, plan, blocked: bool) -> int | None:
