@@ -105,6 +105,15 @@ def task_env_kwargs(task: str, items: list[str]) -> dict:
     return {**load_task(task), **parse_env_overrides(items)}
 
 
+def task_env_or_exit(ap, task: str, items: list[str]) -> tuple[dict, dict]:
+    """(:func:`task_env_kwargs`, the parsed ``items`` alone) for the analysis scripts' command lines; a
+    bad task or item ends the program through ``ap.error`` (argparse's one-line usage error)."""
+    try:
+        return task_env_kwargs(task, items), parse_env_overrides(items)
+    except (ValueError, FileNotFoundError) as err:  # a bad item; a task name with no file
+        ap.error(str(err))
+
+
 def main(argv: list[str] | None = None) -> int:
     """The ``agents/evaluate.py`` / ``vfe-evaluate-agents`` command line; 0 when the report was written
     (user errors exit with one line naming the file or argument)."""

@@ -99,14 +99,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--episodes, --workers and --every must be >= 1 and --radius > 0")
     if any(not t > 0 for t in args.temperatures):
         ap.error("--temperatures must be > 0")
-    from agents.evaluate import parse_env_overrides, task_env_kwargs
+    from agents.evaluate import task_env_or_exit
     from agents.rollout import frontier_rollouts
     from vfe.fileio import write_json
 
-    try:
-        env_kw, overrides = task_env_kwargs(args.task, args.env), parse_env_overrides(args.env)
-    except ValueError as err:
-        ap.error(str(err))
+    env_kw, overrides = task_env_or_exit(ap, args.task, args.env)
     t0 = time.time()
     worker = functools.partial(_snapshots, every=args.every, radius=args.radius)
     parts = frontier_rollouts(worker, {**env_kw, "split": "train"}, range(args.seed, args.seed + args.episodes),

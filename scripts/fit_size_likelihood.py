@@ -74,14 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.eval_episodes < 0 or args.workers < 1:
         ap.error("--episodes and --workers must be >= 1, --eval-episodes >= 0")
-    from agents.evaluate import parse_env_overrides, task_env_kwargs
+    from agents.evaluate import task_env_or_exit
     from vfe.size_prior import SizeLikelihood
     from vfe_env.env import EnvConfig
 
-    try:
-        env_kw, overrides = task_env_kwargs(args.task, args.env), parse_env_overrides(args.env)
-    except ValueError as err:
-        ap.error(str(err))
+    env_kw, overrides = task_env_or_exit(ap, args.task, args.env)
     if env_kw.get("features", EnvConfig.features) != "vfe":
         ap.error(f"the env must use features='vfe' (the encoder's evidence), got {env_kw.get('features')!r}")
     if env_kw.get("modelnet_root") is not None:

@@ -165,14 +165,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--relaxed-inflation must be a margin in [0, 0.05] m (the agent's inflation)")
     if any(item.split("=", 1)[0] == "features" for item in args.env):
         ap.error("give the features with --features, not --env features=...")
-    from agents.evaluate import parse_env_overrides, task_env_kwargs
+    from agents.evaluate import task_env_or_exit
     from agents.rollout import frontier_rollouts
     from vfe.fileio import write_json
 
-    try:
-        env_kw, overrides = task_env_kwargs(args.task, args.env), parse_env_overrides(args.env)
-    except ValueError as err:
-        ap.error(str(err))
+    env_kw, overrides = task_env_or_exit(ap, args.task, args.env)
     t0 = time.time()
     worker = functools.partial(_trace, radius=args.radius, threshold=args.threshold, los_every=args.los_every)
     parts = frontier_rollouts(worker, {**env_kw, "split": "train", "features": args.features},

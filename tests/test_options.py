@@ -324,3 +324,32 @@ def test_relaxed_inflation_finds_the_frontier_through_a_narrow_passage():
     assert relaxed._to_xy(mem["goal"])[0] > 0.9
     with pytest.raises(ValueError, match="relaxed_inflation"):
         FrontierAgent(relaxed_inflation=0.5)
+
+
+def test_timeout_study_classes_by_hand():
+    """scripts/timeout_study.py: a failed episode's class from its record (a wrong STOP first, then
+    never mapped, belief never passed, passed but not reached, reached without STOP), and the summary's
+    counts and per-class means."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "timeout_study.py"
+    spec = importlib.util.spec_from_file_location("timeout_study", path)
+    ts = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ts)
+
+    def rec(success=False, stopped=False, mapped=None, passed=None, reached=False, blocked=0.0):
+        return {"success": success, "stopped": stopped, "first_mapped": mapped, "first_passed": passed,
+                "reached": reached, "start_geodesic": 3.0, "steps": 500, "turn_share": 0.5,
+                "blocked_share": blocked, "revisit_share": 0.0, "cells": 10, "line_of_sight": True,
+                "min_geodesic": 1.0}
+
+    eps = [rec(success=True, mapped=3, passed=5, reached=True), rec(stopped=True, mapped=3, passed=4),
+           rec(blocked=0.4), rec(mapped=10, blocked=0.2), rec(mapped=10, passed=20),
+           rec(mapped=10, passed=20, reached=True)]
+    assert [ts.classify(e) for e in eps] == [None, "wrong_stop", "never_mapped", "mapped_below_threshold",
+                                             "mapped_not_reached", "reached_no_stop"]
+    out = ts.summarise(eps)
+    assert out["successes"] == 1 and sum(out["failures"].values()) == 5
+    assert out["by_kind"]["never_mapped"]["blocked_share"] == pytest.approx(0.4)
+    assert out["by_kind"]["never_mapped"]["line_of_sight_share"] == 1.0
+    assert out["by_kind"]["mapped_below_threshold"]["first_mapped_step_mean"] == 10.0
