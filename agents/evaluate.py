@@ -83,7 +83,7 @@ __all__ = [  # the re-exported library names, then this CLI's own
     "env_kwargs", "episode_seeds", "evaluate_agent", "evaluate_agents", "load_policy", "make_agent", "make_env",
     "markdown_table", "paired_differences", "paired_table", "policy_obs_keys", "proportion_interval",
     "record_video", "run_config_of", "run_episode", "summarise", "write_report",
-    "main", "parse_env_overrides", "task_env_kwargs",
+    "main", "parse_env_overrides", "task_env_kwargs", "task_env_or_exit", "rollout_parser", "check_rollout_args",
 ]
 
 
@@ -108,10 +108,35 @@ def task_env_kwargs(task: str, items: list[str]) -> dict:
 def task_env_or_exit(ap, task: str, items: list[str]) -> tuple[dict, dict]:
     """(:func:`task_env_kwargs`, the parsed ``items`` alone) for the analysis scripts' command lines; a
     bad task or item ends the program through ``ap.error`` (argparse's one-line usage error)."""
+    from vfe_env.tasks import load_task
+
     try:
-        return task_env_kwargs(task, items), parse_env_overrides(items)
+        overrides = parse_env_overrides(items)
+        return {**load_task(task), **overrides}, overrides
     except (ValueError, FileNotFoundError) as err:  # a bad item; a task name with no file
         ap.error(str(err))
+
+
+def rollout_parser(doc: str, episodes: int, seed: int, workers: int = 1, env_help: str = "env overrides"):
+    """The argument parser the frontier-rollout analysis scripts share (``doc``: the script's docstring):
+    ``--task``, ``--episodes``, ``--seed`` (the first train-split episode seed), ``--workers``, ``--env``;
+    each script adds its own. :func:`check_rollout_args` checks the shared ones."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=doc)
+    ap.add_argument("--task", default="multiroom", help="a task of configs/tasks (default: multiroom)")
+    ap.add_argument("--episodes", type=int, default=episodes, help="train-split episodes to play")
+    ap.add_argument("--seed", type=int, default=seed, help="first train-split episode seed")
+    ap.add_argument("--workers", type=int, default=workers)
+    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help=env_help)
+    return ap
+
+
+def check_rollout_args(ap, args) -> None:
+    """``ap.error`` unless ``--episodes`` and ``--workers`` are >= 1."""
+    if args.episodes < 1 or args.workers < 1:
+        ap.error(f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -258,6 +258,23 @@ def _frontier_chunk(job):
         env.close()
 
 
+def labelled_landmarks(env, radius: float) -> list[tuple]:
+    """(landmark, class id of its nearest object) for each landmark of ``env``'s mapper whose nearest
+    object (ground truth, ``env.unwrapped.room``) lies within ``radius`` m: the env's own
+    ``world_from_map`` takes the mapper's start-frame positions to the world. For the analysis scripts
+    of :func:`frontier_rollouts`."""
+    u = env.unwrapped
+    lms = list(u.mapper.landmarks)
+    if not lms or not u.room.objects:
+        return []
+    opos = np.array([o.position for o in u.room.objects], dtype=np.float64)
+    world = u.world_from_map(np.array([lm.position for lm in lms], dtype=np.float64))
+    d = np.linalg.norm(world[:, None, :] - opos[None, :, :], axis=2)      # (landmarks, objects)
+    k = d.argmin(axis=1)
+    return [(lm, int(u.room.objects[int(j)].class_id)) for lm, j, dj in zip(lms, k, d[np.arange(len(lms)), k])
+            if dj < radius]
+
+
 def episode_seeds(n: int, seed: int) -> list[int]:
     """The reset seeds of ``n`` evaluation episodes starting at ``seed``."""
     return [int(seed) + i for i in range(n)]

@@ -24,7 +24,6 @@ It reads the env's ground truth (object positions and classes), so it is an anal
 
 from __future__ import annotations
 
-import argparse
 import functools
 import math
 import sys
@@ -36,28 +35,21 @@ import numpy as np
 def _snapshots(env, play, every: int, radius: float) -> dict:
     """Landmark snapshots (log-beliefs, true class, target, n_obs) of the episodes
     :func:`agents.rollout.frontier_rollouts` plays in this process: after every ``every``-th step."""
+    from agents.rollout import labelled_landmarks
+
     u = env.unwrapped
     lb, cls, tgt, nobs = [], [], [], []
 
     def on_step():
         if u._steps % every:
             return
-        x0, y0, yaw0 = (float(v) for v in u._pose_start)  # the mapper's frame is the start pose's
-        c0, s0 = math.cos(yaw0), math.sin(yaw0)
-        opos = np.array([o.position for o in u.room.objects])
-        ocls = np.array([o.class_id for o in u.room.objects])
-        for lm in u.mapper.landmarks:
+        for lm, c in labelled_landmarks(env, radius):
             if lm.class_logbelief is None or np.ptp(lm.class_logbelief) < 1e-9:
                 continue  # no class evidence yet
-            px, py = lm.position
-            w = np.array([x0 + c0 * px - s0 * py, y0 + s0 * px + c0 * py])
-            d = np.linalg.norm(opos - w, axis=1)
-            k = int(d.argmin())
-            if d[k] < radius:
-                lb.append(lm.class_logbelief)
-                cls.append(ocls[k])
-                tgt.append(u.target)
-                nobs.append(lm.n_obs)
+            lb.append(lm.class_logbelief)
+            cls.append(c)
+            tgt.append(u.target)
+            nobs.append(lm.n_obs)
 
     play(on_step)
     c = len(u.classes)
@@ -82,24 +74,20 @@ def calibration(lb: np.ndarray, cls: np.ndarray, tgt: np.ndarray, temperatures, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--task", default="multiroom")
-    ap.add_argument("--episodes", type=int, default=40)
-    ap.add_argument("--seed", type=int, default=82000, help="first train-split episode seed")
-    ap.add_argument("--workers", type=int, default=1)
+    from agents.evaluate import check_rollout_args, rollout_parser, task_env_or_exit
+
+    ap = rollout_parser(__doc__, episodes=40, seed=82000)
     ap.add_argument("--every", type=int, default=5, help="record the landmarks every this many steps")
     ap.add_argument("--radius", type=float, default=1.0, help="nearest object within this (m) labels a landmark")
     ap.add_argument("--threshold", type=float, default=0.5, help="the frontier rule's belief threshold")
     ap.add_argument("--temperatures", type=float, nargs="+", default=[1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.02])
-    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="env overrides")
     ap.add_argument("--out", default=None, help="write the report here (JSON)")
     args = ap.parse_args(argv)
-    if args.episodes < 1 or args.workers < 1 or args.every < 1 or not args.radius > 0:
-        ap.error("--episodes, --workers and --every must be >= 1 and --radius > 0")
+    check_rollout_args(ap, args)
+    if args.every < 1 or not args.radius > 0:
+        ap.error("--every must be >= 1 and --radius > 0")
     if any(not t > 0 for t in args.temperatures):
         ap.error("--temperatures must be > 0")
-    from agents.evaluate import task_env_or_exit
     from agents.rollout import frontier_rollouts
     from vfe.fileio import write_json
 

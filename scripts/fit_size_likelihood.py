@@ -18,7 +18,6 @@ per-view class accuracy of the encoder alone, the size likelihood alone and both
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
@@ -59,22 +58,18 @@ def collect(env_kw: dict, split: str, seed: int, episodes: int, workers: int):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--task", default="multiroom", help="a task of configs/tasks (default: multiroom)")
-    ap.add_argument("--episodes", type=int, default=120, help="train-split episodes to fit on")
-    ap.add_argument("--seed", type=int, default=300000, help="first train-split episode seed")
+    from agents.evaluate import check_rollout_args, rollout_parser, task_env_or_exit
+
+    ap = rollout_parser(__doc__, episodes=120, seed=300000, workers=2,
+                        env_help="env overrides, e.g. n_objects=8 (modelnet_root is refused: one mesh size per class)")
     ap.add_argument("--eval-episodes", type=int, default=0, help="eval-split episodes for the held-out check")
     ap.add_argument("--eval-seed", type=int, default=310000, help="first eval-split episode seed of the check")
-    ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--outlier", type=float, default=0.05, help="ε, the outlier weight (vfe.size_prior)")
-    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="env overrides, e.g. n_objects=8 (modelnet_root is refused: one mesh size per class)")
     ap.add_argument("--out", required=True, help="the JSON file to write")
     args = ap.parse_args(argv)
-    if args.episodes < 1 or args.eval_episodes < 0 or args.workers < 1:
-        ap.error("--episodes and --workers must be >= 1, --eval-episodes >= 0")
-    from agents.evaluate import task_env_or_exit
+    check_rollout_args(ap, args)
+    if args.eval_episodes < 0:
+        ap.error("--eval-episodes must be >= 0")
     from vfe.size_prior import SizeLikelihood
     from vfe_env.env import EnvConfig
 

@@ -31,7 +31,6 @@ left are the planner's, not perception's.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import sys
 import time
@@ -45,6 +44,8 @@ def _trace(env, play, radius: float, threshold: float, los_every: int) -> list[d
     """One record per episode this process plays (:func:`agents.rollout.frontier_rollouts`)."""
     import math
 
+    from agents.rollout import labelled_landmarks
+
     u = env.unwrapped
     episodes: list[dict] = []
     cur: dict = {}
@@ -53,9 +54,7 @@ def _trace(env, play, radius: float, threshold: float, los_every: int) -> list[d
         cur.clear()
         cur.update(steps=0, turns=0, blocked=0, revisits=0, cells=set(), cell=None, first_mapped=None,
                    first_passed=None, reached=False, stopped=False, min_geo=math.inf, los=False,
-                   start_geo=float(u._geodesic(u._pose_start)),
-                   objects=np.array([o.position for o in u.room.objects]),
-                   classes=np.array([o.class_id for o in u.room.objects]))
+                   start_geo=float(u._geodesic(u._pose_start)), max_steps=int(u.cfg.max_steps))
 
     def on_step():
         if not cur or u._steps == 1:
@@ -74,14 +73,8 @@ def _trace(env, play, radius: float, threshold: float, los_every: int) -> list[d
         cur["min_geo"] = min(cur["min_geo"], float(u._geodesic(u._pose)))
         if los_every and not cur["los"] and u._steps % los_every == 0:
             cur["los"] = bool(u.target_visible_from(np.asarray(u._pose[:2], float)))
-        x0, y0, yaw0 = (float(v) for v in u._pose_start)  # the mapper's frame is the start pose's
-        c0, s0 = math.cos(yaw0), math.sin(yaw0)
-        for lm in u.mapper.landmarks:
-            px, py = lm.position
-            w = np.array([x0 + c0 * px - s0 * py, y0 + s0 * px + c0 * py])
-            d = np.linalg.norm(cur["objects"] - w, axis=1)
-            k = int(d.argmin())
-            if d[k] >= radius or cur["classes"][k] != u.target:
+        for lm, c in labelled_landmarks(env, radius):
+            if c != u.target:
                 continue
             if cur["first_mapped"] is None:
                 cur["first_mapped"] = int(u._steps)
@@ -91,7 +84,6 @@ def _trace(env, play, radius: float, threshold: float, los_every: int) -> list[d
         if cur["first_passed"] is not None and not cur["reached"]:  # reached only once the belief passed
             cur["reached"] = u._target_distance(u._pose) <= u.cfg.success_distance
         cur["success"] = bool(u._success)
-        cur["max_steps"] = int(u.cfg.max_steps)
 
     play(on_step)
     if cur:
@@ -142,30 +134,26 @@ def summarise(episodes: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--task", default="multiroom")
-    ap.add_argument("--episodes", type=int, default=120)
-    ap.add_argument("--seed", type=int, default=90000, help="first train-split episode seed")
+    from agents.evaluate import check_rollout_args, rollout_parser, task_env_or_exit
+
+    ap = rollout_parser(__doc__, episodes=120, seed=90000)
     ap.add_argument("--features", default="oracle", choices=("vfe", "oracle", "geometry"))
-    ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--radius", type=float, default=1.0, help="a landmark within this (m) of a target object maps it")
     ap.add_argument("--threshold", type=float, default=0.5, help="the frontier rule's belief threshold")
     ap.add_argument("--los-every", type=int, default=5, help="test the line of sight every this many steps (0: never)")
     ap.add_argument("--relaxed-inflation", type=float, default=None,
                     help="the frontier agent's relaxed_inflation (m; default: off)")
-    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="env overrides")
     ap.add_argument("--out", default=None, help="write the report here (JSON)")
     args = ap.parse_args(argv)
-    if args.episodes < 1 or args.workers < 1 or args.los_every < 0 or not args.radius > 0:
-        ap.error("--episodes and --workers must be >= 1, --los-every >= 0 and --radius > 0")
+    check_rollout_args(ap, args)
+    if args.los_every < 0 or not args.radius > 0:
+        ap.error("--los-every must be >= 0 and --radius > 0")
     if not 0 < args.threshold < 1:
         ap.error("--threshold must lie in (0, 1)")
     if args.relaxed_inflation is not None and not 0 <= args.relaxed_inflation <= 0.05:
         ap.error("--relaxed-inflation must be a margin in [0, 0.05] m (the agent's inflation)")
     if any(item.split("=", 1)[0] == "features" for item in args.env):
         ap.error("give the features with --features, not --env features=...")
-    from agents.evaluate import task_env_or_exit
     from agents.rollout import frontier_rollouts
     from vfe.fileio import write_json
 

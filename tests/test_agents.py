@@ -536,6 +536,39 @@ def test_frontier_rollouts_play_each_seed_and_call_on_step_after_every_step(tiny
         frontier_rollouts(_count_steps, kw, [], workers=1)
 
 
+def _labels_by_hand(env, play):
+    """labelled_landmarks against the start-frame rotation written out, after every step."""
+    import math
+
+    from agents.rollout import labelled_landmarks
+
+    u, rows = env.unwrapped, []
+
+    def on_step():
+        x0, y0, yaw0 = (float(v) for v in u._pose_start)
+        c0, s0 = math.cos(yaw0), math.sin(yaw0)
+        opos = np.array([o.position for o in u.room.objects])
+        want = []
+        for lm in u.mapper.landmarks:
+            px, py = lm.position
+            d = np.linalg.norm(opos - np.array([x0 + c0 * px - s0 * py, y0 + s0 * px + c0 * py]), axis=1)
+            if d.min() < 1.0:
+                want.append((lm.id, u.room.objects[int(d.argmin())].class_id))
+        rows.append(([(lm.id, c) for lm, c in labelled_landmarks(env, 1.0)], want))
+
+    play(on_step)
+    return rows
+
+
+def test_labelled_landmarks_match_the_start_frame_rotation(tiny_checkpoint):
+    from agents.rollout import frontier_rollouts
+
+    kw = {"checkpoint": str(tiny_checkpoint), "max_steps": 20, "include_depth": True}
+    rows = frontier_rollouts(_labels_by_hand, kw, [0], workers=1)[0]
+    assert len(rows) == 20 and any(got for got, _ in rows)  # landmarks formed and were labelled
+    assert all(got == want for got, want in rows)
+
+
 def test_failure_counts_split_time_outs_from_wrong_stops():
     from agents.report import failure_counts
 
