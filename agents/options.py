@@ -192,7 +192,7 @@ class OptionExecutor:
             return TURN_LEFT
         start = fa._to_cell(pose[:2])
         plan = self._plan(mem)
-        relaxed = fa._relaxed_plan(mem, start)  # None unless frontier.relaxed_inflation is set
+        relaxed = fa._relaxed_plan(mem, start)  # None unless options.relaxed_inflation is set
         if option == OPT_EXPLORE:
             return fa._explore(pose, mem, plan, blocked, relaxed)
         target = mem["opt_target"]

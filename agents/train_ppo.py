@@ -146,7 +146,8 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
             raise ConfigError(f"{path}: section {sec!r} must be a mapping")
     if cfg.get("options") is not None:
         allowed = {"max_option_steps", "view_distance", "interrupt_delta", "belief_threshold", "stop_distance",
-                   "blocked_stop_distance", "inflation", "lookahead", "min_frontier_distance", "scan_turns"}
+                   "blocked_stop_distance", "inflation", "relaxed_inflation", "lookahead", "min_frontier_distance",
+                   "scan_turns"}
         bad = sorted(set(cfg["options"]) - allowed)
         if bad:
             raise ConfigError(f"{path}: options keys {bad} unknown; valid: {sorted(allowed)}")
@@ -162,11 +163,17 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
     prior = (cfg.get("policy") or {}).get("teacher_prior")
     if prior is not None:
         if not isinstance(prior, dict):
-            raise ConfigError(f"{path}: policy.teacher_prior must be a mapping (prior_logit, belief_threshold)")
-        bad = sorted(set(prior) - {"prior_logit", "belief_threshold"})
+            raise ConfigError(f"{path}: policy.teacher_prior must be a mapping (prior_logit, belief_threshold, "
+                              "pointer)")
+        bad = sorted(set(prior) - {"prior_logit", "belief_threshold", "pointer"})
         if bad:
             raise ConfigError(f"{path}: policy.teacher_prior keys {bad} unknown; valid: ['belief_threshold', "
-                              "'prior_logit']")
+                              "'pointer', 'prior_logit']")
+        if not isinstance(prior.get("pointer", False), bool):
+            raise ConfigError(f"{path}: policy.teacher_prior.pointer must be true or false, got {prior['pointer']!r}")
+        if prior.get("pointer") and not int(((cfg.get("policy") or {}).get("extractor") or {}).get("slot_codes", 0)) > 0:
+            raise ConfigError(f"{path}: policy.teacher_prior.pointer scores the slot codes: set "
+                              "policy.extractor.slot_codes > 0")
         if cfg.get("options") is None:
             raise ConfigError(f"{path}: policy.teacher_prior is a prior over options: add an 'options' section")
         # the rule of the prior and the executor's interrupts (a crossing of the threshold) must agree
@@ -360,7 +367,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
         from agents.prior_policy import TeacherPriorPolicy
 
         policy_cls = TeacherPriorPolicy
-        policy_kwargs.update({k: float(v) for k, v in pol["teacher_prior"].items()})
+        policy_kwargs.update({k: (bool(v) if k == "pointer" else float(v)) for k, v in pol["teacher_prior"].items()})
     ckpt, done_steps = last_checkpoint(ckpt_dir) if resume else (None, 0)
     history: list[dict] = []
     evals: list[dict] = []

@@ -197,3 +197,62 @@ def test_option_deviations_counts_the_decisions_that_leave_the_rule(tiny_checkpo
         assert out["deviations"] > 0
     with pytest.raises(SystemExit):
         script.main(["--policy", str(tmp_path / "model.zip"), "--episodes", "0"])
+
+
+def test_pointer_head_is_the_rule_untrained_equivariant_and_reloads(tiny_checkpoint, tmp_path):
+    """The pointer head (one scorer shared by the slots): untrained, its argmax is the rule; permuting
+    the landmark slots permutes the APPROACH / VIEW logits the same way; PPO's update path runs; it
+    survives PPO.load; strip_residual makes it the rule again; without slot codes it is refused."""
+    from stable_baselines3 import PPO
+
+    from agents.extractors import LandmarkSetExtractor
+    from agents.prior_policy import PointerHead, strip_residual
+
+    env = OptionEnv(_env(tiny_checkpoint), max_option_steps=4)
+    try:
+        kw = {"features_extractor_class": LandmarkSetExtractor, "features_extractor_kwargs": {"slot_codes": 4},
+              "prior_logit": 4.0, "belief_threshold": 0.05, "pointer": True}
+        model = PPO(TeacherPriorPolicy, env, seed=0, n_steps=8, batch_size=8, n_epochs=1, policy_kwargs=kw)
+        pol = model.policy
+        assert isinstance(pol.action_net, PointerHead)
+        opt_params = {id(p) for g in pol.optimizer.param_groups for p in g["params"]}
+        assert all(id(p) in opt_params for p in pol.action_net.parameters())  # the optimizer trains the new head
+        obs, _ = env.reset(seed=2)
+        for _ in range(3):
+            obs, *_ = env.step(OPT_EXPLORE)
+        ot = pol.obs_to_tensor(obs)[0]
+        with torch.no_grad():
+            assert int(pol.forward(ot, deterministic=True)[0][0]) == int(frontier_rule(ot, 0.05)[0])
+            # a full map of distinct landmarks, and a head with weights of a trained size, so that
+            # the equivariance test bites
+            g = torch.Generator().manual_seed(0)
+            full = {key: (torch.rand(v.shape, generator=g) if key.startswith("landmark_") else v)
+                    for key, v in ot.items()}
+            full["landmark_mask"] = torch.ones_like(ot["landmark_mask"])
+            full["landmark_logbelief"] = -3.0 * full["landmark_logbelief"]
+            for p in pol.action_net.parameters():
+                p.copy_(torch.randn(p.shape, generator=g))
+            k = ot["landmark_mask"].shape[1]
+            perm = torch.randperm(k, generator=g)
+            permuted = {key: (v[:, perm] if key.startswith("landmark_") else v) for key, v in full.items()}
+            a = pol.get_distribution(full).distribution.logits - pol.prior(full)
+            b = pol.get_distribution(permuted).distribution.logits - pol.prior(permuted)
+            assert float(a[:, 2:2 + k].std()) > 1e-3  # the slots do get different scores
+        assert torch.allclose(a[:, :2], b[:, :2], atol=1e-5)  # STOP, EXPLORE: slot order does not matter
+        assert torch.allclose(a[:, 2:2 + k][:, perm], b[:, 2:2 + k], atol=1e-5)  # APPROACH follows its slot
+        assert torch.allclose(a[:, 2 + k:][:, perm], b[:, 2 + k:], atol=1e-5)  # VIEW too
+        model.learn(16)
+        model.save(tmp_path / "p.zip")
+        loaded = PPO.load(tmp_path / "p.zip")
+        assert loaded.policy.pointer and isinstance(loaded.policy.action_net, PointerHead)
+        with torch.no_grad():
+            assert torch.allclose(model.policy.get_distribution(ot).distribution.logits,
+                                  loaded.policy.get_distribution(ot).distribution.logits)
+        strip_residual(loaded)
+        with torch.no_grad():
+            logits = loaded.policy.get_distribution(ot).distribution.logits
+        assert int(logits.argmax()) == int(frontier_rule(ot, 0.05)[0])
+        with pytest.raises(ValueError, match="slot_codes"):
+            PPO(TeacherPriorPolicy, env, policy_kwargs={**kw, "features_extractor_kwargs": {}})
+    finally:
+        env.close()
