@@ -80,7 +80,7 @@ class TeacherPriorPolicy(MultiInputActorCriticPolicy):
     extractor, MLPs, value head, saving and loading by ``PPO.load``) is SB3's."""
 
     def __init__(self, observation_space, action_space, lr_schedule, prior_logit: float = 4.0,
-                 belief_threshold: float = 0.5, pointer: bool = False, **kwargs):
+                 belief_threshold: float = 0.5, pointer: bool = False, pointer_hidden: int = 32, **kwargs):
         if not float(prior_logit) >= 0.0:
             raise ValueError(f"TeacherPriorPolicy: prior_logit must be >= 0, got {prior_logit!r}")
         k = observation_space.spaces["landmark_mask"].shape[0]
@@ -90,6 +90,7 @@ class TeacherPriorPolicy(MultiInputActorCriticPolicy):
         self.prior_logit = float(prior_logit)
         self.belief_threshold = float(belief_threshold)
         self.pointer = bool(pointer)
+        self.pointer_hidden = int(pointer_hidden)
         self.n_slots = k
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
         if not isinstance(self.action_dist, CategoricalDistribution):
@@ -97,7 +98,8 @@ class TeacherPriorPolicy(MultiInputActorCriticPolicy):
 
     def _get_constructor_parameters(self) -> dict:
         return {**super()._get_constructor_parameters(), "prior_logit": self.prior_logit,
-                "belief_threshold": self.belief_threshold, "pointer": self.pointer}
+                "belief_threshold": self.belief_threshold, "pointer": self.pointer,
+                "pointer_hidden": self.pointer_hidden}
 
     def _code_size(self) -> int:
         """K·S, the slot codes at the end of the extractor's output (pointer head only)."""
@@ -121,7 +123,8 @@ class TeacherPriorPolicy(MultiInputActorCriticPolicy):
         super()._build(lr_schedule)
         if not self.pointer:
             return
-        self.action_net = PointerHead(self.mlp_extractor.latent_dim_pi, self.code_dim, self.n_slots)
+        self.action_net = PointerHead(self.mlp_extractor.latent_dim_pi, self.code_dim, self.n_slots,
+                                      hidden=self.pointer_hidden)
         if self.ortho_init:  # SB3's gains: sqrt(2) inside, 0.01 on the logits (the untrained policy is the rule)
             self.action_net.apply(lambda m: self.init_weights(m, gain=np.sqrt(2)))
             for m in (self.action_net.glob, self.action_net.slot_out):

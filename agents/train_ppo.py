@@ -171,19 +171,21 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] = ()) -> di
                               "'pointer', 'prior_logit']")
         if not isinstance(prior.get("pointer", False), bool):
             raise ConfigError(f"{path}: policy.teacher_prior.pointer must be true or false, got {prior['pointer']!r}")
-        if prior.get("pointer") and not int(((cfg.get("policy") or {}).get("extractor") or {}).get("slot_codes", 0)) > 0:
+        codes = ((cfg.get("policy") or {}).get("extractor") or {}).get("slot_codes", 0)
+        if prior.get("pointer") and not (isinstance(codes, int) and not isinstance(codes, bool) and codes > 0):
             raise ConfigError(f"{path}: policy.teacher_prior.pointer scores the slot codes: set "
-                              "policy.extractor.slot_codes > 0")
+                              f"policy.extractor.slot_codes to an integer > 0, got {codes!r}")
         if cfg.get("options") is None:
             raise ConfigError(f"{path}: policy.teacher_prior is a prior over options: add an 'options' section")
+        for key, lo in (("prior_logit", 0.0), ("belief_threshold", 0.0)):
+            v = prior.get(key, lo)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and float(v) >= lo):
+                raise ConfigError(f"{path}: policy.teacher_prior.{key} must be a number >= {lo}, got {v!r}")
         # the rule of the prior and the executor's interrupts (a crossing of the threshold) must agree
         t_prior, t_opts = (float(d.get("belief_threshold", 0.5)) for d in (prior, cfg["options"]))
         if t_prior != t_opts:
             raise ConfigError(f"{path}: policy.teacher_prior.belief_threshold ({t_prior}) differs from "
                               f"options.belief_threshold ({t_opts}, the interrupts' threshold): set both")
-        for key, lo in (("prior_logit", 0.0), ("belief_threshold", 0.0)):
-            if key in prior and not (isinstance(prior[key], (int, float)) and float(prior[key]) >= lo):
-                raise ConfigError(f"{path}: policy.teacher_prior.{key} must be a number >= {lo}, got {prior[key]!r}")
     return cfg
 
 

@@ -146,6 +146,10 @@ def test_options_end_on_new_evidence(tiny_checkpoint):
     ("options.interrupt_delta=-0.1", "interrupt_delta"),
     ("options=null", "prior over options"),
     ("policy.teacher_prior.belief_threshold=0.3", "differs from options.belief_threshold"),
+    ("policy.teacher_prior.prior_logit=true", "prior_logit"),
+    ("policy.teacher_prior.pointer=1", "pointer must be true or false"),
+    ("policy.teacher_prior.pointer=true policy.extractor.slot_codes=0", "slot_codes"),
+    ("policy.teacher_prior.pointer=true policy.extractor.slot_codes=null", "slot_codes"),
 ])
 def test_teacher_prior_config_is_checked(override, match):
     from agents.train_ppo import load_config
@@ -155,7 +159,7 @@ def test_teacher_prior_config_is_checked(override, match):
     assert cfg["policy"]["teacher_prior"]["prior_logit"] > 0 and cfg["options"]["interrupt_delta"] > 0
     assert int(cfg["bc"]["episodes"]) == 0
     with pytest.raises(ConfigError, match=match):
-        load_config(path, [override])
+        load_config(path, override.split())
 
 
 @pytest.mark.parametrize("prior_logit", [6.0, 0.0])
@@ -199,10 +203,12 @@ def test_option_deviations_counts_the_decisions_that_leave_the_rule(tiny_checkpo
         script.main(["--policy", str(tmp_path / "model.zip"), "--episodes", "0"])
 
 
-def test_pointer_head_is_the_rule_untrained_equivariant_and_reloads(tiny_checkpoint, tmp_path):
-    """The pointer head (one scorer shared by the slots): untrained, its argmax is the rule; permuting
-    the landmark slots permutes the APPROACH / VIEW logits the same way; PPO's update path runs; it
-    survives PPO.load; strip_residual makes it the rule again; without slot codes it is refused."""
+@pytest.mark.parametrize("shared", [True, False])
+def test_pointer_head_is_the_rule_untrained_equivariant_and_reloads(tiny_checkpoint, tmp_path, shared):
+    """The pointer head (one scorer shared by the slots): untrained, its logits are near 0 and its
+    argmax is the rule; permuting the landmark slots permutes the APPROACH / VIEW logits the same way
+    and leaves STOP, EXPLORE and the value alone; the three entry points agree; PPO's update path runs;
+    it survives PPO.load; strip_residual makes it the rule again; without slot codes it is refused."""
     from stable_baselines3 import PPO
 
     from agents.extractors import LandmarkSetExtractor
@@ -211,47 +217,56 @@ def test_pointer_head_is_the_rule_untrained_equivariant_and_reloads(tiny_checkpo
     env = OptionEnv(_env(tiny_checkpoint), max_option_steps=4)
     try:
         kw = {"features_extractor_class": LandmarkSetExtractor, "features_extractor_kwargs": {"slot_codes": 4},
-              "prior_logit": 4.0, "belief_threshold": 0.05, "pointer": True}
+              "prior_logit": 4.0, "belief_threshold": 0.05, "pointer": True, "share_features_extractor": shared}
         model = PPO(TeacherPriorPolicy, env, seed=0, n_steps=8, batch_size=8, n_epochs=1, policy_kwargs=kw)
         pol = model.policy
         assert isinstance(pol.action_net, PointerHead)
         opt_params = {id(p) for g in pol.optimizer.param_groups for p in g["params"]}
-        assert all(id(p) in opt_params for p in pol.action_net.parameters())  # the optimizer trains the new head
+        assert opt_params == {id(p) for p in pol.parameters()}  # the optimizer trains the new head, nothing else
         obs, _ = env.reset(seed=2)
         for _ in range(3):
             obs, *_ = env.step(OPT_EXPLORE)
         ot = pol.obs_to_tensor(obs)[0]
+        g = torch.Generator().manual_seed(0)
+        k = ot["landmark_mask"].shape[1]
+        # a batch of full maps of distinct landmarks
+        full = {key: (torch.rand((16, *v.shape[1:]), generator=g) if key.startswith("landmark_")
+                      else v.expand(16, *v.shape[1:]).clone()) for key, v in ot.items()}
+        full["landmark_mask"] = torch.ones(16, k)
+        full["landmark_logbelief"] = -3.0 * full["landmark_logbelief"]
+
+        def head(o):  # the learned head's raw logits (before the prior and the softmax), and the value
+            latent_pi, latent_vf, codes = pol._latents(o)
+            return pol.head_logits(latent_pi, codes), pol.value_net(latent_vf)
+
         with torch.no_grad():
-            assert int(pol.forward(ot, deterministic=True)[0][0]) == int(frontier_rule(ot, 0.05)[0])
-            # a full map of distinct landmarks, and a head with weights of a trained size, so that
-            # the equivariance test bites
-            g = torch.Generator().manual_seed(0)
-            full = {key: (torch.rand(v.shape, generator=g) if key.startswith("landmark_") else v)
-                    for key, v in ot.items()}
-            full["landmark_mask"] = torch.ones_like(ot["landmark_mask"])
-            full["landmark_logbelief"] = -3.0 * full["landmark_logbelief"]
-            for p in pol.action_net.parameters():
+            assert float(head(full)[0].abs().max()) < 0.05  # the 0.01 output gain: the untrained policy is the rule
+            assert (pol.forward(full, deterministic=True)[0] == frontier_rule(full, 0.05)).all()
+            for p in pol.action_net.parameters():  # weights of a trained size, so that the checks below bite
                 p.copy_(torch.randn(p.shape, generator=g))
-            k = ot["landmark_mask"].shape[1]
             perm = torch.randperm(k, generator=g)
             permuted = {key: (v[:, perm] if key.startswith("landmark_") else v) for key, v in full.items()}
-            a = pol.get_distribution(full).distribution.logits - pol.prior(full)
-            b = pol.get_distribution(permuted).distribution.logits - pol.prior(permuted)
+            (a, va), (b, vb) = head(full), head(permuted)
             assert float(a[:, 2:2 + k].std()) > 1e-3  # the slots do get different scores
-        assert torch.allclose(a[:, :2], b[:, :2], atol=1e-5)  # STOP, EXPLORE: slot order does not matter
-        assert torch.allclose(a[:, 2:2 + k][:, perm], b[:, 2:2 + k], atol=1e-5)  # APPROACH follows its slot
-        assert torch.allclose(a[:, 2 + k:][:, perm], b[:, 2 + k:], atol=1e-5)  # VIEW too
+            assert torch.allclose(a[:, :2], b[:, :2], atol=1e-5)  # STOP, EXPLORE: slot order does not matter
+            assert torch.allclose(a[:, 2:2 + k][:, perm], b[:, 2:2 + k], atol=1e-5)  # APPROACH follows its slot
+            assert torch.allclose(a[:, 2 + k:][:, perm], b[:, 2 + k:], atol=1e-5)  # VIEW too
+            assert torch.allclose(va, vb, atol=1e-5) and torch.allclose(va, pol.predict_values(full), atol=1e-6)
+            actions, _, logp_fwd = pol.forward(full)
+            _, logp_eval, _ = pol.evaluate_actions(full, actions)
+            assert torch.allclose(logp_fwd, logp_eval, atol=1e-6)
+            assert torch.allclose(logp_fwd, pol.get_distribution(full).log_prob(actions), atol=1e-6)
         model.learn(16)
         model.save(tmp_path / "p.zip")
         loaded = PPO.load(tmp_path / "p.zip")
         assert loaded.policy.pointer and isinstance(loaded.policy.action_net, PointerHead)
         with torch.no_grad():
-            assert torch.allclose(model.policy.get_distribution(ot).distribution.logits,
-                                  loaded.policy.get_distribution(ot).distribution.logits)
+            assert torch.allclose(model.policy.get_distribution(full).distribution.logits,
+                                  loaded.policy.get_distribution(full).distribution.logits)
         strip_residual(loaded)
         with torch.no_grad():
-            logits = loaded.policy.get_distribution(ot).distribution.logits
-        assert int(logits.argmax()) == int(frontier_rule(ot, 0.05)[0])
+            logits = loaded.policy.get_distribution(full).distribution.logits
+        assert (logits.argmax(1) == frontier_rule(full, 0.05)).all()
         with pytest.raises(ValueError, match="slot_codes"):
             PPO(TeacherPriorPolicy, env, policy_kwargs={**kw, "features_extractor_kwargs": {}})
     finally:
