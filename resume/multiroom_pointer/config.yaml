@@ -5,7 +5,7 @@ torch_threads: 1
 device: cpu
 progress_bar: false
 verbose: 0
-out: runs/ppo/multiroom_size
+out: runs/ppo/multiroom_pointer
 task: multiroom
 env:
   room_size:
@@ -34,7 +34,6 @@ env:
   shaping_weight: 1.0
   collision_penalty: 0.0
   n_slots: 8
-  size_likelihood: procedural
   include_time: true
 options:
   max_option_steps: 20
@@ -42,6 +41,7 @@ options:
   - 2.0
   - 3.2
   interrupt_delta: 0.1
+  relaxed_inflation: 0.0
 ppo:
   learning_rate: 0.0003
   target_kl: 0.03
@@ -62,8 +62,9 @@ policy:
     - 64
   activation: Tanh
   teacher_prior:
-    prior_logit: 3.0
+    prior_logit: 4.0
     belief_threshold: 0.5
+    pointer: true
   extractor:
     features_dim: 128
     phi_hidden:
@@ -89,5 +90,4 @@ eval:
   deterministic: true
 checkpoint:
   freq: 2500
-command: train_ppo.py --config configs/ppo/multiroom_prior.yaml n_envs=1 env.size_likelihood=procedural
-  env.include_time=true policy.teacher_prior.prior_logit=3.0 out=runs/ppo/multiroom_size
+command: train_ppo.py --config configs/ppo/multiroom_pointer.yaml n_envs=1
