@@ -241,6 +241,31 @@ def last_checkpoint(folder: Path) -> tuple[Path | None, int]:
 TEACHERS = ("heuristic", "frontier", "frontier_options")
 
 
+def check_resumed_policy(policy, cfg: dict, ckpt) -> None:
+    """--resume continues the checkpoint's policy, whose settings were saved with it: refuse a config
+    whose ``policy.teacher_prior`` (β, threshold, pointer head) says otherwise, rather than ignore it."""
+    from agents.prior_policy import TeacherPriorPolicy
+    from vfe.config import ConfigError
+
+    prior = (cfg.get("policy") or {}).get("teacher_prior")
+    is_prior = isinstance(policy, TeacherPriorPolicy)
+    if (prior is not None) != is_prior:
+        raise ConfigError(f"--resume: {ckpt} holds a {type(policy).__name__}, but the config "
+                          f"{'sets' if prior is not None else 'has no'} policy.teacher_prior: resume with the "
+                          "run's own config, or start a new run (another --out)")
+    if not is_prior:
+        return
+    want = {"prior_logit": float(prior.get("prior_logit", 4.0)),
+            "belief_threshold": float(prior.get("belief_threshold", 0.5)), "pointer": bool(prior.get("pointer", False))}
+    have = {k: getattr(policy, k) for k in want}
+    bad = {k: (have[k], want[k]) for k in want if have[k] != want[k]}
+    if bad:
+        raise ConfigError(f"--resume: {ckpt} was trained with policy.teacher_prior "
+                          + ", ".join(f"{k}={h!r}" for k, (h, _) in bad.items()) + "; the config asks "
+                          + ", ".join(f"{k}={w!r}" for k, (_, w) in bad.items())
+                          + ": a resumed run keeps its policy; start a new run (another --out) to change it")
+
+
 def make_teacher(bc: dict, cfg: dict, train_kw: dict):
     """The ``bc.teacher_agent`` (:data:`TEACHERS`; default "heuristic") with ``bc.teacher`` as its keyword
     arguments: :class:`agents.baselines.HeuristicAgent` or :class:`agents.frontier.FrontierAgent` (which
@@ -375,6 +400,7 @@ def train(cfg: dict, out: str | os.PathLike, resume: bool = False, command: str 
     evals: list[dict] = []
     if ckpt is not None:
         model = PPO.load(ckpt, env=venv, device=cfg.get("device", "cpu"), tensorboard_log=str(out / "tb"))
+        check_resumed_policy(model.policy, cfg, ckpt)
         model.set_random_seed(seed + done_steps)  # a fresh, reproducible stream for the continued run
         done_steps = model.num_timesteps
         if (out / "train_episodes.csv").is_file():

@@ -271,3 +271,29 @@ def test_pointer_head_is_the_rule_untrained_equivariant_and_reloads(tiny_checkpo
             PPO(TeacherPriorPolicy, env, policy_kwargs={**kw, "features_extractor_kwargs": {}})
     finally:
         env.close()
+
+
+def test_resume_refuses_a_config_whose_teacher_prior_differs(tiny_checkpoint):
+    """--resume keeps the checkpoint's policy: a teacher_prior override (β, pointer) that it would
+    silently ignore is refused, naming both values; the run's own settings pass."""
+    from stable_baselines3 import PPO
+
+    from agents.extractors import LandmarkSetExtractor
+    from agents.train_ppo import check_resumed_policy
+
+    env = OptionEnv(_env(tiny_checkpoint), max_option_steps=4)
+    try:
+        model = PPO(TeacherPriorPolicy, env, seed=0, n_steps=8, batch_size=8, policy_kwargs={
+            "features_extractor_class": LandmarkSetExtractor, "features_extractor_kwargs": {"slot_codes": 4},
+            "prior_logit": 4.0, "pointer": True})
+        own = {"policy": {"teacher_prior": {"prior_logit": 4.0, "belief_threshold": 0.5, "pointer": True}}}
+        check_resumed_policy(model.policy, own, "ckpt.zip")
+        with pytest.raises(ConfigError, match=r"prior_logit=4.0.*asks prior_logit=3.0"):
+            check_resumed_policy(model.policy, {"policy": {"teacher_prior": {"prior_logit": 3.0, "pointer": True}}},
+                                 "ckpt.zip")
+        with pytest.raises(ConfigError, match="pointer=True.*asks pointer=False"):
+            check_resumed_policy(model.policy, {"policy": {"teacher_prior": {"prior_logit": 4.0}}}, "ckpt.zip")
+        with pytest.raises(ConfigError, match="has no policy.teacher_prior"):
+            check_resumed_policy(model.policy, {"policy": {}}, "ckpt.zip")
+    finally:
+        env.close()
