@@ -117,7 +117,8 @@ class OptionExecutor:
 
     def new_memory(self) -> dict:
         mem = self.fa._new_memory()
-        mem.update(option=None, opt_target=None, opt_steps=0, opt_evidence=None, pose=None, blocked=False, plan=None)
+        mem.update(option=None, opt_target=None, opt_steps=0, opt_evidence=None, pose=None, blocked=False, plan=None,
+                   relaxed=None)
         return mem
 
     # -- per observation -----------------------------------------------------------------------------
@@ -128,11 +129,15 @@ class OptionExecutor:
                               "env with include_depth=True")
         mem["pose"], mem["blocked"] = self.fa._observe(o, mem)
         mem["plan"] = None  # planned at most once per observation, however many options start on it
+        # the relaxed grid's plan (None unless relaxed_inflation is set): lazy, so made only if an option
+        # needs it, and then once for this observation
+        mem["relaxed"] = self.fa._relaxed_plan(mem, self.fa._to_cell(mem["pose"][:2]))
 
     def _plan(self, mem: dict):
         if mem["plan"] is None:
             mem["plan"] = self.fa._plan(mem, self.fa._to_cell(mem["pose"][:2]))
         return mem["plan"]
+
 
     def record(self, mem: dict, action: int) -> None:
         """The primitive action sent to the env (the collision test of the next :meth:`observe` reads it)."""
@@ -192,7 +197,7 @@ class OptionExecutor:
             return TURN_LEFT
         start = fa._to_cell(pose[:2])
         plan = self._plan(mem)
-        relaxed = fa._relaxed_plan(mem, start)  # None unless options.relaxed_inflation is set
+        relaxed = mem["relaxed"]
         if option == OPT_EXPLORE:
             return fa._explore(pose, mem, plan, blocked, relaxed)
         target = mem["opt_target"]

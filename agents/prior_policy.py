@@ -101,29 +101,28 @@ class TeacherPriorPolicy(MultiInputActorCriticPolicy):
                 "belief_threshold": self.belief_threshold, "pointer": self.pointer,
                 "pointer_hidden": self.pointer_hidden}
 
-    def _code_size(self) -> int:
-        """K·S, the slot codes at the end of the extractor's output (pointer head only)."""
+    def _code_dim(self) -> int:
+        """S, the size of each slot code at the end of the actor extractor's output (pointer head only)."""
         ext = self.features_extractor if self.share_features_extractor else self.pi_features_extractor
         codes = getattr(ext, "slot_codes", None)
         if not isinstance(codes, torch.nn.Linear):
             raise ValueError("TeacherPriorPolicy(pointer=True) scores the slot codes of the extractor: use "
                              "agents.extractors.LandmarkSetExtractor with slot_codes > 0")
-        self.code_dim = int(codes.out_features)
-        return self.n_slots * self.code_dim
+        return int(codes.out_features)
 
     def _build_mlp_extractor(self) -> None:
         # with the pointer head the MLPs see only the extractor's slot-order-invariant part (the pooled
         # set code and the context); the ordered slot codes go to the pointer head alone
         if not self.pointer:
             return super()._build_mlp_extractor()
-        self.mlp_extractor = MlpExtractor(self.features_dim - self._code_size(), net_arch=self.net_arch,
+        self.mlp_extractor = MlpExtractor(self.features_dim - self.n_slots * self._code_dim(), net_arch=self.net_arch,
                                           activation_fn=self.activation_fn, device=self.device)
 
     def _build(self, lr_schedule) -> None:
         super()._build(lr_schedule)
         if not self.pointer:
             return
-        self.action_net = PointerHead(self.mlp_extractor.latent_dim_pi, self.code_dim, self.n_slots,
+        self.action_net = PointerHead(self.mlp_extractor.latent_dim_pi, self._code_dim(), self.n_slots,
                                       hidden=self.pointer_hidden)
         if self.ortho_init:  # SB3's gains: sqrt(2) inside, 0.01 on the logits (the untrained policy is the rule)
             self.action_net.apply(lambda m: self.init_weights(m, gain=np.sqrt(2)))
@@ -137,8 +136,9 @@ class TeacherPriorPolicy(MultiInputActorCriticPolicy):
         extractor output; without it the MLPs see everything."""
         if not self.pointer:
             return features, None
-        n = features.shape[1] - self.n_slots * self.code_dim
-        return features[:, :n], features[:, n:].reshape(len(features), self.n_slots, self.code_dim)
+        k, s = self.action_net.n_slots, self.action_net.code_dim
+        n = features.shape[1] - k * s
+        return features[:, :n], features[:, n:].reshape(len(features), k, s)
 
     def head_logits(self, latent_pi: torch.Tensor, codes: torch.Tensor | None) -> torch.Tensor:
         """The learned head's logits (before the prior): (B, n_options)."""

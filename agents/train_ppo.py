@@ -255,8 +255,11 @@ def check_resumed_policy(policy, cfg: dict, ckpt) -> None:
                           "run's own config, or start a new run (another --out)")
     if not is_prior:
         return
-    want = {"prior_logit": float(prior.get("prior_logit", 4.0)),
-            "belief_threshold": float(prior.get("belief_threshold", 0.5)), "pointer": bool(prior.get("pointer", False))}
+    import inspect
+
+    defaults = inspect.signature(TeacherPriorPolicy.__init__).parameters  # the policy's own defaults
+    want = {k: type(defaults[k].default)(prior.get(k, defaults[k].default))
+            for k in ("prior_logit", "belief_threshold", "pointer")}
     have = {k: getattr(policy, k) for k in want}
     bad = {k: (have[k], want[k]) for k in want if have[k] != want[k]}
     if bad:

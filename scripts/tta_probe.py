@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     from vfe.evaluate import RECON_THRESHOLDS, accuracy_report, iou, paired_hits
     from vfe.fileio import write_json
     from vfe.protocol import centre_translation, test_samples
-    from vfe.voxel import translate
+    from vfe.voxel import translate, translation_label
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", default="modelnet10")
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     labels = ds.label_class[idx].astype(np.int64)
     objects = ds.model_index[idx]
     offsets = sorted({o for s in sets.values() for o in s})
-    label_of = {(a, b): (a + k) * (2 * k + 1) + (b + k) for a, b in offsets}  # vfe.voxel.translation_offset's order
+    label_of = {(a, b): int(translation_label(a, b, k)) for a, b in offsets}
     ll = {name: np.zeros((len(idx), len(ds.classes))) for name in sets}
     ious = {name: {t: np.zeros(len(idx)) for t in RECON_THRESHOLDS} for name in sets}
     for s in range(0, len(idx), args.chunk):

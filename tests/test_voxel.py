@@ -19,6 +19,7 @@ from vfe.voxel import (
     sample_surface,
     single_view,
     translate,
+    translation_label,
     translation_offset,
     viewpoint_label,
 )
@@ -141,6 +142,10 @@ def test_translations_move_by_label():
         assert moved.sum() == grid.sum()
         assert np.array_equal(np.argwhere(moved), np.argwhere(grid[0]) + [int(dx), int(dy), 0])
     assert translation_offset(12, 2) == (0, 0)
+    labels = np.arange(25)
+    assert np.array_equal(translation_label(*translation_offset(labels, k), k), labels)  # the inverse
+    with pytest.raises(ValueError, match="offsets"):
+        translation_label(3, 0, k)
     with pytest.raises(ValueError, match="out of range"):
         translate(grid, [25], k)
 

@@ -30,8 +30,9 @@ def test_samples(ds: VoxelDataset, split: str = "test", include_noisy: bool = Fa
 def centre_translation(ds: VoxelDataset) -> int:
     """The translation label l^t of no shift, (dx, dy) = (0, 0) in :func:`vfe.voxel.translation_offset`'s
     row-major labelling of [-k, k]² (k = ``ds.translation_max``)."""
-    k = ds.translation_max
-    return k * (2 * k + 1) + k
+    from vfe.voxel import translation_label
+
+    return int(translation_label(0, 0, ds.translation_max))
 
 
 # pytest would otherwise collect `test_samples` as a test when a test module imports it by name

@@ -67,6 +67,7 @@ from vfe.protocol import centre_translation
 from vfe.runtime import bf16_supported, bf16_supported_on, resolve_bool, resolve_device
 from vfe.splits import VAL_FRACTION, VAL_SEED
 from vfe.splits import split_indices as split_samples
+from vfe.voxel import translation_label, translation_offset
 
 _AUTO = ("auto",)
 #: The ``train`` section: every key with its default, type, range and meaning (add new keys here).
@@ -316,8 +317,8 @@ def mirror_samples(views: np.ndarray, shapes: np.ndarray, labels: dict, flip: np
     if translation_max > 0:
         k = translation_max
         t = labels["translation"].copy()
-        dx, dy = t[flip] // (2 * k + 1) - k, t[flip] % (2 * k + 1) - k
-        t[flip] = (dx + k) * (2 * k + 1) + (-dy + k)
+        dx, dy = translation_offset(t[flip], k)
+        t[flip] = translation_label(dx, -dy, k)
         labels["translation"] = t
     return views, shapes, labels
 

@@ -369,6 +369,15 @@ def translation_offset(label, k: int) -> tuple[np.ndarray, np.ndarray]:
     return label // (2 * k + 1) - k, label % (2 * k + 1) - k
 
 
+def translation_label(dx, dy, k: int):
+    """Integer voxel offsets (dx, dy), each in [-k, k] -> translation label(s): the inverse of
+    :func:`translation_offset`."""
+    dx, dy = np.asarray(dx), np.asarray(dy)
+    if np.any(np.abs(dx) > k) or np.any(np.abs(dy) > k):
+        raise ValueError(f"translation offsets must lie in [-{k}, {k}], got dx={dx.tolist()}, dy={dy.tolist()}")
+    return (dx + k) * (2 * k + 1) + (dy + k)
+
+
 def translate(grids: np.ndarray, labels, k: int) -> np.ndarray:
     """Shift each grid (N, G, G, G) by the offsets of its translation label, with zero fill."""
     grids = np.asarray(grids)
