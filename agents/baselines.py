@@ -141,7 +141,10 @@ class HeuristicAgent:
 def ScanHeuristicAgent(seed: int | None = 0, **kw) -> HeuristicAgent:
     """The heuristic with a full look around first (``scan_turns=12``): the BC teacher of
     configs/ppo/search.yaml, reported next to the plain heuristic."""
-    return HeuristicAgent(scan_turns=12, seed=seed, **kw)
+    return HeuristicAgent(seed=seed, **{"scan_turns": 12, **kw})
+
+
+ScanHeuristicAgent.builds = HeuristicAgent  # its keywords are HeuristicAgent's (agents.rollout.make_agent checks them)
 
 
 from agents.frontier import FrontierAgent  # noqa: E402 (after the helpers it shares nothing with)
@@ -154,11 +157,14 @@ def FrontierViewAgent(seed: int = 0):  # noqa: N802 (a factory named like the cl
     return frontier_options_agent(seed=seed, view_unclassified=True)
 
 
-def RelaxedFrontierAgent(seed: int = 0):  # noqa: N802
+def RelaxedFrontierAgent(seed: int = 0, **kwargs):  # noqa: N802
     """``frontier_relaxed``: the frontier baseline that, where no frontier or goal cell is reachable on
     its inflated grid, plans again with obstacles inflated by the robot radius alone
-    (``relaxed_inflation=0``) before it wanders."""
-    return FrontierAgent(seed=seed, relaxed_inflation=0.0)
+    (``relaxed_inflation=0``) before it wanders; ``kwargs`` go to :class:`agents.frontier.FrontierAgent`."""
+    return FrontierAgent(seed=seed, **{"relaxed_inflation": 0.0, **kwargs})
+
+
+RelaxedFrontierAgent.builds = FrontierAgent  # its keywords are FrontierAgent's
 
 
 BASELINES = {"random": RandomAgent, "heuristic": HeuristicAgent, "heuristic_scan": ScanHeuristicAgent,

@@ -97,6 +97,23 @@ def parse_env_overrides(items: list[str]) -> dict:
     return apply_overrides({}, [f"env.{it}" for it in items], {"env": EnvConfig}).get("env", {})
 
 
+def parse_baseline_options(items: list[str]) -> dict:
+    """``--baseline-option KEY=VALUE`` items -> constructor keywords (values parsed as YAML 1.2 by
+    :func:`vfe.config.parse_value`); an item without ``=``, with an empty key or value, or a key given
+    twice is a ConfigError."""
+    from vfe.config import ConfigError, parse_value
+
+    out = {}
+    for it in items:
+        key, sep, value = it.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise ConfigError(f"--baseline-option {it!r}: expected KEY=VALUE, e.g. belief_threshold=0.05")
+        if key.strip() in out:
+            raise ConfigError(f"--baseline-option {key.strip()} is given twice")
+        out[key.strip()] = parse_value(value)
+    return out
+
+
 def task_env_kwargs(task: str, items: list[str]) -> dict:
     """The env kwargs of task ``task`` (configs/tasks) with ``--env KEY=VALUE`` ``items`` on top; a bad
     task or key is a ValueError naming it."""
@@ -146,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", action="append", default=[],
                     help="SB3 model.zip or RLlib checkpoint folder of agents/train_rllib.py (repeatable)")
     ap.add_argument("--baseline", action="append", default=[], choices=sorted(BASELINES))
+    ap.add_argument("--baseline-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="keyword of every --baseline's constructor, e.g. belief_threshold=0.05 for frontier "
+                         "(YAML value; recorded in the report's meta; use --suffix to name the rows)")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--features", default=None, help="override the env's features (vfe|oracle|geometry)")
@@ -200,6 +220,8 @@ def _with_task(run_env: dict | None, task_env: dict | None, policy: str | None) 
 
 
 def _main(args) -> None:
+    from vfe.config import ConfigError
+
     task_env = _task_env(args.task)
     run_cfg = run_config_of(args.policy[0]) if args.policy else {}
     deterministic = args.deterministic
@@ -222,14 +244,22 @@ def _main(args) -> None:
             diff = sorted(k for k in set(kw) | set(kwargs) if kw.get(k) != kwargs.get(k))
             print(f"{name}: evaluated in its own run's env (differs from the first policy's in {diff})",
                   file=sys.stderr)
+    baseline_options = parse_baseline_options(args.baseline_option)
+    if baseline_options and not args.baseline:
+        raise ConfigError("--baseline-option needs a --baseline to apply to")
+    agent_options = {}  # each baseline's constructor options (--baseline-option), by row name
     for b in args.baseline:
-        agents[b] = make_agent(b, args.seed)
+        agents[b] = make_agent(b, args.seed, **baseline_options)
+        if baseline_options:
+            agent_options[b] = baseline_options
     if args.suffix:
         agents = {f"{n}{args.suffix}": a for n, a in agents.items()}
         agent_kwargs = {f"{n}{args.suffix}": kw for n, kw in agent_kwargs.items()}
+        agent_options = {f"{n}{args.suffix}": o for n, o in agent_options.items()}
     meta = {"task": args.task, "split": kwargs["split"], "seed": args.seed, "episodes": args.episodes,
             "features": kwargs.get("features", "vfe"), "env": kwargs, "policies": args.policy,
-            "baselines": args.baseline, "deterministic": deterministic, "agent_env": agent_kwargs}
+            "baselines": args.baseline, "deterministic": deterministic, "agent_env": agent_kwargs,
+            "agent_options": agent_options}
     earlier = [_load_results(f) for f in args.add_results]
     if earlier and not agents:  # merge only: this run's episodes are those of the first file
         if args.video:
@@ -254,6 +284,8 @@ def _main(args) -> None:
             env = (theirs.get("agent_env") or {}).get(name) or theirs.get("env")
             if env is not None and _json_norm(env) != _json_norm(meta["env"]):
                 meta["agent_env"][name] = env
+            if (theirs.get("agent_options") or {}).get(name):
+                meta.setdefault("agent_options", {})[name] = theirs["agent_options"][name]
         meta.setdefault("added_results", []).append(str(path))
     if earlier:
         _check_paired(results)

@@ -134,11 +134,25 @@ def run_config_of(policy_path: str | os.PathLike) -> dict:
     return {}
 
 
-def make_agent(spec: str, seed: int = 0):
+def make_agent(spec: str, seed: int = 0, **baseline_kwargs):
     """'random' | 'heuristic' | a path to an SB3 model.zip | an RLlib checkpoint folder -> an object
-    with ``predict``."""
+    with ``predict``. ``baseline_kwargs`` go to a baseline's constructor (e.g. ``belief_threshold`` of
+    ``frontier``); a keyword it does not take is a ConfigError naming the baseline and the keyword."""
     if spec in BASELINES:
-        return BASELINES[spec](seed=seed)
+        if baseline_kwargs:
+            from vfe.config import ConfigError, check_kwargs, signature_keys
+
+            # a factory that passes its keywords on names the class they are checked against (``builds``)
+            target = getattr(BASELINES[spec], "builds", BASELINES[spec])
+            if signature_keys(target, exclude=("seed",)) == frozenset():
+                raise ConfigError(f"--baseline-option {sorted(baseline_kwargs)[0]}: baseline {spec!r} takes no options")
+            check_kwargs(f"--baseline-option {spec}", baseline_kwargs, target, exclude=("seed",))
+        return BASELINES[spec](seed=seed, **baseline_kwargs)
+    if baseline_kwargs:
+        from vfe.config import ConfigError
+
+        raise ConfigError(f"baseline options {sorted(baseline_kwargs)} were given for {spec!r}, which is not a "
+                          f"baseline")
     if Path(spec).is_dir():
         return load_rllib_policy(spec)
     return load_policy(spec)

@@ -113,6 +113,57 @@ def paired_differences(results: dict, reference: str | None = None, level: float
     return out
 
 
+def gap_closed(results: dict, vfe: str, geometry: str, oracle: str, metrics: Sequence[str] = ("success", "spl"),
+               reps: int = 5000, seed: int = 0, level: float = 0.95) -> dict:
+    """The share of the ``geometry`` → ``oracle`` gap that ``vfe`` closes, per metric, over the paired
+    episodes of three rows of an evaluation (``results`` as agents/evaluate.py writes it):
+    (mean(vfe) − mean(geometry)) / (mean(oracle) − mean(geometry)). The interval is over episodes,
+    given these three agents: for trained agents it holds their training runs fixed (runs pooled as
+    episodes are treated as episodes), so it does not include the spread between training seeds.
+
+    Its interval is a paired percentile bootstrap over episodes (each resampled with its three
+    scores, since all three rows played the same seeded episodes), ``reps`` resamples from
+    ``default_rng(seed)``. The ratio is undefined in a resample whose gap is ≤ 0; the share of those is
+    reported as ``undefined_share`` and the interval is then None (written with NumPy rather than
+    ``scipy.stats.bootstrap``, which does not expose that share). Where the gap itself is not
+    positive, the fraction is None: it means nothing then."""
+    for name in (vfe, geometry, oracle):
+        if name not in results:
+            raise ValueError(f"gap_closed: no row {name!r} (rows: {', '.join(results)})")
+    try:
+        seeds = {n: [e.get("seed") for e in results[n]["episodes"]] for n in (vfe, geometry, oracle)}
+    except (KeyError, TypeError, AttributeError) as err:
+        raise ValueError(f"gap_closed: a row has no list of episodes ({err!r})") from err
+    for name in (geometry, oracle):
+        if seeds[name] != seeds[vfe]:
+            raise ValueError(f"gap_closed: {vfe!r} and {name!r} did not play the same episodes")
+    if not (isinstance(reps, int) and reps >= 1):
+        raise ValueError(f"gap_closed: reps must be a positive integer, got {reps!r}")
+    out = {}
+    for m in metrics:
+        try:
+            v, g, o = (np.array([e[m] for e in results[n]["episodes"]], dtype=np.float64)
+                       for n in (vfe, geometry, oracle))
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"gap_closed: a row's episodes lack the metric {m!r} ({err!r})") from err
+        gap = float(o.mean() - g.mean())
+        row = {"vfe": float(v.mean()), "geometry": float(g.mean()), "oracle": float(o.mean()),
+               "oracle_minus_geometry": gap, "fraction": (float(v.mean() - g.mean()) / gap) if gap > 0 else None,
+               "ci_low": None, "ci_high": None, "undefined_share": None}
+        if gap > 0 and len(v) > 1:
+            rng = np.random.default_rng(seed)
+            idx = rng.integers(0, len(v), size=(reps, len(v)))
+            gaps = o[idx].mean(1) - g[idx].mean(1)
+            ok = gaps > 0
+            row["undefined_share"] = float(1.0 - ok.mean())
+            if ok.all():
+                frac = (v[idx].mean(1) - g[idx].mean(1)) / gaps
+                lo, hi = np.quantile(frac, [(1 - level) / 2, (1 + level) / 2])
+                row["ci_low"], row["ci_high"] = float(lo), float(hi)
+        out[m] = row
+    return out
+
+
 # -- across training runs: rliable's aggregates --------------------------------------------------
 # The interquartile mean and the stratified bootstrap of Agarwal et al. (2021), "Deep RL at the edge
 # of the statistical precipice", as its library rliable computes them (rliable.metrics.aggregate_iqm

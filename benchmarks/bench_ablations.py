@@ -37,6 +37,7 @@ from agents.stats import (
     CI_DESCRIPTION,
     aggregate_across_runs,
     confidence_interval,
+    gap_closed,
     paired_differences,
     probability_of_improvement,
     summarise,
@@ -158,12 +159,10 @@ def main(argv=None):
     if "ppo (vfe)" in rows and len(rows) > 1:
         # every run and baseline played the same seeded episodes (pooled in the same seed order)
         paired = paired_differences(rows, reference="ppo (vfe)")
-        geo, orc = "ppo (vfe) - ppo (geometry)", "ppo (vfe) - ppo (oracle)"
-        if geo in paired and orc in paired:
-            for m in ("success", "spl"):
-                span = paired[geo][m]["mean"] - paired[orc][m]["mean"]  # oracle − geometry
-                gap[m] = {"oracle_minus_geometry": span,
-                          "fraction_closed_by_vfe": paired[geo][m]["mean"] / span if span > 0 else None}
+        if "ppo (geometry)" in rows and "ppo (oracle)" in rows:
+            for m, g in gap_closed(rows, "ppo (vfe)", "ppo (geometry)", "ppo (oracle)").items():
+                gap[m] = {"oracle_minus_geometry": g["oracle_minus_geometry"], "fraction_closed_by_vfe": g["fraction"],
+                          "ci_low": g["ci_low"], "ci_high": g["ci_high"], "undefined_share": g["undefined_share"]}
     across, improve = across_runs(run_scores)
     payload = {"meta": meta, "runs": runs, "paired": paired, "gap_closed": gap, "across_runs": across,
                "probability_of_improvement": improve,
@@ -182,8 +181,12 @@ def main(argv=None):
                + paired_table(paired))
     for m, g in gap.items():
         frac = g["fraction_closed_by_vfe"]
+        ci = ("" if g["ci_low"] is None else
+              f" [{g['ci_low']:.2f}, {g['ci_high']:.2f}] (paired bootstrap over the pooled episodes, given these runs)")
+        if g.get("undefined_share"):
+            ci = f" (no interval: the gap is ≤ 0 in {100 * g['undefined_share']:.1f} % of the bootstrap resamples)"
         md += (f"\n{m}: oracle − geometry = {g['oracle_minus_geometry']:+.3f}; fraction of it closed by vfe: "
-               + ("n/a (oracle not above geometry)" if frac is None else f"{frac:.2f}") + "\n")
+               + ("n/a (oracle not above geometry)" if frac is None else f"{frac:.2f}{ci}") + "\n")
     md += across_runs_markdown(across, improve)
     atomic_write_text(out / "ablations.md", md)
     print(json.dumps(payload["results"], indent=2))

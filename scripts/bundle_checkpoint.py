@@ -27,6 +27,7 @@ from pathlib import Path
 from vfe.checkpoint import load_checkpoint, load_model, save_checkpoint
 from vfe.evaluate import choose_recon_threshold, evaluate, parse_baselines, summary_line
 from vfe.fileio import atomic_write_text, write_json
+from vfe.splits import split_names
 
 
 def main():
@@ -131,7 +132,8 @@ def set_recon_threshold(dest: Path, how: str, data: str) -> float:
         os.close(fd)
         try:
             save_checkpoint(tmp, state)
-            val = evaluate(tmp, data, split="val", **split_kw)
+            # the split it held out: the random draw, or the shape clusters of data.val: val_shift
+            val = evaluate(tmp, data, split=split_names(dcfg)[1], **split_kw)
         finally:
             Path(tmp).unlink(missing_ok=True)
         val["checkpoint"] = str(dest / "model.pt")

@@ -46,16 +46,19 @@ def main(argv: list[str] | None = None) -> None:
     from vfe.losses import reconstruction_loss
     from vfe.model import FACTORS
     from vfe.protocol import centre_translation, test_samples
+    from vfe.splits import split_names
 
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     ds = VoxelDataset.load(args.data)
     c = centre_translation(ds)
-    tr = test_samples(ds, "train", include_noisy=True)
-    va = test_samples(ds, "val")
+    model, state = load_model(args.checkpoint)
+    # the checkpoint's own split: what it trained on, and what it held out
+    rest, held = split_names((state.get("config") or {}).get("data"))
+    tr = test_samples(ds, rest, include_noisy=True)
+    va = test_samples(ds, held)
     va = np.sort(rng.choice(va, min(args.val_samples, len(va)), replace=False))
-    model, _ = load_model(args.checkpoint)
     model.eval()
 
     def encode(idx, translation):

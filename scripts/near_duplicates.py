@@ -18,6 +18,13 @@ optimistic in a way that no choice made on it can see. This script measures it:
   the 1-nearest-neighbour full-shape classification accuracy, and, where ``--predictions`` gives a
   ``vfe.evaluate`` metrics file of that split, the MLE accuracy of its views binned by ``nn_iou``.
 
+``--holdout tail`` holds out, instead of :mod:`vfe.splits`' seeded draw, the *last* ``--val-fraction``
+of each class's train models in catalogue order (the number in ``<class>_NNNN``). ModelNet's test
+models continue that numbering (e.g. chair train 1–889, test 890–989), so if the catalogue order
+followed how the models were collected, the tail would resemble the test split more than a random
+draw does. ``--holdout shift`` holds out :func:`vfe.splits.shift_holdout_models`' shape clusters (the
+``val_shift`` split). Both are analyses of the split only (``--predictions`` needs the default holdout).
+
 The IoU is computed as a product of 0/1 matrices in float32 (torch.mm, exact for counts < 2^24), in
 chunks of training views so that memory stays under ~1 GB.
 """
@@ -35,7 +42,7 @@ import torch
 
 from vfe.dataset import VoxelDataset, unpack_grids
 from vfe.fileio import write_json
-from vfe.splits import VAL_FRACTION, VAL_SEED, split_indices
+from vfe.splits import VAL_FRACTION, VAL_SEED, held_out_side, holdout_count, shift_holdout_models, split_indices
 
 BINS = (0.0, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0001)
 THRESHOLDS = (0.7, 0.8, 0.9, 0.95)
@@ -85,15 +92,51 @@ def load_predictions(path: str) -> tuple[np.ndarray, np.ndarray]:
                          f"was expected)") from err
 
 
-def study(ds: VoxelDataset, predictions: dict[str, str], fraction: float, seed: int) -> dict:
-    train_models, train_rows = model_views(ds, split_indices(ds, "train", fraction, seed))
+def tail_holdout(ds: VoxelDataset, fraction: float) -> np.ndarray:
+    """Sorted ids of the last ``round(fraction · n)`` train models (at least 1) of each class, in the
+    order of the number that ends their file name (ModelNet's ``<class>_NNNN``)."""
+    import re
+
+    train = ds.indices("train")
+    models, first = np.unique(ds.model_index[train], return_index=True)
+    cls = ds.label_class[train][first]
+    number = []
+    for m in models:
+        name = str(ds.meta["models"][m]).rsplit("/", 1)[-1]
+        hit = re.search(r"(\d+)(\.\w+)?$", name)
+        if hit is None:
+            raise ValueError(f"--holdout tail: model {ds.meta['models'][m]!r} has no catalogue number at the end "
+                             f"of its name (ModelNet's <class>_NNNN was expected)")
+        number.append(int(hit.group(1)))
+    number = np.asarray(number)
+    held = []
+    for c in np.unique(cls):
+        group = np.flatnonzero(cls == c)
+        if len(group) < 2:  # never the whole class (as vfe.splits.holdout_models)
+            continue
+        k = holdout_count(len(group), fraction)
+        held.append(models[group[np.argsort(number[group], kind="stable")[-k:]]])
+    return np.sort(np.concatenate(held)) if held else np.array([], dtype=models.dtype)
+
+
+def _split(ds: VoxelDataset, split: str, fraction: float, seed: int, held: np.ndarray | None) -> np.ndarray:
+    """Sample indices of ``split`` ("train", "val" or "test"), with ``held`` (model ids) as the
+    validation models where given, else :mod:`vfe.splits`' draw."""
+    if held is None or split == "test":
+        return split_indices(ds, split, fraction, seed)
+    return held_out_side(ds, held, "held" if split == "val" else "rest")
+
+
+def study(ds: VoxelDataset, predictions: dict[str, str], fraction: float, seed: int,
+          held: np.ndarray | None = None) -> dict:
+    train_models, train_rows = model_views(ds, _split(ds, "train", fraction, seed, held))
     bank = ds.full_shape[train_rows.reshape(-1)]
     bank_model = np.repeat(train_models, ds.views)
     class_of = np.full(int(ds.model_index.max()) + 1, -1, np.int64)  # model id -> class
     class_of[ds.model_index] = ds.label_class
     out = {"train_models": int(len(train_models)), "bank_views": int(len(bank)), "splits": {}}
     for split in ("val", "test"):
-        idx = split_indices(ds, split, fraction, seed)
+        idx = _split(ds, split, fraction, seed, held)
         models, rows = model_views(ds, idx)
         t = time.time()
         nn_iou, arg = nearest(ds.full_shape[rows[:, 0]], bank, ds.grid)
@@ -183,6 +226,9 @@ def main(argv=None) -> int:
                     help="vfe.evaluate metrics of the val or test split, for MLE accuracy by nn_iou")
     ap.add_argument("--val-fraction", type=float, default=VAL_FRACTION)
     ap.add_argument("--val-seed", type=int, default=VAL_SEED)
+    ap.add_argument("--holdout", choices=("random", "tail", "shift"), default="random",
+                    help="validation models: vfe.splits' seeded draw (default), the last of each class, or "
+                         "the held-out shape clusters (val_shift)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", help="write the JSON here (atomically) as well as to stdout")
     args = ap.parse_args(argv)
@@ -194,10 +240,15 @@ def main(argv=None) -> int:
         if not sep or split not in ("val", "test") or not Path(path).is_file():
             ap.error(f"--predictions expects val=FILE or test=FILE with an existing file, got {item!r}")
         preds[split] = path
+    if preds and args.holdout != "random":
+        ap.error("--predictions are per-view results of the default validation split; use them with --holdout random")
     torch.set_num_threads(args.threads)
     ds = VoxelDataset.load(args.data)
     res = {"data": args.data, "val_fraction": args.val_fraction, "val_seed": args.val_seed,
-           **study(ds, preds, args.val_fraction, args.val_seed)}
+           "holdout": args.holdout,
+           **study(ds, preds, args.val_fraction, args.val_seed,
+                   {"random": lambda: None, "tail": lambda: tail_holdout(ds, args.val_fraction),
+                    "shift": lambda: shift_holdout_models(ds, args.val_fraction, args.val_seed)}[args.holdout]())}
     if args.out:
         write_json(args.out, res)
     brief = {k: ({s: {kk: vv for kk, vv in r.items() if kk not in ("nn_iou", "model")} for s, r in v.items()}

@@ -45,8 +45,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", default="modelnet10")
     ap.add_argument("--data", required=True)
-    ap.add_argument("--split", default="val", choices=["val", "train"],
-                    help="validation (default) or train: the test split is not read by a probe that chooses")
+    ap.add_argument("--split", default="val", choices=["val", "train", "val_shift", "train_shift"],
+                    help="validation (default; val_shift for a checkpoint trained with data.val: val_shift) or "
+                         "train: the test split is not read by a probe that chooses")
     ap.add_argument("--max-samples", type=int, default=None)
     ap.add_argument("--sets", nargs="+", default=list(DEFAULT_SETS), choices=sorted(SETS),
                     help="offset sets to score (box25 costs 25 passes per view)")

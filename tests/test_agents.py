@@ -656,3 +656,110 @@ def test_across_run_aggregates_iqm_stratified_bootstrap_and_probability_of_impro
         probability_of_improvement(x, x[:, :10])
     with pytest.raises(ValueError, match=r"\(runs, episodes\)"):
         aggregate_across_runs(np.zeros(5))
+
+
+def test_gap_closed_by_hand_and_refusals(tmp_path):
+    """agents.stats.gap_closed: (vfe − geometry) / (oracle − geometry) per metric, a paired bootstrap
+    interval around it; undefined (None) where the gap is not positive; rows of other episodes refused.
+    scripts/gap_closure.py prints and writes the same from a results.json."""
+    from agents.stats import gap_closed
+
+    def eps(success, spl):
+        return [{"seed": i, "success": float(s), "spl": p} for i, (s, p) in enumerate(zip(success, spl))]
+
+    rng = np.random.default_rng(0)
+    n = 60
+    geo_s, orc_s = rng.random(n) < 0.2, rng.random(n) < 0.9
+    vfe_s = np.where(rng.random(n) < 0.75, orc_s, geo_s)
+    res = {"v": {"episodes": eps(vfe_s, vfe_s * 0.5)}, "g": {"episodes": eps(geo_s, geo_s * 0.5)},
+           "o": {"episodes": eps(orc_s, orc_s * 0.5)}}
+    out = gap_closed(res, "v", "g", "o", reps=2000)
+    want = (vfe_s.mean() - geo_s.mean()) / (orc_s.mean() - geo_s.mean())
+    for m, scale in (("success", 1.0), ("spl", 0.5)):  # SPL is success × 0.5 here: the same fraction
+        assert out[m]["fraction"] == pytest.approx(want)
+        assert out[m]["ci_low"] < want < out[m]["ci_high"] and out[m]["undefined_share"] == 0.0
+        assert out[m]["oracle_minus_geometry"] == pytest.approx(scale * (orc_s.mean() - geo_s.mean()))
+    # the interval's level: a 95 % percentile bootstrap (scipy's, other resamples) agrees to within 0.05
+    ref = stats.bootstrap((vfe_s.astype(float), geo_s.astype(float), orc_s.astype(float)),
+                          lambda v, g, o, axis=-1: (v.mean(axis) - g.mean(axis)) / (o.mean(axis) - g.mean(axis)),
+                          paired=True, vectorized=True, n_resamples=4000, method="percentile", random_state=1)
+    assert out["success"]["ci_low"] == pytest.approx(ref.confidence_interval.low, abs=0.05)
+    assert out["success"]["ci_high"] == pytest.approx(ref.confidence_interval.high, abs=0.05)
+    # oracle below geometry: no gap to close
+    assert gap_closed({**res, "o": res["g"], "g": res["o"]}, "v", "g", "o", reps=100)["success"]["fraction"] is None
+    # vfe = oracle: everything closed, a zero-width interval at 1
+    same = gap_closed({**res, "v": res["o"]}, "v", "g", "o", reps=500)["success"]
+    assert same["fraction"] == pytest.approx(1.0) and same["ci_low"] == pytest.approx(1.0) == same["ci_high"]
+    # no gap: no fraction, no interval
+    flat = gap_closed({**res, "o": res["g"]}, "v", "g", "o", reps=500)["success"]
+    assert flat["fraction"] is None and flat["ci_low"] is None
+    with pytest.raises(ValueError, match="no row 'x'"):
+        gap_closed(res, "x", "g", "o")
+    for row in ("g", "o"):
+        res[row]["episodes"][3]["seed"] = 99
+        with pytest.raises(ValueError, match="same episodes"):
+            gap_closed(res, "v", "g", "o")
+        res[row]["episodes"][3]["seed"] = 3
+    with pytest.raises(ValueError, match="lack the metric 'soft_spl'"):
+        gap_closed(res, "v", "g", "o", metrics=("soft_spl",))
+    with pytest.raises(ValueError, match="reps"):
+        gap_closed(res, "v", "g", "o", reps=0)
+    # the script, from a results.json
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import gap_closure
+
+    (tmp_path / "r.json").write_text(json.dumps({"meta": {"task": "t", "seed": 0, "episodes": n}, "results": res}))
+    assert gap_closure.main(["--results", str(tmp_path / "r.json"), "--vfe", "v", "--geometry", "g", "--oracle", "o",
+                             "--reps", "500", "--out", str(tmp_path / "gap.json")]) == 0
+    assert json.loads((tmp_path / "gap.json").read_text())["gap_closed"]["success"]["fraction"] == pytest.approx(want)
+    with pytest.raises(SystemExit):
+        gap_closure.main(["--results", str(tmp_path / "r.json"), "--vfe", "nope", "--geometry", "g", "--oracle", "o"])
+
+
+def test_evaluate_baseline_options_reach_the_constructor_and_the_report(tmp_path):
+    """--baseline-option KEY=VALUE: passed to each --baseline's constructor (frontier_relaxed's to
+    FrontierAgent), recorded per row in meta.agent_options; an option a baseline does not take, or
+    one without a baseline, is a one-line error naming it."""
+    from agents import evaluate
+    from agents.rollout import make_agent
+    from vfe.config import ConfigError
+
+    assert make_agent("frontier_relaxed", 0, belief_threshold=0.05).belief_threshold == 0.05
+    assert make_agent("frontier_relaxed", 0).relaxed_cells is not None  # its own fallback stays on
+    assert make_agent("frontier_relaxed", 0, belief_threshold=0.05).relaxed_cells is not None
+    assert make_agent("frontier_relaxed", 0, relaxed_inflation=None).relaxed_cells is None  # the user's value wins
+    assert make_agent("heuristic_scan", 0, scan_turns=6).scan_turns == 6
+    assert make_agent("heuristic_scan", 0).scan_turns == 12
+    with pytest.raises(ConfigError, match="heuristic_scan.nope"):
+        make_agent("heuristic_scan", 0, nope=1)
+    with pytest.raises(ConfigError, match="'frontier_view' takes no options"):
+        make_agent("frontier_view", 0, belief_threshold=0.05)
+    assert make_agent("frontier", 0, belief_threshold=0.3).belief_threshold == 0.3
+    with pytest.raises(ConfigError, match="frontier_relaxed.belief_thresh .*valid keys: belief_threshold"):
+        make_agent("frontier_relaxed", 0, belief_thresh=0.05)
+    with pytest.raises(ConfigError, match="random.belief_threshold"):
+        make_agent("random", 0, belief_threshold=0.05)
+    assert evaluate.parse_baseline_options(["belief_threshold=5e-2", "scan_turns=12"]) == {
+        "belief_threshold": 0.05, "scan_turns": 12}
+    for bad in (["belief_threshold"], ["belief_threshold="], ["=1"]):
+        with pytest.raises(ConfigError, match="expected KEY=VALUE"):
+            evaluate.parse_baseline_options(bad)
+    with pytest.raises(ConfigError, match="given twice"):
+        evaluate.parse_baseline_options(["scan_turns=1", "scan_turns=2"])
+    common = ["--task", "small_room", "--features", "geometry", "--env", "max_steps=3", "--env", "include_depth=true",
+              "--episodes", "1"]
+    evaluate.main(["--baseline", "frontier", "--baseline-option", "belief_threshold=0.05", "--suffix", "+any",
+                   *common, "--out", str(tmp_path / "a")])
+    meta = json.loads((tmp_path / "a" / "results.json").read_text())["meta"]
+    assert meta["agent_options"] == {"frontier+any": {"belief_threshold": 0.05}}
+    # merged into a later report with a policy-free run of another baseline: its options come along,
+    # and the new row (no options) gets none
+    evaluate.main(["--baseline", "random", *common, "--add-results", str(tmp_path / "a" / "results.json"),
+                   "--out", str(tmp_path / "m")])
+    merged = json.loads((tmp_path / "m" / "results.json").read_text())["meta"]
+    assert merged["agent_options"] == {"frontier+any": {"belief_threshold": 0.05}}
+    with pytest.raises(SystemExit, match="needs a --baseline"):
+        evaluate.main(["--add-results", str(tmp_path / "a" / "results.json"), "--baseline-option", "x=1",
+                       "--out", str(tmp_path / "b")])
+    with pytest.raises(SystemExit, match="frontier.nope"):
+        evaluate.main(["--baseline", "frontier", "--baseline-option", "nope=1", *common, "--out", str(tmp_path / "c")])

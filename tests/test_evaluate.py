@@ -56,7 +56,7 @@ def test_accuracy_and_prior_distances():
     assert d["cosine"][1][2] == pytest.approx(0.8)
 
 
-def test_evaluate_end_to_end_with_baseline(tmp_path):
+def test_evaluate_end_to_end_with_baseline(tmp_path, caplog):
     from vfe.classifier import load_classifier, train_classifier
     from vfe.train import load_config, train
 
@@ -120,7 +120,17 @@ def test_evaluate_end_to_end_with_baseline(tmp_path):
     from vfe.splits import holdout_models
 
     ds = VoxelDataset.load(data)
-    val = evaluate(out / "last.pt", data, split="val", precision="fp32")
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="vfe.evaluate"):
+        val = evaluate(out / "last.pt", data, split="val", precision="fp32")
+        trained_on = [r.message for r in caplog.records if "not a held-out score" in r.message]
+        evaluate(out / "last.pt", data, split="val_shift", precision="fp32", max_samples=4)
+        warned = [r.message for r in caplog.records if "not a held-out score" in r.message]
+    # the split this run held out: no warning; the other held-out split: a warning naming both
+    held = "none (data.val: test)" if cfg["data"]["val"] == "test" else "val"
+    assert (len(trained_on), len(warned)) == ((0, 1) if held == "val" else (1, 2))
+    assert f"held out {held} in training, not val_shift" in warned[-1]
     tr = ds.indices("train")
     assert val["samples"] == 12 and val["models"] == len(holdout_models(ds.model_index[tr], ds.label_class[tr]))
     # --compare-to: the same checkpoint against its own metrics.json is a zero paired difference
@@ -336,6 +346,20 @@ def test_near_duplicates_iou_by_brute_force_and_a_copied_model_is_found(tmp_path
     pfile.write_text(json.dumps({"predictions": {"sample": [int(ds.indices("test")[0])], "mle": [0]}}))
     with pytest.raises(ValueError, match="not all in the val split"):
         nd.study(ds, {"val": str(pfile)}, fraction=0.2, seed=0)
+    # --holdout tail: the highest-numbered train models of each class, by the number ending their name
+    names = [f"c{i % 7}/train/c_{1000 - i:04d}" for i in range(len(ds.meta["models"]))]
+    ds.meta["models"] = names
+    held = nd.tail_holdout(ds, 0.2)
+    train = ds.indices("train")
+    for c in np.unique(ds.label_class[train]):
+        ms = np.unique(ds.model_index[train][ds.label_class[train] == c])
+        want = ms[np.argsort([-int(names[m][-4:]) for m in ms], kind="stable")][:len(held) // 3]
+        np.testing.assert_array_equal(np.intersect1d(held, ms), np.sort(want))
+    tail = nd.study(ds, {}, fraction=0.2, seed=0, held=held)
+    assert tail["splits"]["val"]["model"] == held.tolist() and tail["train_models"] == res["train_models"]
+    ds.meta["models"] = [n.replace("c_", "c_x") + "y" for n in names]
+    with pytest.raises(ValueError, match="no catalogue number"):
+        nd.tail_holdout(ds, 0.2)
 
 
 def test_viewpoint_labels_map_into_a_finer_checkpoints_bins():

@@ -468,7 +468,7 @@ def test_non_finite_weights_are_not_saved(data_path, tmp_path, monkeypatch):
     ("train.bf16=maybe", "train.bf16 must be a boolean .* or 'auto'"),
     ("train.lr_schedule=step", "train.lr_schedule must be 'constant' or 'cosine'"),
     ("train.log_every=0", "train.log_every must be an integer >= 1"),
-    ("data.val=train", "data.val must be 'val' or 'holdout' or 'test'"),
+    ("data.val=train", "data.val must be 'val' or 'holdout' or 'val_shift' or 'test'"),
     ("data.val_fraction=1", r"data.val_fraction must be a number in \(0, 1\)"),
     ("data.val_batch_size=0", "data.val_batch_size must be an integer >= 1"),
     ("loss.rc_weight=abc", "loss.rc_weight must be a number, got 'abc'"),

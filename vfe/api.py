@@ -103,6 +103,8 @@ class VFEEncoder:
             self.model = self.model.to(memory_format=torch.channels_last_3d)
         self.batch_size = int(batch_size)
         self.meta = dict(checkpoint.get("meta") or {})
+        #: the training run's config (its ``data`` section names the split it held out); {} if none
+        self.train_config = dict(checkpoint.get("config") or {})
         self.metrics = dict(checkpoint.get("metrics") or {})
         self.cfg = model.cfg
         self.grid = int(self.cfg.grid)

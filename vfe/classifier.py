@@ -36,7 +36,7 @@ from vfe.dataset import VoxelDataset
 from vfe.fileio import write_json
 from vfe.model import FACTORS, Encoder, VFEConfig
 from vfe.protocol import centre_translation, test_samples
-from vfe.splits import VAL_FRACTION, VAL_SEED, split_indices
+from vfe.splits import VAL_FRACTION, VAL_SEED, split_indices, split_names
 
 INPUTS = ("single", "full")
 ARCHS = ("vfe", "voxnet")
@@ -116,14 +116,19 @@ def _inputs(ds: VoxelDataset, idx: np.ndarray, kind: str) -> torch.Tensor:
 def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batch_size: int = 64,
                      lr: float = 1e-3, seed: int = 0, model_overrides: dict | None = None,
                      time_budget_s: float | None = None, progress: bool = True, arch: str = "vfe",
-                     val_fraction: float | None = VAL_FRACTION, val_seed: int = VAL_SEED) -> dict:
-    """Train the baseline; writes ``out/model.pt`` and ``out/metrics.json``; returns the metrics."""
+                     val_fraction: float | None = VAL_FRACTION, val_seed: int = VAL_SEED,
+                     val_split: str = "val") -> dict:
+    """Train the baseline; writes ``out/model.pt`` and ``out/metrics.json``; returns the metrics.
+    ``val_split``: "val" (vfe.splits' random draw) or "val_shift" (held-out shape clusters) is held
+    out and scored as ``val_accuracy``; training uses the train split without it."""
     from tqdm import tqdm
 
     from vfe.runtime import bf16_supported
 
     if input_kind not in INPUTS:
         raise ValueError(f"input must be one of {INPUTS}, got {input_kind!r}")
+    if val_split not in ("val", "val_shift"):
+        raise ValueError(f"val_split must be 'val' or 'val_shift', got {val_split!r}")
     if arch not in ARCHS:
         raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
     if arch != "vfe" and model_overrides:
@@ -136,11 +141,12 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     bf16 = bf16_supported()
     # train on the train split without the validation models (vfe.splits); val_fraction None: on all of it
     held_out = val_fraction is not None and val_fraction > 0
-    train_idx = split_indices(ds, "train", val_fraction, val_seed) if held_out else ds.indices("train")
+    rest = split_names({"val": val_split})[0]  # the train split without the held-out one
+    train_idx = split_indices(ds, rest, val_fraction, val_seed) if held_out else ds.indices("train")
     if input_kind == "full":  # one full shape per (model, view): the noisy copies share it
         train_idx = train_idx[~ds.noisy[train_idx]]
     test_idx = test_samples(ds, "test")  # the samples vfe.evaluate scores the MLE on
-    val_idx = test_samples(ds, "val", val_fraction=val_fraction, val_seed=val_seed) if held_out else None
+    val_idx = test_samples(ds, val_split, val_fraction=val_fraction, val_seed=val_seed) if held_out else None
     t0 = time.perf_counter()
     history = []
     for epoch in range(epochs):
@@ -177,6 +183,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     metrics = {"input": input_kind, "arch": arch, "val_accuracy": accuracy(val_idx),
                "test_accuracy": accuracy(test_idx), "epochs": len(history), "history": history,
                "seconds": round(time.perf_counter() - t0, 1), "data": str(data), "train_samples": int(len(train_idx)),
+               "val_split": val_split if held_out else None,
                "val_fraction": val_fraction if held_out else None, "val_seed": val_seed if held_out else None,
                "val_samples": int(len(val_idx)) if val_idx is not None else 0}
     outp = Path(out)
@@ -217,8 +224,17 @@ def main(argv=None) -> int:
                     help="fraction of each class's train models held out for val_accuracy (vfe.splits); 0: train "
                          f"on the whole train split (default {VAL_FRACTION})")
     ap.add_argument("--val-seed", type=int, default=VAL_SEED)
+    ap.add_argument("--val-split", choices=("val", "val_shift"), default="val",
+                    help="the held-out split: vfe.splits' random draw (default) or the held-out shape clusters")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default: torch's, every core); give 1 when several runs share the "
+                         "machine, whose threads would otherwise oversubscribe the cores")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
+    if args.threads is not None:
+        if args.threads < 1:
+            ap.error(f"--threads must be >= 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
     from vfe.config import ConfigError, check_values, parse_value
 
     overrides = None
@@ -232,7 +248,7 @@ def main(argv=None) -> int:
             ap.error(f"--model: {err}")
     m = train_classifier(args.data, args.input, args.out, args.epochs, args.batch_size, args.lr, args.seed,
                          overrides, args.time_budget_s, progress=not args.no_progress, arch=args.arch,
-                         val_fraction=args.val_fraction, val_seed=args.val_seed)
+                         val_fraction=args.val_fraction, val_seed=args.val_seed, val_split=args.val_split)
     print(json.dumps({k: v for k, v in m.items() if k != "history"}, indent=2))
     return 0
 

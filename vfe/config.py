@@ -351,7 +351,7 @@ def check_kwargs(name: str, kwargs: Mapping[str, Any], fn: Callable, exclude: It
     if unknown:
         keys = ", ".join(f"{name}.{k}" for k in unknown)
         raise ConfigError(f"unknown config key {keys} (not an argument of {_qualname(fn)}); "
-                          f"valid keys: {', '.join(sorted(valid))}")
+                          + (f"valid keys: {', '.join(sorted(valid))}" if valid else "it takes none"))
 
 
 def _qualname(fn: Callable) -> str:

@@ -292,6 +292,22 @@ def viewpoint_labels_for(labels: np.ndarray, data_views: int, model_views: int) 
 
 
 # -- the evaluation ----------------------------------------------------------------------------------
+def _warn_if_trained_on(enc, split: str) -> None:
+    """Log a warning when a held-out split ("val" or "val_shift") is not the one the checkpoint's run
+    held out: most of its models were then training models of that checkpoint."""
+    if split not in ("val", "val_shift"):
+        return
+    from vfe.splits import split_names
+
+    data_cfg = enc.train_config.get("data")
+    if data_cfg is None:
+        return
+    held = "none (data.val: test)" if data_cfg.get("val") == "test" else split_names(data_cfg)[1]
+    if held != split:
+        log.warning("checkpoint %s held out %s in training, not %s: most of the %s models were its training "
+                    "models, so this is not a held-out score", enc.source, held, split, split)
+
+
 def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None = None,
              baselines: dict[str, str] | None = None, split: str = "test", device: str = "cpu",
              max_samples: int | None = None, precision: str = "auto", val_fraction: float = VAL_FRACTION,
@@ -308,6 +324,7 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
     idx = test_samples(ds, split, val_fraction=val_fraction, val_seed=val_seed)
     if not len(idx):
         raise ValueError(f"split {split!r} of {data} holds no samples")
+    _warn_if_trained_on(enc, split)
     if max_samples is not None and len(idx) > max_samples:
         idx = np.sort(np.random.default_rng(0).choice(idx, max_samples, replace=False))
     centre = np.full(len(idx), centre_translation(ds))
@@ -318,7 +335,7 @@ def evaluate(checkpoint, data: str | os.PathLike, out: str | os.PathLike | None 
     pred = ll.argmax(1)
     result = {
         "checkpoint": str(enc.source), "data": str(data), "split": split, "samples": int(len(idx)),
-        **({"val_fraction": val_fraction, "val_seed": val_seed} if split in ("val", "train") else {}),
+        **({"val_fraction": val_fraction, "val_seed": val_seed} if split not in ("test", "train_all") else {}),
         "models": int(len(np.unique(ds.model_index[idx]))), "views": ds.views, "classes": ds.classes,
         "protocol": "clean single views of the split, untranslated; MLE = argmax_c log N(mu_sc; mu_c, I)",
         # the encoder's arithmetic: bf16 autocast and fp32 can differ in a view or two near a class border
@@ -484,7 +501,8 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="test", choices=list(SPLIT_NAMES),
                     help="test; val: the validation models held out of train (vfe.splits, --val-fraction, "
                          "--val-seed; where every choice is made); train: the train split without them; "
-                         "train_all: the whole train split")
+                         "train_all: the whole train split; val_shift / train_shift: held-out shape clusters "
+                         "(vfe.splits.shift_holdout_models) and the train split without them")
     ap.add_argument("--val-fraction", type=float, default=VAL_FRACTION,
                     help=f"fraction of each class's train models in the val split (default {VAL_FRACTION})")
     ap.add_argument("--val-seed", type=int, default=VAL_SEED, help=f"seed of the val split (default {VAL_SEED})")

@@ -114,17 +114,19 @@ def score_prior_means(means: np.ndarray, mu_val: np.ndarray, y_val: np.ndarray, 
             "distance_min_median_max": [round(float(x), 3) for x in (d[iu].min(), np.median(d[iu]), d[iu].max())]}
 
 
-def class_posteriors(enc, ds, split: dict, train_samples: int, seed: int = 0):
+def class_posteriors(enc, ds, split: dict, train_samples: int, seed: int = 0,
+                     names: tuple[str, str] = ("train", "val")):
     """μ^{sc} of clean, centred views: ((idx, μ, labels) of a seeded sample of ``train_samples`` train
     views, (idx, μ, labels) of every validation view), for the split ``split`` ({val_fraction,
-    val_seed}) of :class:`vfe.dataset.VoxelDataset` ``ds``; ValueError naming the classes when either
-    side lacks one (nothing to fit or score a prior on)."""
+    val_seed}) of :class:`vfe.dataset.VoxelDataset` ``ds``, the two sides named by ``names`` (a
+    checkpoint trained on ``data.val: val_shift`` fits on "train_shift" and scores on "val_shift");
+    ValueError naming the classes when either side lacks one (nothing to fit or score a prior on)."""
     from vfe.protocol import centre_translation, test_samples
 
     rng = np.random.default_rng(seed)
-    tr = test_samples(ds, "train", **split)
+    tr = test_samples(ds, names[0], **split)
     tr = np.sort(rng.choice(tr, min(train_samples, len(tr)), replace=False))
-    va = test_samples(ds, "val", **split)
+    va = test_samples(ds, names[1], **split)
     for name, idx in (("sampled train", tr), ("validation", va)):
         absent = sorted(set(range(len(ds.classes))) - set(np.unique(ds.label_class[idx]).tolist()))
         if absent:
@@ -150,10 +152,9 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
     checkpoint's. Returns (means (C, Z_c), report): the report has the setting and, for the checkpoint's
     means and the new ones, the MLE accuracy on the validation split's clean views and the distances."""
     from vfe.api import load_encoder
-    from vfe.checkpoint import load_checkpoint
     from vfe.dataset import VoxelDataset
     from vfe.losses import LossConfig, prior_separation_loss, prior_spread_loss
-    from vfe.splits import VAL_FRACTION, VAL_SEED
+    from vfe.splits import VAL_FRACTION, VAL_SEED, split_names
 
     if mode not in ("spread", "hinge"):
         raise ValueError(f"mode must be 'spread' or 'hinge', got {mode!r}")
@@ -163,7 +164,7 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
     ds = data if isinstance(data, VoxelDataset) else VoxelDataset.load(data)
     if ds.classes != enc.classes:
         raise ValueError(f"checkpoint {checkpoint} has classes {enc.classes}, the data {ds.classes}")
-    cfg = load_checkpoint(enc.source).get("config") or {}
+    cfg = enc.train_config
     loss_cfg = LossConfig.from_dict(cfg.get("loss") or {})
     dcfg = cfg.get("data") or {}
     if dcfg.get("val", "val") == "test":
@@ -176,7 +177,8 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
              "val_seed": int(dcfg.get("val_seed", VAL_SEED))}
     d_c = float(loss_cfg.delta["class"]) if delta is None else float(delta)
     f = float(loss_cfg.rg_floor) if floor is None else float(floor)
-    (tr, mu_tr, y_tr), (va, mu_va, y_va) = class_posteriors(enc, ds, split, train_samples, seed)
+    names = split_names(dcfg)  # the split the checkpoint trained on, and the one it held out
+    (tr, mu_tr, y_tr), (va, mu_va, y_va) = class_posteriors(enc, ds, split, train_samples, seed, names)
     old = enc.prior_means("class").astype(np.float64)
     if mode == "spread":
         def reg(m):

@@ -65,7 +65,7 @@ from vfe.losses import LossConfig, gaussian_class_loglik, vfe_loss, voxel_iou
 from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
 from vfe.protocol import centre_translation
 from vfe.runtime import bf16_supported, bf16_supported_on, resolve_bool, resolve_device
-from vfe.splits import VAL_FRACTION, VAL_SEED
+from vfe.splits import VAL_FRACTION, VAL_SEED, split_names
 from vfe.splits import split_indices as split_samples
 from vfe.voxel import translation_label, translation_offset
 
@@ -109,8 +109,9 @@ DATA_KEYS: dict[str, Key] = {
     "path": Key(None, str, "dataset file (.npz of vfe.data build)"),
     "val": Key("val", str, "'val': the validation split of vfe.splits (a seeded, class-stratified "
                "fraction of the train models, held out by object; 'holdout' is a former name of it); "
+               "'val_shift': held-out shape clusters (vfe.splits.shift_holdout_models), trained on the rest; "
                "'test': the file's test split (for reproducing old runs only: choices are made on val)",
-               choices=("val", "holdout", "test")),
+               choices=("val", "holdout", "val_shift", "test")),
     "val_fraction": Key(VAL_FRACTION, float, "fraction of each class's train models held out for val",
                         lo=0, hi=1, lo_open=True, hi_open=True),
     "val_seed": Key(VAL_SEED, int, "seed of the validation split (not the training seed: every run, "
@@ -377,10 +378,11 @@ def split_indices(ds: VoxelDataset, data_cfg: dict, seed: int) -> tuple[np.ndarr
     selects on is the number reported on that split."""
     if data_cfg["val"] == "test":
         train, val = ds.indices("train"), ds.indices("test")
-    else:  # "val" (and its former name "holdout")
+    else:  # "val" (and its former name "holdout"), or "val_shift"
         frac = float(data_cfg.get("val_fraction", VAL_FRACTION))
         vseed = int(data_cfg.get("val_seed", VAL_SEED))
-        train, val = split_samples(ds, "train", frac, vseed), split_samples(ds, "val", frac, vseed)
+        rest, held = split_names(data_cfg)
+        train, val = split_samples(ds, rest, frac, vseed), split_samples(ds, held, frac, vseed)
     val = val[~ds.noisy[val]]
     if not data_cfg.get("use_noisy", True):
         train = train[~ds.noisy[train]]
@@ -598,6 +600,19 @@ class _Trainer:
         self.opt = opt_cls(self.model.parameters(), lr=float(self.tc["lr"]), betas=tuple(self.tc["betas"]),
                            weight_decay=wd)
 
+    def _check_resumed_split(self, path, old: dict) -> None:
+        """Refuse to resume with another validation split (``data.val``, ``val_fraction``, ``val_seed``)
+        than the checkpoint's: its ``best_val_acc`` was measured there, and the training samples differ."""
+        def key(d):
+            val = {"holdout": "val"}.get(d.get("val", "val"), d.get("val", "val"))  # the former name
+            return (val, float(d.get("val_fraction", VAL_FRACTION)), int(d.get("val_seed", VAL_SEED)))
+
+        if old and key(old) != key(self.dc):
+            names = ("data.val", "data.val_fraction", "data.val_seed")
+            diff = [f"{n}: {a!r} there, {b!r} here" for n, a, b in zip(names, key(old), key(self.dc)) if a != b]
+            raise CheckpointError(f"checkpoint {path} was trained with another validation split ({'; '.join(diff)}); "
+                                  f"resume with its data settings or start a new run")
+
     def _restore(self) -> dict | None:
         """Load the resume checkpoint (weights, optimizer, position, RNG) or the ``init_from``
         weights; returns the resume checkpoint (None for a fresh run)."""
@@ -608,6 +623,7 @@ class _Trainer:
             if old_loss is not None and LossConfig.from_dict(old_loss) != self.loss_cfg:
                 raise CheckpointError(f"checkpoint {path} was trained with loss config {old_loss}, "
                                       f"not {self.cfg['loss']}")
+            self._check_resumed_split(path, (state.get("config") or {}).get("data") or {})
             self.model.load_state_dict(state["model"])
             if "optimizer" not in state:
                 raise CheckpointError(f"checkpoint {path} has no optimizer state; cannot resume")
