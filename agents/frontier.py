@@ -69,13 +69,17 @@ class FrontierAgent:
             is the floor eroded by the radius alone, so passages
             it lets the robot through can be closed by the planning margin and the cell rounding
             (scripts/timeout_study.py: a robot boxed into a pocket wanders for the rest of the episode).
+        goal_scorer: None (the default): a landmark's target belief is the env's ``landmark_target``.
+            A :class:`agents.verifier.LandmarkVerifier` or the path of one (``scripts/fit_verifier.py``):
+            its P(class = target) per slot replaces it, for the goal's choice and its threshold.
     """
 
     def __init__(self, robot: dict | RobotConfig | None = None, cell: float = 0.1, extent: float = 21.0,
                  belief_threshold: float = 0.5, stop_distance: float = 0.8, blocked_stop_distance: float = 1.4,
                  inflation: float = 0.05, floor_height: float = 0.08, obstacle_height: float = 2.0,
                  free_range: float = 4.0, lookahead: float = 0.5, min_frontier_distance: float = 0.6,
-                 scan_turns: int = 12, seed: int | None = 0, relaxed_inflation: float | None = None):
+                 scan_turns: int = 12, seed: int | None = 0, relaxed_inflation: float | None = None,
+                 goal_scorer=None):
         self.robot = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         self.mapper = OccupancyMapper(self.robot, cell=cell, extent=extent, floor_height=floor_height,
                                       obstacle_height=obstacle_height, free_range=free_range)
@@ -90,6 +94,11 @@ class FrontierAgent:
         self.relaxed_cells = None if relaxed_inflation is None else self._cells(self.robot.radius + relaxed_inflation)
         if self.relaxed_cells is not None and self.relaxed_cells >= self.inflate_cells:
             self.relaxed_cells = None  # the same grid: nothing to relax
+        if goal_scorer is not None and not hasattr(goal_scorer, "target_probability"):
+            from agents.verifier import LandmarkVerifier
+
+            goal_scorer = LandmarkVerifier.load(goal_scorer)
+        self.goal_scorer = goal_scorer
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
         self.scan_turns = int(scan_turns)
@@ -376,7 +385,8 @@ class FrontierAgent:
         valid = np.asarray(o["landmark_mask"]) > 0.5
         if not valid.any():
             return None
-        belief = np.where(valid, o["landmark_target"], -1.0)
+        score = o["landmark_target"] if self.goal_scorer is None else self.goal_scorer.target_probability(o)
+        belief = np.where(valid, score, -1.0)
         j = int(np.argmax(belief))
         if belief[j] <= self.belief_threshold:
             return None

@@ -238,7 +238,8 @@ def frontier_rollouts(worker, env_kw: dict, seeds, workers: int = 1, agent_kw: d
     """Play the frontier baseline (:class:`agents.frontier.FrontierAgent`) on the episodes ``seeds`` of the
     env ``env_kw``, split over ``workers`` spawned processes (SB3's and the env's own start method):
     each process builds one env and calls ``worker(env, play)``, where ``play(on_step)`` plays the
-    process's episodes in seed order with :func:`run_episode` (``on_step()`` after every env step).
+    process's episodes in seed order with :func:`run_episode` (``on_step()`` after every env step) and
+    returns their metrics.
     ``worker`` (a module-level function, so it pickles) reads what it needs from ``env.unwrapped`` in
     ``on_step`` and returns it; the results come back in seed order, one per process. For analysis
     scripts that need the env's ground truth (scripts/fit_size_likelihood.py, scripts/belief_calibration.py,
@@ -264,29 +265,35 @@ def _frontier_chunk(job):
     agent = FrontierAgent(robot=env_kw.get("robot"), **agent_kw)
     try:
         def play(on_step=None):
-            for seed in seeds:
-                run_episode(agent, env, seed, on_step=on_step)
+            return [run_episode(agent, env, seed, on_step=on_step) for seed in seeds]
 
         return worker(env, play)
     finally:
         env.close()
 
 
-def labelled_landmarks(env, radius: float) -> list[tuple]:
-    """(landmark, class id of its nearest object) for each landmark of ``env``'s mapper whose nearest
-    object (ground truth, ``env.unwrapped.room``) lies within ``radius`` m: the env's own
-    ``world_from_map`` takes the mapper's start-frame positions to the world. For the analysis scripts
-    of :func:`frontier_rollouts`."""
+def landmark_classes(env, radius: float) -> np.ndarray:
+    """(n_landmarks,) class id of the nearest object (ground truth, ``env.unwrapped.room``) of each
+    landmark of ``env``'s mapper, or -1 where none lies within ``radius`` m: the env's own
+    ``world_from_map`` takes the mapper's start-frame positions to the world. For analysis scripts."""
     u = env.unwrapped
     lms = list(u.mapper.landmarks)
     if not lms or not u.room.objects:
-        return []
+        return np.full(len(lms), -1, np.int64)
     opos = np.array([o.position for o in u.room.objects], dtype=np.float64)
     world = u.world_from_map(np.array([lm.position for lm in lms], dtype=np.float64))
     d = np.linalg.norm(world[:, None, :] - opos[None, :, :], axis=2)      # (landmarks, objects)
     k = d.argmin(axis=1)
-    return [(lm, int(u.room.objects[int(j)].class_id)) for lm, j, dj in zip(lms, k, d[np.arange(len(lms)), k])
-            if dj < radius]
+    cls = np.array([int(u.room.objects[int(j)].class_id) for j in k], np.int64)
+    return np.where(d[np.arange(len(lms)), k] < radius, cls, -1)
+
+
+def labelled_landmarks(env, radius: float) -> list[tuple]:
+    """(landmark, class id of its nearest object) for each landmark of ``env``'s mapper whose nearest
+    object lies within ``radius`` m (:func:`landmark_classes`). For the analysis scripts of
+    :func:`frontier_rollouts`."""
+    lms = list(env.unwrapped.mapper.landmarks)
+    return [(lm, int(c)) for lm, c in zip(lms, landmark_classes(env, radius)) if c >= 0]
 
 
 def episode_seeds(n: int, seed: int) -> list[int]:

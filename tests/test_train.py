@@ -581,3 +581,41 @@ def test_device_key_validates_and_checkpoints_load_on_cpu(data_path, tmp_path, m
     ck.save_checkpoint(tmp_path / "c.pt", {"model": {"w": t}, "model_config": {}})
     ck.load_checkpoint(tmp_path / "c.pt")
     assert seen.get("map_location") == "cpu" and seen.get("weights_only") is True
+
+
+def test_epoch_order_class_balance():
+    """alpha 0 is the plain permutation; alpha 1 gives every class an equal share (±1) of the epoch,
+    each class's samples repeated as evenly as possible; the order is a function of the rng key."""
+    import numpy as np
+
+    from vfe.train import epoch_order
+
+    classes = np.repeat(np.arange(3), [60, 30, 10])
+    idx = np.arange(100)[::-1].copy()
+    assert np.array_equal(epoch_order(idx, classes, 0.0, np.random.default_rng([4, 2])),
+                          np.random.default_rng([4, 2]).permutation(idx))
+    order = epoch_order(idx, classes, 1.0, np.random.default_rng([4, 2]))
+    assert len(order) == 100
+    per_class = np.bincount(classes[order], minlength=3)
+    assert per_class.max() - per_class.min() <= 1 and per_class.sum() == 100
+    reps = np.bincount(order, minlength=100)
+    for c in range(3):  # within a class, counts differ by at most one (tiled permutations)
+        r = reps[classes == c]
+        assert r.max() - r.min() <= 1 and r.min() >= (1 if c else 0)
+    half = np.bincount(classes[epoch_order(idx, classes, 0.5, np.random.default_rng(0))], minlength=3)
+    expect = 100 * np.sqrt([60, 30, 10]) / np.sqrt([60, 30, 10]).sum()
+    assert np.abs(half - expect).max() < 1.0
+    assert np.array_equal(order, epoch_order(idx, classes, 1.0, np.random.default_rng([4, 2])))
+
+
+def test_class_balanced_run_resumes_exactly(data_path, tmp_path):
+    """train.class_balance in a run: a resumed run is step for step the uninterrupted one, and the
+    option changes the order (so the losses) against the plain permutation."""
+    extra = ("train.epochs=2", "train.class_balance=1.0")
+    full, part, plain = tmp_path / "full", tmp_path / "part", tmp_path / "plain"
+    train(_cfg(data_path, full, *extra))
+    train(_cfg(data_path, part, *extra, "train.max_steps=4"))
+    train(_cfg(data_path, part, *extra), resume=True)
+    _assert_same_run(full, part)
+    train(_cfg(data_path, plain, "train.epochs=2"))
+    assert any(float(x["loss"]) != float(y["loss"]) for x, y in zip(_train_rows(full), _train_rows(plain)))

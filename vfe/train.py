@@ -26,8 +26,9 @@ Non-finite values: a step whose loss terms or gradients are NaN or inf stops the
 checkpoint is only written with finite weights, so ``last.pt``/``best.pt`` keep the last finite state.
 
 Determinism and resume: ``torch.manual_seed(seed + rank)`` once at start (dropout and the
-reparameterisation noise draw from it); the order of the training samples in epoch e is the
-permutation drawn by ``numpy.random.default_rng([seed, e])``, so no sampler state is needed. A
+reparameterisation noise draw from it); the order of the training samples in epoch e is
+:func:`epoch_order` drawn from ``numpy.random.default_rng([seed, e])`` (the plain permutation unless
+``train.class_balance`` > 0), so no sampler state is needed. A
 checkpoint stores the epoch, the batches done in it, the global step, the optimizer and every rank's
 torch RNG state; ``--resume`` restores them and continues with the same subsequent losses as an
 uninterrupted run.
@@ -89,6 +90,10 @@ TRAIN_KEYS: dict[str, Key] = {
                                "false: the label drawn when the dataset was built"),
     "augment_mirror": Key(0.0, float, "probability of mirroring a training sample left-right "
                           "(mirror_samples); 0 = off, as the paper", lo=0, hi=1),
+    "class_balance": Key(0.0, float, "alpha of the epoch's class mix: class c fills a share ∝ n_c^(1-alpha) "
+                         "of the epoch (n_c: its training samples), each class's samples tiled by repeated "
+                         "permutations (epoch_order); 0 = every sample once (the plain permutation), 1 = equal "
+                         "classes, as the nearly balanced ModelNet10 test split", lo=0, hi=1),
     "seed": Key(0, int, "seeds the weights, the noise and the epoch permutations", lo=0),
     "time_budget_s": Key(None, float, "wall clock of this process; stop after the step that exceeds it, "
                          "saving a checkpoint (continue with --resume)", lo=0),
@@ -359,6 +364,35 @@ def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: flo
 
 
 _to_batch = to_batch  # the former private name (scripts/)
+
+
+def epoch_order(train_idx: np.ndarray, classes: np.ndarray, alpha: float, rng: np.random.Generator) -> np.ndarray:
+    """The order of one epoch's training samples (as many as ``train_idx``).
+
+    ``alpha`` = 0: ``rng.permutation(train_idx)``, every sample once. ``alpha`` > 0 (class-balanced
+    sampling, e.g. Kang et al., ICLR 2020, "Decoupling representation and classifier"): class c gets
+    a quota q_c ∝ n_c^(1-alpha) of the epoch's slots (largest remainders, so the quotas sum to the
+    epoch's length), filled by concatenated permutations of its own samples, so that within an epoch
+    no sample of a class appears twice before every one of them has appeared once (rather than
+    drawing with replacement, whose repeats are uneven); the quota-filled epoch is then shuffled.
+    Written here because torch's ``WeightedRandomSampler`` draws with replacement and keeps state
+    outside the (seed, epoch) key that makes ``--resume`` exact.
+    """
+    train_idx = np.asarray(train_idx)
+    if alpha <= 0.0:
+        return rng.permutation(train_idx)
+    cls = np.asarray(classes)[train_idx]
+    names, counts = np.unique(cls, return_counts=True)
+    share = counts.astype(np.float64) ** (1.0 - float(alpha))
+    exact = len(train_idx) * share / share.sum()
+    quota = np.floor(exact).astype(np.int64)
+    quota[np.argsort(-(exact - quota), kind="stable")[: len(train_idx) - int(quota.sum())]] += 1
+    parts = []
+    for c, q in zip(names, quota):
+        own = train_idx[cls == c]
+        reps = -(-int(q) // len(own))
+        parts.append(np.concatenate([rng.permutation(own) for _ in range(reps)])[: int(q)])
+    return rng.permutation(np.concatenate(parts))
 
 
 def lr_schedule(tc: dict, total_steps: int):
@@ -708,7 +742,8 @@ class _Trainer:
         A stop mid-epoch saves a checkpoint there; a stop at the epoch's end leaves ``batch_done``
         at 0 so that :meth:`_end_epoch` validates and saves."""
         tc, dd = self.tc, self.dd
-        perm = np.random.default_rng([self.seed, self.epoch]).permutation(self.train_idx)
+        perm = epoch_order(self.train_idx, self.ds.label_class, float(tc.get("class_balance") or 0.0),
+                           np.random.default_rng([self.seed, self.epoch]))
         bar = None
         if dd.main and tc.get("progress", True):
             from tqdm import tqdm

@@ -828,6 +828,15 @@ class VFEObjectSearchEnv(gym.Env):
         dep = np.where(np.isfinite(dep), dep, cfg.robot.depth_max) / cfg.robot.depth_max
         return dep.astype(np.float32).clip(0, 1)
 
+    def slot_landmarks(self) -> np.ndarray:
+        """The index in ``mapper.landmarks`` of the landmark in each observation slot: the ``n_slots``
+        nearest to the robot, nearest first (ties in map order)."""
+        lms = self.mapper.landmarks
+        if not lms:
+            return np.zeros(0, np.int64)
+        rel = world_to_robot(self.mapper.pose, np.array([lm.position for lm in lms]))
+        return np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable")[: self.cfg.n_slots]
+
     def _observation(self) -> dict:
         cfg = self.cfg
         k, c, z = cfg.n_slots, self.n_classes, self.feature_dim
@@ -846,8 +855,7 @@ class VFEObjectSearchEnv(gym.Env):
         obs["target"][self.target] = 1.0
         if lms:
             rel = world_to_robot(pose, np.array([lm.position for lm in lms]))
-            order = np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable")[:k]
-            for slot, j in enumerate(order):
+            for slot, j in enumerate(self.slot_landmarks()):
                 lm = lms[j]
                 obs["landmark_position"][slot] = np.clip(rel[j], -20, 20)
                 if lm.class_logbelief is not None:
