@@ -72,6 +72,9 @@ class FrontierAgent:
         goal_scorer: None (the default): a landmark's target belief is the env's ``landmark_target``.
             A :class:`agents.verifier.LandmarkVerifier` or the path of one (``scripts/fit_verifier.py``):
             its P(class = target) per slot replaces it, for the goal's choice and its threshold.
+        veto_threshold: None (the default): with a ``goal_scorer``, its probability replaces the
+            belief. A number v: the belief stays (and ``belief_threshold`` applies to it), and the
+            scorer only vetoes: a landmark whose P(class = target) is below v cannot be the goal.
     """
 
     def __init__(self, robot: dict | RobotConfig | None = None, cell: float = 0.1, extent: float = 21.0,
@@ -79,7 +82,7 @@ class FrontierAgent:
                  inflation: float = 0.05, floor_height: float = 0.08, obstacle_height: float = 2.0,
                  free_range: float = 4.0, lookahead: float = 0.5, min_frontier_distance: float = 0.6,
                  scan_turns: int = 12, seed: int | None = 0, relaxed_inflation: float | None = None,
-                 goal_scorer=None):
+                 goal_scorer=None, veto_threshold: float | None = None):
         self.robot = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         self.mapper = OccupancyMapper(self.robot, cell=cell, extent=extent, floor_height=floor_height,
                                       obstacle_height=obstacle_height, free_range=free_range)
@@ -99,6 +102,10 @@ class FrontierAgent:
 
             goal_scorer = LandmarkVerifier.load(goal_scorer)
         self.goal_scorer = goal_scorer
+        if veto_threshold is not None and (goal_scorer is None or not 0.0 <= float(veto_threshold) <= 1.0):
+            raise ConfigError(f"veto_threshold needs a goal_scorer and a probability in [0, 1], got "
+                              f"{veto_threshold!r} with goal_scorer={goal_scorer!r}")
+        self.veto_threshold = None if veto_threshold is None else float(veto_threshold)
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
         self.scan_turns = int(scan_turns)
@@ -385,7 +392,12 @@ class FrontierAgent:
         valid = np.asarray(o["landmark_mask"]) > 0.5
         if not valid.any():
             return None
-        score = o["landmark_target"] if self.goal_scorer is None else self.goal_scorer.target_probability(o)
+        if self.goal_scorer is None:
+            score = o["landmark_target"]
+        elif self.veto_threshold is None:
+            score = self.goal_scorer.target_probability(o)
+        else:  # the belief, where the scorer does not veto it
+            score = np.where(self.goal_scorer.target_probability(o) >= self.veto_threshold, o["landmark_target"], -1.0)
         belief = np.where(valid, score, -1.0)
         j = int(np.argmax(belief))
         if belief[j] <= self.belief_threshold:

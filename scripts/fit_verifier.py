@@ -1,7 +1,7 @@
 """Fit the landmark verifier (:mod:`agents.verifier`) on train-split episodes, and choose its threshold.
 
     python scripts/fit_verifier.py --task multiroom --episodes 100 --seed 83000 --workers 2 \
-        --tune-episodes 60 --tune-seed 85000 --thresholds 0.5 0.7 \
+        --tune-episodes 40 --tune-seed 85000 --thresholds 0.5 0.7 \
         --out agents/verifiers/multiroom.json --report docs/results/verifier_multiroom.json
 
 1. **Snapshots.** ``frontier_relaxed`` (the frontier baseline with ``relaxed_inflation=0``) plays
@@ -13,11 +13,13 @@
    the rest score it (negative log-likelihood of the label), and the best ``--l2`` is kept. The report
    compares, on those held-out snapshots, the rule "P(target) > t" of the verifier with the EM belief's
    b(target) > t (precision and recall of the target class).
-3. **Threshold.** With ``--tune-episodes`` > 0, the verifier agent (``frontier_relaxed`` with
-   ``goal_scorer`` and ``belief_threshold`` t) plays ``--tune-episodes`` *other* train-split episodes
-   (seeds ``--tune-seed`` + i) for each t of ``--thresholds``, beside ``frontier_relaxed`` itself on
-   the same episodes; the t of the highest mean SPL is written into the verifier's ``meta`` (it is
-   the threshold to evaluate with). No eval-split episode is played.
+3. **Tuning.** With ``--tune-episodes`` > 0, the verifier agent plays ``--tune-episodes`` *other*
+   train-split episodes (seeds ``--tune-seed`` + i) in each variant, beside ``frontier_relaxed`` itself
+   on the same episodes: ``frontier_relaxed`` with ``goal_scorer`` and ``belief_threshold`` t for each
+   t of ``--thresholds`` (the verifier's P(target) replaces the belief), and with ``veto_threshold`` v
+   for each v of ``--vetoes`` (the belief stays; the verifier vetoes goals below v). The variant of
+   the highest mean SPL is written into the verifier's ``meta["agent_options"]`` (the keywords to
+   evaluate with). ``--verifier PATH`` tunes an already fitted verifier. No eval-split episode is played.
 
 Reads the env's ground truth, so it is a fitting tool, not something an agent runs; the fitted
 verifier needs only observations.
@@ -67,39 +69,11 @@ def _metrics(env, play) -> list:
     return play()
 
 
-def main(argv: list[str] | None = None) -> int:
-    from agents.evaluate import check_rollout_args, rollout_parser, task_env_or_exit
-
-    ap = rollout_parser(__doc__, episodes=100, seed=83000)
-    ap.add_argument("--every", type=int, default=5, help="record the landmark slots every this many steps")
-    ap.add_argument("--radius", type=float, default=1.0, help="nearest object within this (m) labels a landmark")
-    ap.add_argument("--fit-share", type=float, default=0.8, help="share of the episodes the fit uses")
-    ap.add_argument("--l2", type=float, nargs="+", default=[1e-4, 1e-3, 1e-2])
-    ap.add_argument("--tune-episodes", type=int, default=0, help="train-split episodes per threshold (0: no tuning)")
-    ap.add_argument("--tune-seed", type=int, default=85000)
-    ap.add_argument("--thresholds", type=float, nargs="+", default=[0.5])
-    ap.add_argument("--out", required=True, help="the verifier (JSON)")
-    ap.add_argument("--report", default=None, help="the fit's report (JSON)")
-    args = ap.parse_args(argv)
-    check_rollout_args(ap, args)
-    if args.every < 1 or not args.radius > 0 or not 0 < args.fit_share < 1 or args.tune_episodes < 0:
-        ap.error("--every must be >= 1, --radius > 0, --fit-share in (0, 1) and --tune-episodes >= 0")
-    if any(not 0 < t < 1 for t in args.thresholds) or any(not v > 0 for v in args.l2):
-        ap.error("--thresholds must be in (0, 1) and --l2 > 0")
-    tune_seeds = set(range(args.tune_seed, args.tune_seed + args.tune_episodes))
-    if tune_seeds & set(range(args.seed, args.seed + args.episodes)):
-        ap.error("the --tune-seed episodes overlap the fitting episodes")
-    from agents.rollout import frontier_rollouts, make_env
+def _fit(args, env_kw: dict, overrides: dict, classes: list, relaxed: dict, t0: float):
+    """Steps 1 and 2: snapshots, the fit per --l2, the held-out comparison; (verifier, report)."""
+    from agents.rollout import frontier_rollouts
     from agents.verifier import belief_log_proba, decision_scores, fit_verifier
-    from vfe.fileio import write_json
 
-    env_kw, overrides = task_env_or_exit(ap, args.task, args.env)
-    env_kw = {**env_kw, "split": "train"}
-    probe = make_env(env_kw)
-    classes = list(probe.unwrapped.classes)
-    probe.close()
-    t0 = time.time()
-    relaxed = {"relaxed_inflation": 0.0}
     seeds = list(range(args.seed, args.seed + args.episodes))
     worker = functools.partial(_snapshots, every=args.every, radius=args.radius)
     parts = frontier_rollouts(worker, env_kw, seeds, args.workers, relaxed)
@@ -147,14 +121,72 @@ def main(argv: list[str] | None = None) -> int:
               f"EM belief precision {b['precision']} recall {b['recall']:.3f}")
     verifier.meta.update({"fit": {k: report[k] for k in ("task", "split", "episodes", "seed", "every", "radius",
                                                          "snapshots", "fit_episodes", "l2")}})
+    return verifier, report
+
+
+def main(argv: list[str] | None = None) -> int:
+    from agents.evaluate import check_rollout_args, rollout_parser, task_env_or_exit
+
+    ap = rollout_parser(__doc__, episodes=100, seed=83000)
+    ap.add_argument("--every", type=int, default=5, help="record the landmark slots every this many steps")
+    ap.add_argument("--radius", type=float, default=1.0, help="nearest object within this (m) labels a landmark")
+    ap.add_argument("--fit-share", type=float, default=0.8, help="share of the episodes the fit uses")
+    ap.add_argument("--l2", type=float, nargs="+", default=[1e-4, 1e-3, 1e-2])
+    ap.add_argument("--tune-episodes", type=int, default=0, help="train-split episodes per threshold (0: no tuning)")
+    ap.add_argument("--tune-seed", type=int, default=85000)
+    ap.add_argument("--thresholds", type=float, nargs="*", default=[0.5],
+                    help="tune: the verifier's P(target) replaces the belief, with these thresholds")
+    ap.add_argument("--vetoes", type=float, nargs="*", default=[],
+                    help="tune: the belief stays, and the verifier vetoes a goal whose P(target) is below these")
+    ap.add_argument("--verifier", default=None,
+                    help="skip the snapshots and the fit: tune this fitted verifier (written again to --out)")
+    ap.add_argument("--out", required=True, help="the verifier (JSON)")
+    ap.add_argument("--report", default=None, help="the fit's report (JSON)")
+    args = ap.parse_args(argv)
+    check_rollout_args(ap, args)
+    if args.every < 1 or not args.radius > 0 or not 0 < args.fit_share < 1 or args.tune_episodes < 0:
+        ap.error("--every must be >= 1, --radius > 0, --fit-share in (0, 1) and --tune-episodes >= 0")
+    if any(not 0 < t < 1 for t in args.thresholds + args.vetoes) or any(not v > 0 for v in args.l2):
+        ap.error("--thresholds and --vetoes must be in (0, 1) and --l2 > 0")
+    if args.tune_episodes and not (args.thresholds or args.vetoes):
+        ap.error("--tune-episodes needs --thresholds or --vetoes to tune")
+    if args.verifier and not args.tune_episodes:
+        ap.error("--verifier (a fitted verifier) needs --tune-episodes: there is nothing else to do")
+    tune_seeds = set(range(args.tune_seed, args.tune_seed + args.tune_episodes))
+    if not args.verifier and tune_seeds & set(range(args.seed, args.seed + args.episodes)):
+        ap.error("the --tune-seed episodes overlap the fitting episodes")
+    from agents.rollout import frontier_rollouts, make_env
+    from vfe.fileio import write_json
+
+    env_kw, overrides = task_env_or_exit(ap, args.task, args.env)
+    env_kw = {**env_kw, "split": "train"}
+    probe = make_env(env_kw)
+    classes = list(probe.unwrapped.classes)
+    probe.close()
+    t0 = time.time()
+    relaxed = {"relaxed_inflation": 0.0}
+    if args.verifier:
+        from agents.verifier import LandmarkVerifier
+
+        verifier = LandmarkVerifier.load(args.verifier)
+        fitted = verifier.meta.get("fit", {})
+        if tune_seeds & set(range(int(fitted.get("seed", 0)), int(fitted.get("seed", 0)) + int(fitted.get("episodes", 0)))):
+            ap.error(f"the --tune-seed episodes overlap the episodes {args.verifier} was fitted on")
+        report = {"task": args.task, "split": "train", "verifier": args.verifier, "env_overrides": overrides,
+                  "fit": fitted}
+    else:
+        verifier, report = _fit(args, env_kw, overrides, classes, relaxed, t0)
     if args.tune_episodes:
         verifier.save(args.out)  # the workers load it by path
         tune = list(range(args.tune_seed, args.tune_seed + args.tune_episodes))
-        rows = {"frontier_relaxed": frontier_rollouts(_metrics, env_kw, tune, args.workers, relaxed)}
+        variants = {"frontier_relaxed": (relaxed, None)}
         for t in args.thresholds:
-            rows[f"verifier@{t:g}"] = frontier_rollouts(
-                _metrics, env_kw, tune, args.workers,
-                {**relaxed, "goal_scorer": str(args.out), "belief_threshold": float(t)})
+            variants[f"verifier@{t:g}"] = ({**relaxed, "goal_scorer": str(args.out), "belief_threshold": float(t)},
+                                           {"belief_threshold": float(t)})
+        for v in args.vetoes:
+            variants[f"veto@{v:g}"] = ({**relaxed, "goal_scorer": str(args.out), "veto_threshold": float(v)},
+                                       {"veto_threshold": float(v)})
+        rows = {name: frontier_rollouts(_metrics, env_kw, tune, args.workers, kw) for name, (kw, _) in variants.items()}
         summary = {}
         for name, chunks in rows.items():
             eps = [e for c in chunks for e in c]
@@ -162,15 +194,15 @@ def main(argv: list[str] | None = None) -> int:
                              "spl": float(np.mean([e["spl"] for e in eps])), "episodes": len(eps),
                              "spl_per_episode": [round(float(e["spl"]), 4) for e in eps]}
             print(f"  tune {name}: success {summary[name]['success']:.3f} SPL {summary[name]['spl']:.3f}")
-        best = max(args.thresholds, key=lambda t: summary[f"verifier@{t:g}"]["spl"])
+        best = max((n for n in variants if n != "frontier_relaxed"), key=lambda n: summary[n]["spl"])
         report["tune"] = {"seed": args.tune_seed, "episodes": args.tune_episodes, "rows": summary,
-                          "chosen_threshold": best}
-        verifier.meta["belief_threshold"] = float(best)
+                          "chosen": best, "chosen_options": variants[best][1]}
+        verifier.meta["agent_options"] = variants[best][1]  # the FrontierAgent keywords to evaluate with
         verifier.meta["tune"] = {"seed": args.tune_seed, "episodes": args.tune_episodes,
                                  **{n: {k: r[k] for k in ("success", "spl")} for n, r in summary.items()}}
     report["seconds"] = round(time.time() - t0, 1)
     report["command"] = "python scripts/fit_verifier.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    verifier.meta["command"] = report["command"]
+    verifier.meta["tune_command" if args.verifier else "command"] = report["command"]
     verifier.save(args.out)
     print(f"wrote {args.out}")
     if args.report:

@@ -106,6 +106,12 @@ def test_frontier_agent_takes_the_verifier_goal_over_the_belief():
     verified = FrontierAgent(goal_scorer=v)._target_landmark(obs, pose)
     assert np.allclose(verified, [1.0, 0.0])
     assert FrontierAgent(goal_scorer=v, belief_threshold=0.999999)._target_landmark(obs, pose) is None
+    # veto: the belief's choice (slot 1) stands unless the verifier's P(target) is below the veto
+    vetoed = FrontierAgent(goal_scorer=v, veto_threshold=0.5)._target_landmark(obs, pose)
+    assert vetoed is None  # slot 1 vetoed (its feature says c); slot 0's belief is below 0.5
+    assert np.allclose(FrontierAgent(goal_scorer=v, veto_threshold=0.0)._target_landmark(obs, pose), [0.0, 2.0])
+    with pytest.raises(ValueError, match="veto_threshold needs a goal_scorer"):
+        FrontierAgent(veto_threshold=0.1)
 
 
 def _slots_and_classes(env, play):
@@ -154,11 +160,21 @@ def test_fit_verifier_script_end_to_end(tiny_checkpoint, tmp_path):
     out, rep = tmp_path / "v.json", tmp_path / "r.json"
     rc = main(["--task", "default", "--episodes", "3", "--seed", "83000", "--env", "max_steps=25", "include_depth=true",
                f"checkpoint={tiny_checkpoint}", "--l2", "0.01", "--tune-episodes", "1",
-               "--thresholds", "0.5", "0.7", "--out", str(out), "--report", str(rep)])
+               "--thresholds", "0.5", "--vetoes", "0.1", "--out", str(out), "--report", str(rep)])
     assert rc == 0
     v = LandmarkVerifier.load(out)
     r = json.loads(rep.read_text())
-    assert r["snapshots"] > 0 and set(r["tune"]["rows"]) == {"frontier_relaxed", "verifier@0.5", "verifier@0.7"}
-    assert v.meta["belief_threshold"] in (0.5, 0.7) and math.isfinite(v.meta["train_nll"])
-    with pytest.raises(SystemExit):
+    assert r["snapshots"] > 0 and set(r["tune"]["rows"]) == {"frontier_relaxed", "verifier@0.5", "veto@0.1"}
+    assert v.meta["agent_options"] in ({"belief_threshold": 0.5}, {"veto_threshold": 0.1})
+    assert math.isfinite(v.meta["train_nll"]) and "command" in v.meta
+    retuned = tmp_path / "v2.json"
+    assert main(["--task", "default", "--env", "max_steps=25", "include_depth=true", f"checkpoint={tiny_checkpoint}",
+                 "--verifier", str(out), "--tune-episodes", "1", "--thresholds", "--vetoes", "0.2",
+                 "--out", str(retuned)]) == 0
+    w = LandmarkVerifier.load(retuned)
+    assert w.meta["agent_options"] == {"veto_threshold": 0.2} and "tune_command" in w.meta
+    assert np.allclose(w.weights, v.weights)
+    with pytest.raises(SystemExit):  # tuning episodes overlapping the fit's
         main(["--episodes", "2", "--seed", "10", "--tune-episodes", "2", "--tune-seed", "11", "--out", str(out)])
+    with pytest.raises(SystemExit):
+        main(["--verifier", str(out), "--tune-episodes", "1", "--tune-seed", "83001", "--out", str(retuned)])
