@@ -170,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
 
         verifier = LandmarkVerifier.load(args.verifier)
         fitted = verifier.meta.get("fit", {})
-        if tune_seeds & set(range(int(fitted.get("seed", 0)), int(fitted.get("seed", 0)) + int(fitted.get("episodes", 0)))):
+        first = int(fitted.get("seed", 0))
+        if tune_seeds & set(range(first, first + int(fitted.get("episodes", 0)))):
             ap.error(f"the --tune-seed episodes overlap the episodes {args.verifier} was fitted on")
         report = {"task": args.task, "split": "train", "verifier": args.verifier, "env_overrides": overrides,
                   "fit": fitted}
