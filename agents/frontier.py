@@ -102,10 +102,16 @@ class FrontierAgent:
 
             goal_scorer = LandmarkVerifier.load(goal_scorer)
         self.goal_scorer = goal_scorer
-        if veto_threshold is not None and (goal_scorer is None or not 0.0 <= float(veto_threshold) <= 1.0):
-            raise ConfigError(f"veto_threshold needs a goal_scorer and a probability in [0, 1], got "
-                              f"{veto_threshold!r} with goal_scorer={goal_scorer!r}")
+        if veto_threshold is not None:
+            try:
+                v = float(veto_threshold)
+            except (TypeError, ValueError):
+                v = math.nan
+            if goal_scorer is None or not 0.0 <= v <= 1.0:
+                raise ConfigError(f"veto_threshold needs a goal_scorer and a probability in [0, 1], got "
+                                  f"{veto_threshold!r} with goal_scorer={goal_scorer!r}")
         self.veto_threshold = None if veto_threshold is None else float(veto_threshold)
+        self.vetoes = 0  # calls of _target_landmark (one per step) in which the veto changed the goal
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
         self.scan_turns = int(scan_turns)
@@ -128,6 +134,7 @@ class FrontierAgent:
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self._memory = []
+        self.vetoes = 0
 
     def predict(self, obs, state=None, episode_start=None, deterministic: bool = False):
         single = np.asarray(obs["target"]).ndim == 1
@@ -397,7 +404,11 @@ class FrontierAgent:
         elif self.veto_threshold is None:
             score = self.goal_scorer.target_probability(o)
         else:  # the belief, where the scorer does not veto it
-            score = np.where(self.goal_scorer.target_probability(o) >= self.veto_threshold, o["landmark_target"], -1.0)
+            kept = self.goal_scorer.target_probability(o) >= self.veto_threshold
+            plain = np.where(valid, o["landmark_target"], -1.0)
+            score = np.where(kept, o["landmark_target"], -1.0)
+            j0 = int(np.argmax(plain))
+            self.vetoes += int(plain[j0] > self.belief_threshold and not kept[j0])
         belief = np.where(valid, score, -1.0)
         j = int(np.argmax(belief))
         if belief[j] <= self.belief_threshold:

@@ -267,6 +267,7 @@ def _frontier_chunk(job):
         def play(on_step=None):
             return [run_episode(agent, env, seed, on_step=on_step) for seed in seeds]
 
+        play.agent = agent  # for workers that read the agent's own counters (fit_verifier's vetoes)
         return worker(env, play)
     finally:
         env.close()

@@ -134,6 +134,9 @@ def gap_closed(results: dict, vfe: str, geometry: str, oracle: str, metrics: Seq
         seeds = {n: [e.get("seed") for e in results[n]["episodes"]] for n in (vfe, geometry, oracle)}
     except (KeyError, TypeError, AttributeError) as err:
         raise ValueError(f"gap_closed: a row has no list of episodes ({err!r})") from err
+    for name, ss in seeds.items():  # the pairing rests on the seeds: a row without them cannot be paired
+        if any(x is None for x in ss):
+            raise ValueError(f"gap_closed: row {name!r} has episodes without a 'seed': cannot pair the rows")
     for name in (geometry, oracle):
         if seeds[name] != seeds[vfe]:
             raise ValueError(f"gap_closed: {vfe!r} and {name!r} did not play the same episodes")

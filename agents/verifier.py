@@ -33,6 +33,8 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.special import log_softmax
 
+from vfe.config import ConfigError
+
 FORMAT = "vfe-landmark-verifier-1"
 
 
@@ -84,7 +86,11 @@ class LandmarkVerifier:
     def target_probability(self, obs: dict) -> np.ndarray:
         """(k,) P(the slot's object is of the target class) for one (unbatched) observation; 0 where
         ``landmark_mask`` is off."""
-        target = int(np.argmax(np.asarray(obs["target"])))
+        onehot = np.asarray(obs["target"])
+        if onehot.shape != (len(self.classes),):
+            raise ValueError(f"the verifier was fitted for {len(self.classes)} classes ({self.classes}); this "
+                             f"observation's target has shape {onehot.shape}")
+        target = int(np.argmax(onehot))
         p = np.exp(self.log_proba(slot_features(obs))[:, target])
         return np.where(np.asarray(obs["landmark_mask"]) > 0.5, p, 0.0)
 
@@ -105,14 +111,14 @@ class LandmarkVerifier:
         try:
             d = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"cannot read the landmark verifier {path}: {e}") from e
+            raise ConfigError(f"cannot read the landmark verifier {path}: {e}") from e
         if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise ValueError(f"{path} is not a landmark verifier (expected 'format': {FORMAT!r}; "
+            raise ConfigError(f"{path} is not a landmark verifier (expected 'format': {FORMAT!r}; "
                              f"write one with scripts/fit_verifier.py)")
         try:
             return cls(d["weights"], d["mean"], d["std"], d["classes"], d.get("meta"))
-        except (KeyError, ValueError) as e:
-            raise ValueError(f"landmark verifier {path}: {e}") from e
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"landmark verifier {path}: {e!r}") from e
 
 
 def _design(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:

@@ -19,7 +19,9 @@
    t of ``--thresholds`` (the verifier's P(target) replaces the belief), and with ``veto_threshold`` v
    for each v of ``--vetoes`` (the belief stays; the verifier vetoes goals below v). The variant of
    the highest mean SPL is written into the verifier's ``meta["agent_options"]`` (the keywords to
-   evaluate with). ``--verifier PATH`` tunes an already fitted verifier. No eval-split episode is played.
+   evaluate with) if its SPL is above ``frontier_relaxed``'s, else ``null``; every tuning run is kept
+   in ``meta["tunes"]``, with how often the veto fired. ``--verifier PATH`` tunes an already fitted
+   verifier. No eval-split episode is played.
 
 Reads the env's ground truth, so it is a fitting tool, not something an agent runs; the fitted
 verifier needs only observations.
@@ -66,7 +68,34 @@ def _snapshots(env, play, every: int, radius: float) -> dict:
 
 
 def _metrics(env, play) -> list:
-    return play()
+    """The episodes' metrics, each with ``vetoes``: the steps in which the verifier vetoed the
+    belief's goal (0 without a veto), so that "never fired" and "fired, and did not help" differ."""
+    u, agent, counts = env.unwrapped, play.agent, []
+
+    def on_step():
+        if u._steps == 1:
+            counts.append(0)
+        counts[-1] = int(agent.vetoes)
+
+    eps = play(on_step)
+    return [{**e, "vetoes": c} for e, c in zip(eps, counts, strict=True)]
+
+
+def _tune_history(meta: dict) -> list:
+    """The verifier's tuning runs (``meta["tunes"]``), oldest first; a file written before the list
+    kept one run in ``meta["tune"]`` and its choice in ``meta["belief_threshold"]``: moved into it."""
+    tunes = list(meta.pop("tunes", []))
+    old = meta.pop("tune", None)
+    if old is not None:
+        rows = {k: v for k, v in old.items() if isinstance(v, dict)}
+        run = {"seed": old.get("seed"), "episodes": old.get("episodes"), "rows": rows}
+        if "belief_threshold" in meta:
+            t = meta.pop("belief_threshold")
+            run["chosen"], run["chosen_options"] = f"verifier@{t:g}", {"belief_threshold": t}
+            if run["chosen"] in rows and "frontier_relaxed" in rows:
+                run["beats_baseline"] = rows[run["chosen"]]["spl"] > rows["frontier_relaxed"]["spl"]
+        tunes.insert(0, run)
+    return tunes
 
 
 def _fit(args, env_kw: dict, overrides: dict, classes: list, relaxed: dict, t0: float):
@@ -82,9 +111,9 @@ def _fit(args, env_kw: dict, overrides: dict, classes: list, relaxed: dict, t0: 
         for k in cols:
             cols[k].append(p[k] + offset if k == "episode" else p[k])
         offset += len(p["metrics"])
-    d = {k: np.concatenate([v for v in vs if len(v)]) for k, vs in cols.items()}
-    if not len(d["y"]):
+    if not any(len(v) for v in cols["y"]):
         sys.exit("fit_verifier.py: no landmark snapshot was recorded; play more episodes")
+    d = {k: np.concatenate([v for v in vs if len(v)]) for k, vs in cols.items()}
     t_snap = time.time() - t0
     n_fit = int(round(args.fit_share * args.episodes))
     fit, held = d["episode"] < n_fit, d["episode"] >= n_fit
@@ -158,21 +187,33 @@ def main(argv: list[str] | None = None) -> int:
     from agents.rollout import frontier_rollouts, make_env
     from vfe.fileio import write_json
 
+    verifier = None
+    if args.verifier:  # the cheap checks before an env is built
+        from agents.verifier import LandmarkVerifier
+        from vfe.config import ConfigError
+
+        try:
+            verifier = LandmarkVerifier.load(args.verifier)
+        except ConfigError as e:
+            ap.error(f"--verifier: {e}")
+        fitted = verifier.meta.get("fit", {})
+        if fitted.get("task", args.task) != args.task:
+            ap.error(f"--verifier {args.verifier} was fitted on --task {fitted['task']}, not {args.task}")
+        first = int(fitted.get("seed", 0))
+        if tune_seeds & set(range(first, first + int(fitted.get("episodes", 0)))):
+            ap.error(f"the --tune-seed episodes overlap the episodes {args.verifier} was fitted on")
     env_kw, overrides = task_env_or_exit(ap, args.task, args.env)
+    if "split" in overrides and overrides["split"] != "train":
+        ap.error(f"--env split={overrides['split']}: the verifier is fitted and tuned on train-split episodes only")
     env_kw = {**env_kw, "split": "train"}
     probe = make_env(env_kw)
     classes = list(probe.unwrapped.classes)
     probe.close()
+    if verifier is not None and verifier.classes != classes:
+        ap.error(f"--verifier {args.verifier} has the classes {verifier.classes}; this env's are {classes}")
     t0 = time.time()
     relaxed = {"relaxed_inflation": 0.0}
-    if args.verifier:
-        from agents.verifier import LandmarkVerifier
-
-        verifier = LandmarkVerifier.load(args.verifier)
-        fitted = verifier.meta.get("fit", {})
-        first = int(fitted.get("seed", 0))
-        if tune_seeds & set(range(first, first + int(fitted.get("episodes", 0)))):
-            ap.error(f"the --tune-seed episodes overlap the episodes {args.verifier} was fitted on")
+    if verifier is not None:
         report = {"task": args.task, "split": "train", "verifier": args.verifier, "env_overrides": overrides,
                   "fit": fitted}
     else:
@@ -191,16 +232,30 @@ def main(argv: list[str] | None = None) -> int:
         summary = {}
         for name, chunks in rows.items():
             eps = [e for c in chunks for e in c]
+            base = summary.get("frontier_relaxed")
             summary[name] = {"success": float(np.mean([e["success"] for e in eps])),
                              "spl": float(np.mean([e["spl"] for e in eps])), "episodes": len(eps),
-                             "spl_per_episode": [round(float(e["spl"]), 4) for e in eps]}
-            print(f"  tune {name}: success {summary[name]['success']:.3f} SPL {summary[name]['spl']:.3f}")
+                             "spl_per_episode": [round(float(e["spl"]), 4) for e in eps],
+                             "veto_steps": int(sum(e["vetoes"] for e in eps)),
+                             "episodes_with_veto": int(sum(e["vetoes"] > 0 for e in eps))}
+            if base is not None:  # paired over the same episodes
+                d = np.array(summary[name]["spl_per_episode"]) - np.array(base["spl_per_episode"])
+                summary[name].update(better=int((d > 1e-9).sum()), worse=int((d < -1e-9).sum()))
+            print(f"  tune {name}: success {summary[name]['success']:.3f} SPL {summary[name]['spl']:.3f}"
+                  f" (veto fired in {summary[name]['veto_steps']} steps of {summary[name]['episodes_with_veto']}"
+                  f" episodes)")
         best = max((n for n in variants if n != "frontier_relaxed"), key=lambda n: summary[n]["spl"])
-        report["tune"] = {"seed": args.tune_seed, "episodes": args.tune_episodes, "rows": summary,
-                          "chosen": best, "chosen_options": variants[best][1]}
-        verifier.meta["agent_options"] = variants[best][1]  # the FrontierAgent keywords to evaluate with
-        verifier.meta["tune"] = {"seed": args.tune_seed, "episodes": args.tune_episodes,
-                                 **{n: {k: r[k] for k in ("success", "spl")} for n, r in summary.items()}}
+        beats = summary[best]["spl"] > summary["frontier_relaxed"]["spl"]
+        run = {"seed": args.tune_seed, "episodes": args.tune_episodes, "rows": summary,
+               "chosen": best, "chosen_options": variants[best][1], "beats_baseline": bool(beats)}
+        report["tune"] = run
+        tunes = _tune_history(verifier.meta)
+        verifier.meta["tunes"] = [*tunes, {**run, "rows": {n: {k: r[k] for k in r if k != "spl_per_episode"}
+                                                           for n, r in summary.items()}}]
+        # the FrontierAgent keywords to evaluate with: only a variant above frontier_relaxed earns them
+        verifier.meta["agent_options"] = variants[best][1] if beats else None
+        if not beats:
+            print("  no variant is above frontier_relaxed on the tuning episodes: agent_options = null")
     report["seconds"] = round(time.time() - t0, 1)
     report["command"] = "python scripts/fit_verifier.py " + " ".join(argv if argv is not None else sys.argv[1:])
     verifier.meta["tune_command" if args.verifier else "command"] = report["command"]

@@ -700,6 +700,10 @@ def test_gap_closed_by_hand_and_refusals(tmp_path):
         with pytest.raises(ValueError, match="same episodes"):
             gap_closed(res, "v", "g", "o")
         res[row]["episodes"][3]["seed"] = 3
+    unseeded = {k: {"episodes": [{m: v for m, v in e.items() if m != "seed"} for e in r["episodes"]]}
+                for k, r in res.items()}
+    with pytest.raises(ValueError, match="without a 'seed'"):  # rows that cannot be paired
+        gap_closed(unseeded, "v", "g", "o")
     with pytest.raises(ValueError, match="lack the metric 'soft_spl'"):
         gap_closed(res, "v", "g", "o", metrics=("soft_spl",))
     with pytest.raises(ValueError, match="reps"):

@@ -372,3 +372,18 @@ def test_viewpoint_labels_map_into_a_finer_checkpoints_bins():
     assert np.array_equal(viewpoint_labels_for(labels, 12, 12), labels)
     assert viewpoint_labels_for(labels, 24, 12) is None
     assert viewpoint_labels_for(labels, 12, 18) is None
+
+
+def test_class_mix_accuracy_reweights_per_class_accuracies(tmp_path, capsys):
+    cma = _load_script("class_mix_accuracy")
+    per_class = {c: 1.0 for c in cma.MODELNET10_TEST}
+    per_class["bathtub"] = 0.0  # 50 of the split's 908 models
+    assert cma.reweighted(per_class, cma.MODELNET10_TEST) == pytest.approx(1 - 50 / 908)
+    report = tmp_path / "metrics.json"
+    report.write_text(json.dumps({"mle": {"accuracy": 0.9, "mean_class_accuracy": 0.9, "per_class": per_class}}))
+    assert cma.main([str(report)]) == 0
+    assert f"test-mix weighted {100 * (1 - 50 / 908):.2f} %" in capsys.readouterr().out
+    per_class["desk"] = None  # vfe.evaluate's null: a class without views
+    report.write_text(json.dumps({"mle": {"accuracy": 0.9, "mean_class_accuracy": 0.9, "per_class": per_class}}))
+    with pytest.raises(SystemExit, match=r"metrics.json: not a vfe.evaluate report .*no accuracy for \['desk'\]"):
+        cma.main([str(report)])

@@ -107,11 +107,19 @@ def test_frontier_agent_takes_the_verifier_goal_over_the_belief():
     assert np.allclose(verified, [1.0, 0.0])
     assert FrontierAgent(goal_scorer=v, belief_threshold=0.999999)._target_landmark(obs, pose) is None
     # veto: the belief's choice (slot 1) stands unless the verifier's P(target) is below the veto
-    vetoed = FrontierAgent(goal_scorer=v, veto_threshold=0.5)._target_landmark(obs, pose)
-    assert vetoed is None  # slot 1 vetoed (its feature says c); slot 0's belief is below 0.5
-    assert np.allclose(FrontierAgent(goal_scorer=v, veto_threshold=0.0)._target_landmark(obs, pose), [0.0, 2.0])
+    agent = FrontierAgent(goal_scorer=v, veto_threshold=0.5)
+    assert agent._target_landmark(obs, pose) is None  # slot 1 vetoed (its feature says c); slot 0's belief < 0.5
+    assert agent.vetoes == 1  # counted: the veto changed the goal
+    agent.reset()
+    assert agent.vetoes == 0
+    kept = FrontierAgent(goal_scorer=v, veto_threshold=0.0)
+    assert np.allclose(kept._target_landmark(obs, pose), [0.0, 2.0]) and kept.vetoes == 0
     with pytest.raises(ValueError, match="veto_threshold needs a goal_scorer"):
         FrontierAgent(veto_threshold=0.1)
+    with pytest.raises(ValueError, match="veto_threshold needs a goal_scorer and a probability.*'abc'"):
+        FrontierAgent(goal_scorer=v, veto_threshold="abc")
+    with pytest.raises(ValueError, match="fitted for 3 classes"):
+        v.target_probability({**obs, "target": np.eye(4, dtype=np.float32)[0]})
 
 
 def _slots_and_classes(env, play):
@@ -146,7 +154,7 @@ def test_slot_landmarks_are_the_observation_order_and_landmark_classes_agree(tin
     assert len(rows) == 20 and all(all(r) for r in rows)
 
 
-def test_fit_verifier_script_end_to_end(tiny_checkpoint, tmp_path):
+def test_fit_verifier_script_end_to_end(tiny_checkpoint, tmp_path, capsys):
     """A few short train-split episodes: snapshots, fit, the tuning rows and the chosen threshold."""
     import importlib.util
     from pathlib import Path
@@ -164,17 +172,31 @@ def test_fit_verifier_script_end_to_end(tiny_checkpoint, tmp_path):
     assert rc == 0
     v = LandmarkVerifier.load(out)
     r = json.loads(rep.read_text())
-    assert r["snapshots"] > 0 and set(r["tune"]["rows"]) == {"frontier_relaxed", "verifier@0.5", "veto@0.1"}
-    assert v.meta["agent_options"] in ({"belief_threshold": 0.5}, {"veto_threshold": 0.1})
+    tune = r["tune"]
+    assert r["snapshots"] > 0 and set(tune["rows"]) == {"frontier_relaxed", "verifier@0.5", "veto@0.1"}
+    assert tune["chosen"] == max(("verifier@0.5", "veto@0.1"), key=lambda n: tune["rows"][n]["spl"])
+    assert tune["beats_baseline"] == (tune["rows"][tune["chosen"]]["spl"] > tune["rows"]["frontier_relaxed"]["spl"])
+    # the keywords to evaluate with: only a variant above the baseline earns them
+    assert v.meta["agent_options"] == (tune["chosen_options"] if tune["beats_baseline"] else None)
+    assert tune["rows"]["frontier_relaxed"]["veto_steps"] == 0 and len(v.meta["tunes"]) == 1
     assert math.isfinite(v.meta["train_nll"]) and "command" in v.meta
     retuned = tmp_path / "v2.json"
     assert main(["--task", "default", "--env", "max_steps=25", "include_depth=true", f"checkpoint={tiny_checkpoint}",
                  "--verifier", str(out), "--tune-episodes", "1", "--thresholds", "--vetoes", "0.2",
                  "--out", str(retuned)]) == 0
     w = LandmarkVerifier.load(retuned)
-    assert w.meta["agent_options"] == {"veto_threshold": 0.2} and "tune_command" in w.meta
-    assert np.allclose(w.weights, v.weights)
+    assert [t["chosen"] for t in w.meta["tunes"]] == [tune["chosen"], "veto@0.2"]  # the history is kept
+    assert "tune_command" in w.meta and np.allclose(w.weights, v.weights)
     with pytest.raises(SystemExit):  # tuning episodes overlapping the fit's
         main(["--episodes", "2", "--seed", "10", "--tune-episodes", "2", "--tune-seed", "11", "--out", str(out)])
+    assert "overlap the fitting episodes" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        main(["--verifier", str(out), "--tune-episodes", "1", "--tune-seed", "83001", "--out", str(retuned)])
+        main(["--task", "default", "--verifier", str(out), "--tune-episodes", "1", "--tune-seed", "83001",
+              "--out", str(retuned)])
+    assert f"overlap the episodes {out} was fitted on" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--task", "multiroom", "--verifier", str(out), "--tune-episodes", "1", "--out", str(retuned)])
+    assert "was fitted on --task default, not multiroom" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--verifier", str(tmp_path / "none.json"), "--tune-episodes", "1", "--out", str(retuned)])
+    assert "--verifier: cannot read the landmark verifier" in capsys.readouterr().err

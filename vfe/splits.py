@@ -86,7 +86,7 @@ def shift_holdout_models(ds, fraction: float = VAL_FRACTION, seed: int = VAL_SEE
     """Sorted ids of the ``val_shift`` models of a :class:`vfe.dataset.VoxelDataset`: per class c,
     the train models' full shapes (viewpoint 0, average-pooled ``SHIFT_POOL``× per axis)
     are clustered by ``scipy.cluster.vq.kmeans2`` (k-means++ seeded by ``default_rng([seed, c])``,
-    ``min(clusters, n)`` clusters); the clusters are then held out whole, in an order drawn by
+    ``min(clusters, the class's distinct shapes)`` clusters); the clusters are then held out whole, in an order drawn by
     ``default_rng([seed, c, 1])``, until they hold at least ``round(fraction · n)`` models; a cluster
     that would bring the count above ``SHIFT_OVERSHOOT`` × that, or empty the class, is skipped. The
     pass is greedy: a class can end below its target when the clusters left are all too large (sizes

@@ -373,8 +373,8 @@ def epoch_order(train_idx: np.ndarray, classes: np.ndarray, alpha: float, rng: n
     sampling, e.g. Kang et al., ICLR 2020, "Decoupling representation and classifier"): class c gets
     a quota q_c ∝ n_c^(1-alpha) of the epoch's slots (largest remainders, so the quotas sum to the
     epoch's length), filled by concatenated permutations of its own samples, so that within an epoch
-    no sample of a class appears twice before every one of them has appeared once (rather than
-    drawing with replacement, whose repeats are uneven); the quota-filled epoch is then shuffled.
+    the counts of a class's samples differ by at most one (rather than drawing with replacement,
+    whose repeats are uneven); the quota-filled epoch is then shuffled.
     Written here because torch's ``WeightedRandomSampler`` draws with replacement and keeps state
     outside the (seed, epoch) key that makes ``--resume`` exact.
     """
@@ -647,6 +647,20 @@ class _Trainer:
             raise CheckpointError(f"checkpoint {path} was trained with another validation split ({'; '.join(diff)}); "
                                   f"resume with its data settings or start a new run")
 
+    def _check_resumed_order(self, path, old: dict) -> None:
+        """The epoch order is a function of (train.seed, train.class_balance, epoch): a resume with
+        another value would skip the first ``batch_in_epoch`` batches of a different order, dropping
+        some samples and repeating others without a word. (Checkpoints from before ``class_balance``
+        have none: 0.0, the plain permutation.)"""
+        if not old:
+            return
+        pairs = [("train.seed", int(old.get("seed", 0)), self.seed),
+                 ("train.class_balance", float(old.get("class_balance", 0.0)), float(self.tc["class_balance"]))]
+        diff = [f"{n}: {a!r} there, {b!r} here" for n, a, b in pairs if a != b]
+        if diff:
+            raise CheckpointError(f"checkpoint {path} was trained with another sample order ({'; '.join(diff)}); "
+                                  f"resume with its settings or start a new run")
+
     def _restore(self) -> dict | None:
         """Load the resume checkpoint (weights, optimizer, position, RNG) or the ``init_from``
         weights; returns the resume checkpoint (None for a fresh run)."""
@@ -658,6 +672,7 @@ class _Trainer:
                 raise CheckpointError(f"checkpoint {path} was trained with loss config {old_loss}, "
                                       f"not {self.cfg['loss']}")
             self._check_resumed_split(path, (state.get("config") or {}).get("data") or {})
+            self._check_resumed_order(path, (state.get("config") or {}).get("train") or {})
             self.model.load_state_dict(state["model"])
             if "optimizer" not in state:
                 raise CheckpointError(f"checkpoint {path} has no optimizer state; cannot resume")

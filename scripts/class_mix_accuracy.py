@@ -1,6 +1,6 @@
 """Per-class MLE accuracies of a ``vfe.evaluate`` report, re-weighted to another class mix.
 
-    python scripts/test_mix_accuracy.py vfe/checkpoints/modelnet10/val.json [more.json ...]
+    python scripts/class_mix_accuracy.py vfe/checkpoints/modelnet10/val.json [more.json ...]
 
 The validation split is a 10 % draw of each train class, so its overall accuracy weights the classes
 as train does (889 chairs, 106 bathtubs). The official ModelNet10 test split is nearly balanced. This
@@ -23,8 +23,9 @@ MODELNET10_TEST = {"bathtub": 50, "bed": 100, "chair": 100, "desk": 86, "dresser
 
 
 def reweighted(per_class: dict, weights: dict) -> float:
-    missing = sorted(set(weights) - set(per_class))
-    if missing:
+    """The per-class accuracies ``per_class`` averaged with the class weights ``weights``."""
+    missing = sorted(c for c in weights if not isinstance(per_class.get(c), (int, float)))
+    if missing:  # vfe.evaluate writes null for a class with no views
         raise ValueError(f"the report has no accuracy for {missing}")
     return sum(per_class[c] * w for c, w in weights.items()) / sum(weights.values())
 
@@ -39,8 +40,8 @@ def main(argv: list[str] | None = None) -> int:
             mle = json.loads(Path(path).read_text())["mle"]
             row = {"report": path, "accuracy": mle["accuracy"], "mean_class_accuracy": mle["mean_class_accuracy"],
                    "test_mix_accuracy": reweighted(mle["per_class"], MODELNET10_TEST)}
-        except (OSError, json.JSONDecodeError, KeyError, ValueError) as e:
-            sys.exit(f"test_mix_accuracy.py: {path}: not a vfe.evaluate report with per-class MLE accuracies ({e})")
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            sys.exit(f"class_mix_accuracy.py: {path}: not a vfe.evaluate report with per-class MLE accuracies ({e})")
         rows.append(row)
         print(f"{path}: overall {100 * row['accuracy']:.2f} %, mean class {100 * row['mean_class_accuracy']:.2f} %, "
               f"test-mix weighted {100 * row['test_mix_accuracy']:.2f} %")
