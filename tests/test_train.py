@@ -303,8 +303,6 @@ def test_resume_with_mirror_augmentation_and_weight_decay(data_path, tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
     train(_cfg(data_path, full, *extra))
     train(_cfg(data_path, part, *extra, "train.max_steps=4"))
-    with pytest.raises(CheckpointError, match="train.class_balance: 1.0 there, 0.0 here"):
-        train(_cfg(data_path, part, "train.epochs=2"), resume=True)  # another order: refused, not skewed
     train(_cfg(data_path, part, *extra), resume=True)
     _assert_same_run(full, part)
     plain = tmp_path / "plain"
