@@ -621,3 +621,31 @@ def test_class_balanced_run_resumes_exactly(data_path, tmp_path):
     _assert_same_run(full, part)
     train(_cfg(data_path, plain, "train.epochs=2"))
     assert any(float(x["loss"]) != float(y["loss"]) for x, y in zip(_train_rows(full), _train_rows(plain)))
+
+
+def test_resume_on_other_data_is_refused(data_path, tmp_path):
+    """A checkpoint records which samples it trained on (vfe.train.split_fingerprint): --resume on a
+    dataset with the same shape but other models at the same indices (a rebuild from another source)
+    is refused, naming the file; the same data rebuilt identically resumes."""
+    import numpy as np
+
+    from vfe.dataset import VoxelDataset
+    from vfe.train import split_fingerprint, split_indices
+
+    part = tmp_path / "part"
+    train(_cfg(data_path, part, "train.epochs=2", "train.max_steps=4"))
+    state = load_checkpoint(part / "last.pt")
+    ds = VoxelDataset.load(data_path)
+    cfg = _cfg(data_path, part)
+    tr, va = split_indices(ds, cfg["data"], int(cfg["train"]["seed"]))
+    assert state["split_fingerprint"] == split_fingerprint(ds, tr, va)
+    same = tmp_path / "same.npz"
+    ds.save(same)  # an identical rebuild: accepted
+    other = tmp_path / "other.npz"
+    ds.meta = {**ds.meta, "models": list(reversed(ds.meta["models"]))}  # other models at the same indices
+    ds.label_viewpoint = np.roll(ds.label_viewpoint, 1)
+    ds.save(other)
+    with pytest.raises(CheckpointError, match=r"other samples than .*other\.npz.*split fingerprint"):
+        train(_cfg(other, part, "train.epochs=2"), resume=True)
+    s = train(_cfg(same, part, "train.epochs=2"), resume=True)
+    assert s["step"] == 12

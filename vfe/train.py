@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import hashlib
 import io
 import math
 import os
@@ -431,6 +432,23 @@ def split_indices(ds: VoxelDataset, data_cfg: dict, seed: int) -> tuple[np.ndarr
     return train, val
 
 
+def split_fingerprint(ds: VoxelDataset, train_idx: np.ndarray, val_idx: np.ndarray) -> str:
+    """A digest of which samples a run trains and validates on, in index order: each sample's model
+    name (``meta["models"]``), view, translation label and noisy flag. Stored in every checkpoint, so that
+    ``--resume`` on a dataset rebuilt or changed in between (another session, another machine) is refused
+    unless it gives the very same samples at the same indices: the epoch order is a permutation of
+    these indices, and the position in the epoch would otherwise point into other samples."""
+    names = np.asarray(ds.meta["models"], dtype=object)
+    h = hashlib.sha256()
+    for part, idx in (("train", train_idx), ("val", val_idx)):
+        idx = np.asarray(idx)
+        h.update(f"{part}:{len(idx)}\n".encode())
+        h.update("\n".join(names[ds.model_index[idx]].tolist()).encode())
+        for arr in (ds.label_viewpoint, ds.label_translation, ds.noisy):
+            h.update(np.ascontiguousarray(np.asarray(arr)[idx]).astype(np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
 @torch.no_grad()
 def validate(model: VFE, ds: VoxelDataset, val_idx: np.ndarray, batch: int, bf16: bool, cl: bool,
              dd: _Dist) -> dict:
@@ -710,6 +728,13 @@ class _Trainer:
             raise CheckpointError(f"checkpoint {self.resume_path} was trained with a total batch of "
                                   f"{state['total_batch']} (batch_size × world size), this run has "
                                   f"{self.total_batch}: the position in the epoch would not carry over")
+        self.fingerprint = split_fingerprint(self.ds, self.train_idx, self.val_idx)
+        old_fp = (state or {}).get("split_fingerprint")
+        if old_fp is not None and old_fp != self.fingerprint:
+            raise CheckpointError(f"checkpoint {self.resume_path} was trained on other samples than "
+                                  f"{self.dc['path']} gives with this config (split fingerprint {old_fp} "
+                                  f"there, {self.fingerprint} here): was the dataset rebuilt with other "
+                                  f"models or build options? Resume on the same data or start a new run")
         self.lr_at = lr_schedule(tc, int(tc["epochs"]) * self.steps_per_epoch)
         self.net: nn.Module = TrainModule(self.model, self.loss_cfg)
         if dd.enabled:
@@ -897,7 +922,8 @@ class _Trainer:
         st = {"model": weights, "model_config": self.mcfg.to_dict(), "config": self.cfg,
               "optimizer": self.opt.state_dict(), "epoch": epoch, "batch_in_epoch": batch, "step": self.step,
               "rng": rngs, "meta": dataset_summary(self.ds), "metrics": dict(self.last_metrics),
-              "best_val_acc": self.best_acc, "world_size": self.dd.world, "total_batch": self.total_batch}
+              "best_val_acc": self.best_acc, "world_size": self.dd.world, "total_batch": self.total_batch,
+              "split_fingerprint": self.fingerprint}
         save_checkpoint(self.out_dir / "last.pt", st)
         if best:
             save_checkpoint(self.out_dir / "best.pt", st)
