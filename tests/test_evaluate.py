@@ -387,3 +387,36 @@ def test_class_mix_accuracy_reweights_per_class_accuracies(tmp_path, capsys):
     report.write_text(json.dumps({"mle": {"accuracy": 0.9, "mean_class_accuracy": 0.9, "per_class": per_class}}))
     with pytest.raises(SystemExit, match=r"metrics.json: not a vfe.evaluate report .*no accuracy for \['desk'\]"):
         cma.main([str(report)])
+
+
+def test_class_variance_probe_fits_and_scores_diagonal_priors():
+    """scripts/class_variance_probe.py: identity variances give log N(μ; μ_c, I) exactly
+    (vfe.model.gaussian_class_loglik); per-class ML variances recover the spread of each class, and on
+    classes of unequal spread they classify better than Σ = I; bad shapes and modes are refused."""
+    import numpy as np
+    import torch
+
+    from vfe.model import gaussian_class_loglik
+
+    cvp = _load_script("class_variance_probe")
+    rng = np.random.default_rng(0)
+    means = np.array([[0.0, 0.0], [2.5, 0.0]])
+    scale = np.array([[0.3, 0.3], [2.0, 2.0]])  # a tight class beside a wide one
+    y = rng.integers(0, 2, 4000)
+    mu = means[y] + rng.normal(size=(4000, 2)) * scale[y]
+    ident = cvp.diag_gaussian_loglik(mu, means, cvp.fit_variances(mu, y, means, "identity"))
+    ref = gaussian_class_loglik(torch.from_numpy(mu), torch.from_numpy(means)).double().numpy()
+    np.testing.assert_allclose(ident, ref, rtol=1e-5, atol=1e-4)
+    var = cvp.fit_variances(mu, y, means, "per_class")
+    np.testing.assert_allclose(np.sqrt(var), scale, rtol=0.08)
+    shared = cvp.fit_variances(mu, y, means, "shared")
+    assert np.allclose(shared[0], shared[1])
+    acc = {m: (cvp.diag_gaussian_loglik(mu, means, cvp.fit_variances(mu, y, means, m)).argmax(1) == y).mean()
+           for m in ("identity", "per_class")}
+    assert acc["per_class"] > acc["identity"] + 0.03
+    with pytest.raises(ValueError, match="mode"):
+        cvp.fit_variances(mu, y, means, "full")
+    with pytest.raises(ValueError, match=r"classes \[1\]"):
+        cvp.fit_variances(mu[y == 0], y[y == 0], means, "per_class")
+    with pytest.raises(ValueError, match="must agree"):
+        cvp.diag_gaussian_loglik(mu, means, var[:, :1])
