@@ -112,6 +112,11 @@ class FrontierAgent:
                                   f"{veto_threshold!r} with goal_scorer={goal_scorer!r}")
         self.veto_threshold = None if veto_threshold is None else float(veto_threshold)
         self.vetoes = 0  # calls of _target_landmark (one per step) in which the veto changed the goal
+        # An analysis hook, not an agent option: a function of frontier positions (n, 2) in the map's
+        # frame to a cost (n,) in metres, added to the path length when a new frontier is chosen
+        # (None: the nearest, the rule). scripts/frontier_headroom.py sets the env's true geodesic
+        # distance to the target there, to measure what a better choice of frontier could be worth.
+        self.frontier_cost = None
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
         self.scan_turns = int(scan_turns)
@@ -363,6 +368,9 @@ class FrontierAgent:
                 if len(fronts):
                     field, _, _, (i0, j0), _ = pl
                     d = field[fronts[:, 0], fronts[:, 1]]
+                    if self.frontier_cost is not None:
+                        extra = np.asarray(self.frontier_cost(self._to_xy(fronts + np.array([i0, j0]))), float)
+                        d = d + np.where(np.isfinite(extra), extra, 1e6)
                     goal, use = fronts[int(np.argmin(d))] + np.array([i0, j0]), p
                     break
         mem["goal"] = goal
