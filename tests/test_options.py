@@ -353,3 +353,33 @@ def test_timeout_study_classes_by_hand():
     assert out["by_kind"]["never_mapped"]["blocked_share"] == pytest.approx(0.4)
     assert out["by_kind"]["never_mapped"]["line_of_sight_share"] == 1.0
     assert out["by_kind"]["mapped_below_threshold"]["first_mapped_step_mean"] == 10.0
+
+
+def test_frontier_cost_hook_changes_only_the_choice_of_frontier():
+    """FrontierAgent.frontier_cost (the hook of scripts/frontier_headroom.py): None keeps the nearest
+    frontier (the rule); a cost in metres over frontier positions moves the choice towards cheap ones."""
+    def world(fa):
+        mem = fa._new_memory()
+        grid = np.meshgrid(np.arange(-1.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05), indexing="ij")
+        ij = fa._to_cell(np.stack(grid, -1).reshape(-1, 2))
+        mem["free"][ij[:, 0], ij[:, 1]] = True
+        mem["scanned"] = fa.scan_turns
+        return mem
+
+    pose = np.array([0.0, 0.0, 0.0])
+    goals = {}
+    for name, cost in (("rule", None), ("south", lambda xy: 100.0 * np.abs(xy[:, 1] + 1.0)),
+                       ("north", lambda xy: 100.0 * np.abs(xy[:, 1] - 1.0))):
+        fa = FrontierAgent(cell=0.1, extent=5.0)
+        fa.frontier_cost = cost
+        mem = world(fa)
+        fa._choose({"landmark_mask": np.zeros(4)}, pose, mem, blocked=False)
+        assert mem["goal"] is not None
+        goals[name] = fa._to_xy(mem["goal"])
+    plan = FrontierAgent(cell=0.1, extent=5.0)
+    mem = world(plan)
+    fronts = plan._frontiers(mem, plan._plan(mem, plan._to_cell(pose[:2])))
+    assert len(fronts) > 0
+    assert goals["south"][1] < -0.5 and goals["north"][1] > 0.5  # the cost decides
+    d = np.hypot(*(goals["rule"] - pose[:2]))
+    assert d < np.hypot(*(goals["south"] - pose[:2])) + 1e-9  # the rule's is the nearest (by path ~ straight here)
