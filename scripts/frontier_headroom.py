@@ -12,8 +12,14 @@ path length to it + the true remaining distance from it to the target. Everythin
 landmark rule, the STOP) is the rule's. It is an upper bound of what a smarter choice of *where to
 explore* could add to this planner with these features, not an agent: the oracle knows the room.
 
+``--info-gain W ...`` adds, per weight W (m), an arm that needs no oracle: the classical
+information-gain frontier choice (Yamauchi 1997's frontiers, scored by the unknown area they open, as in
+Bourgault et al. 2002), path length − W × the unknown share of the agent's own map within 1 m of the
+frontier. It is what the map alone tells about where to explore: if it recovers much of the oracle's
+gain, it is a stronger scripted baseline; if it does not, the choice needs more than the map's geometry.
+
 Prints and writes JSON: per arm success (Wilson interval), SPL, time-outs and wrong STOPs, and the
-paired differences (oracle choice − nearest) with t intervals over the episodes.
+paired differences (each arm − nearest) with t intervals over the episodes.
 """
 
 from __future__ import annotations
@@ -39,9 +45,27 @@ def _oracle_cost(env):
     return cost
 
 
-def _play(env, play, oracle: bool) -> list[dict]:
+def _info_gain_cost(agent, weight: float, radius: float = 1.0):
+    """The hook: −weight × the unknown share (neither free nor occupied on the agent's own map) of the
+    disc of ``radius`` m around each frontier (a box filter of the map: scipy.ndimage.uniform_filter)."""
+    from scipy import ndimage
+
+    size = 2 * int(round(radius / agent.cell)) + 1
+
+    def cost(xy_map: np.ndarray) -> np.ndarray:
+        mem = agent._memory[0]
+        unknown = ndimage.uniform_filter((~(mem["free"] | mem["occ"])).astype(np.float32), size=size, mode="constant")
+        ij = agent._to_cell(np.asarray(xy_map, np.float64).reshape(-1, 2))
+        return -weight * unknown[ij[:, 0], ij[:, 1]].astype(np.float64)
+
+    return cost
+
+
+def _play(env, play, oracle: bool = False, info_gain: float | None = None) -> list[dict]:
     if oracle:
         play.agent.frontier_cost = _oracle_cost(env)
+    elif info_gain is not None:
+        play.agent.frontier_cost = _info_gain_cost(play.agent, info_gain)
     rows = play()
     return [{k: r[k] for k in ("seed", "success", "spl", "episode_length", "stopped")} for r in rows]
 
@@ -54,6 +78,10 @@ def _nearest(env, play):
     return _play(env, play, False)
 
 
+def _info_gain(env, play, weight: float):
+    return _play(env, play, info_gain=weight)
+
+
 def main(argv: list[str] | None = None) -> int:
     from agents.evaluate import check_rollout_args, rollout_parser, task_env_or_exit
     from agents.rollout import frontier_rollouts
@@ -64,8 +92,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--features", default="vfe", choices=("vfe", "oracle"))
     ap.add_argument("--relaxed-inflation", type=float, default=0.0,
                     help="the agent's relaxed_inflation (m; default 0.0: the frontier_relaxed baseline)")
+    ap.add_argument("--info-gain", type=float, nargs="*", default=[], metavar="W",
+                    help="also play the information-gain choice with these weights (m; > 0)")
     ap.add_argument("--out", default=None, help="write the report here (JSON)")
     args = ap.parse_args(argv)
+    if any(not w > 0 for w in args.info_gain):
+        ap.error(f"--info-gain weights must be > 0 m, got {args.info_gain}")
     check_rollout_args(ap, args)
     if args.relaxed_inflation is not None and not 0 <= args.relaxed_inflation <= 0.05:
         ap.error("--relaxed-inflation must be a margin in [0, 0.05] m (the agent's inflation)")
@@ -76,8 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     seeds = range(args.seed, args.seed + args.episodes)
     agent_kw = {"relaxed_inflation": args.relaxed_inflation}
     t0 = time.time()
+    import functools
+
     arms = {}
-    for name, worker in (("nearest", _nearest), ("oracle_choice", _oracle)):
+    workers = [("nearest", _nearest), ("oracle_choice", _oracle)]
+    workers += [(f"info_gain_{w:g}", functools.partial(_info_gain, weight=w)) for w in args.info_gain]
+    for name, worker in workers:
         parts = frontier_rollouts(worker, env_kw, seeds, args.workers, agent_kw=agent_kw)
         arms[name] = [e for p in parts for e in p]
         if len(arms[name]) != args.episodes:
@@ -86,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
     report = {"task": args.task, "split": "train", "features": args.features, "episodes": args.episodes,
               "seed": args.seed, "relaxed_inflation": args.relaxed_inflation, "env_overrides": overrides,
-              "arms": {}, "oracle_choice_minus_nearest": {}}
+              "info_gain_radius_m": 1.0, "arms": {}, "minus_nearest": {}}
     for name, rows in arms.items():
         succ = np.array([float(r["success"]) for r in rows])
         spl = np.array([float(r["spl"]) for r in rows])
@@ -97,20 +133,25 @@ def main(argv: list[str] | None = None) -> int:
             "wrong_stops": int(sum(1 for r in rows if not r["success"] and r["stopped"])),
             "mean_length": float(np.mean([r["episode_length"] for r in rows])),
         }
-    for metric in ("success", "spl"):
-        d = np.array([float(a[metric]) - float(b[metric]) for a, b in zip(arms["oracle_choice"], arms["nearest"])])
-        half = float(stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))) if d.std() > 0 else 0.0
-        report["oracle_choice_minus_nearest"][metric] = {"mean": float(d.mean()),
-                                                         "ci95": [float(d.mean() - half), float(d.mean() + half)]}
-    report["per_episode"] = [{"seed": s, "nearest": a, "oracle_choice": b}
-                             for s, a, b in zip(seeds, arms["nearest"], arms["oracle_choice"])]
+    for name in arms:
+        if name == "nearest":
+            continue
+        report["minus_nearest"][name] = {}
+        for metric in ("success", "spl"):
+            d = np.array([float(a[metric]) - float(b[metric]) for a, b in zip(arms[name], arms["nearest"])])
+            half = float(stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))) if d.std() > 0 else 0.0
+            report["minus_nearest"][name][metric] = {"mean": float(d.mean()),
+                                                     "ci95": [float(d.mean() - half), float(d.mean() + half)]}
+    report["per_episode"] = [{"seed": s, **{name: rows[i] for name, rows in arms.items()}}
+                             for i, s in enumerate(seeds)]
     report["seconds"] = round(time.time() - t0, 1)
     report["command"] = "python scripts/frontier_headroom.py " + " ".join(argv if argv is not None else sys.argv[1:])
     for name, r in report["arms"].items():
         print(f"{name:14s} success {r['success']:.3f} [{r['success_wilson95'][0]:.3f}, {r['success_wilson95'][1]:.3f}] "
               f"SPL {r['spl']:.3f}  time-outs {r['timeouts']}  wrong STOPs {r['wrong_stops']}")
-    for m, r in report["oracle_choice_minus_nearest"].items():
-        print(f"oracle choice - nearest, {m}: {r['mean']:+.3f} [{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}]")
+    for name, per in report["minus_nearest"].items():
+        for m, r in per.items():
+            print(f"{name} - nearest, {m}: {r['mean']:+.3f} [{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}]")
     if args.out:
         write_json(args.out, report)
         print(f"wrote {args.out}")
