@@ -383,3 +383,24 @@ def test_frontier_cost_hook_changes_only_the_choice_of_frontier():
     assert goals["south"][1] < -0.5 and goals["north"][1] > 0.5  # the cost decides
     d = np.hypot(*(goals["rule"] - pose[:2]))
     assert d < np.hypot(*(goals["south"] - pose[:2])) + 1e-9  # the rule's is the nearest (by path ~ straight here)
+
+
+def test_frontier_headroom_info_gain_cost_prefers_unknown_surroundings():
+    """scripts/frontier_headroom.py's map-only cost: −W × the unknown share within 1 m, read from the
+    agent's own map (so lower beside unexplored space, 0 where all is known)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "frontier_headroom.py"
+    spec = importlib.util.spec_from_file_location("frontier_headroom", path)
+    fh = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fh)
+    fa = FrontierAgent(cell=0.1, extent=5.0)
+    mem = fa._new_memory()
+    grid = np.meshgrid(np.arange(-2.5, 0.5, 0.05), np.arange(-2.5, 2.5, 0.05), indexing="ij")
+    ij = fa._to_cell(np.stack(grid, -1).reshape(-1, 2))
+    mem["free"][ij[:, 0], ij[:, 1]] = True  # the west of the map known, the east unknown
+    fa._memory = [mem]
+    cost = fh._info_gain_cost(fa, weight=3.0)(np.array([[-1.5, 0.0], [0.4, 0.0], [2.0, 0.0]]))
+    assert cost[0] == pytest.approx(0.0, abs=1e-6)  # all known around it
+    assert -3.0 <= cost[2] < cost[1] < cost[0]  # more unknown around it, cheaper
+    assert cost[2] == pytest.approx(-3.0, abs=0.05)
