@@ -82,7 +82,8 @@ class FrontierAgent:
                  inflation: float = 0.05, floor_height: float = 0.08, obstacle_height: float = 2.0,
                  free_range: float = 4.0, lookahead: float = 0.5, min_frontier_distance: float = 0.6,
                  scan_turns: int = 12, seed: int | None = 0, relaxed_inflation: float | None = None,
-                 goal_scorer=None, veto_threshold: float | None = None):
+                 goal_scorer=None, veto_threshold: float | None = None, info_gain_weight: float | None = None,
+                 info_gain_radius: float = 1.0):
         self.robot = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         self.mapper = OccupancyMapper(self.robot, cell=cell, extent=extent, floor_height=floor_height,
                                       obstacle_height=obstacle_height, free_range=free_range)
@@ -117,6 +118,12 @@ class FrontierAgent:
         # (None: the nearest, the rule). scripts/frontier_headroom.py sets the env's true geodesic
         # distance to the target there, to measure what a better choice of frontier could be worth.
         self.frontier_cost = None
+        for name, v in (("info_gain_weight", info_gain_weight), ("info_gain_radius", info_gain_radius)):
+            number = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if v is not None and not (number and math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be None or a positive number of metres, got {v!r}")
+        self.info_gain_weight = None if info_gain_weight is None else float(info_gain_weight)
+        self.info_gain_radius = float(info_gain_radius)
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
         self.scan_turns = int(scan_turns)
@@ -368,6 +375,8 @@ class FrontierAgent:
                 if len(fronts):
                     field, _, _, (i0, j0), _ = pl
                     d = field[fronts[:, 0], fronts[:, 1]]
+                    if self.info_gain_weight is not None:
+                        d = d - self.info_gain_weight * self._unknown_share(mem, fronts + np.array([i0, j0]))
                     if self.frontier_cost is not None:
                         extra = np.asarray(self.frontier_cost(self._to_xy(fronts + np.array([i0, j0]))), float)
                         d = d + np.where(np.isfinite(extra), extra, 1e6)
@@ -386,6 +395,16 @@ class FrontierAgent:
         if blocked:
             return int(self.rng.choice([TURN_LEFT, TURN_RIGHT]))
         return MOVE_FORWARD
+
+    def _unknown_share(self, mem: dict, cells: np.ndarray) -> np.ndarray:
+        """The share of the square of side 2·``info_gain_radius`` + 1 cell around each grid cell (n, 2)
+        that is neither free nor occupied on the map (beyond the grid's edge counts as known): the
+        information a frontier opens, as in information-gain frontier exploration (Bourgault et al. 2002)."""
+        from scipy import ndimage
+
+        size = 2 * self._cells(self.info_gain_radius) + 1
+        unknown = ndimage.uniform_filter((~(mem["free"] | mem["occ"])).astype(np.float32), size=size, mode="constant")
+        return unknown[cells[:, 0], cells[:, 1]].astype(np.float64)
 
     def _is_frontier(self, mem: dict, plan, goal: np.ndarray) -> bool:
         """Whether the grid cell ``goal`` is one of ``plan``'s reachable frontier cells."""

@@ -15,7 +15,8 @@ explore* could add to this planner with these features, not an agent: the oracle
 ``--info-gain W ...`` adds, per weight W (m), an arm that needs no oracle: the classical
 information-gain frontier choice (Yamauchi 1997's frontiers, scored by the unknown area they open, as in
 Bourgault et al. 2002), path length − W × the unknown share of the agent's own map within 1 m of the
-frontier. It is what the map alone tells about where to explore: if it recovers much of the oracle's
+frontier: ``FrontierAgent(info_gain_weight=W)``, also a baseline option of ``agents/evaluate.py``.
+It is what the map alone tells about where to explore: if it recovers much of the oracle's
 gain, it is a stronger scripted baseline; if it does not, the choice needs more than the map's geometry.
 
 Prints and writes JSON: per arm success (Wilson interval), SPL, time-outs and wrong STOPs, and the
@@ -45,27 +46,11 @@ def _oracle_cost(env):
     return cost
 
 
-def _info_gain_cost(agent, weight: float, radius: float = 1.0):
-    """The hook: −weight × the unknown share (neither free nor occupied on the agent's own map) of the
-    disc of ``radius`` m around each frontier (a box filter of the map: scipy.ndimage.uniform_filter)."""
-    from scipy import ndimage
-
-    size = 2 * int(round(radius / agent.cell)) + 1
-
-    def cost(xy_map: np.ndarray) -> np.ndarray:
-        mem = agent._memory[0]
-        unknown = ndimage.uniform_filter((~(mem["free"] | mem["occ"])).astype(np.float32), size=size, mode="constant")
-        ij = agent._to_cell(np.asarray(xy_map, np.float64).reshape(-1, 2))
-        return -weight * unknown[ij[:, 0], ij[:, 1]].astype(np.float64)
-
-    return cost
-
-
 def _play(env, play, oracle: bool = False, info_gain: float | None = None) -> list[dict]:
     if oracle:
         play.agent.frontier_cost = _oracle_cost(env)
     elif info_gain is not None:
-        play.agent.frontier_cost = _info_gain_cost(play.agent, info_gain)
+        play.agent.info_gain_weight = float(info_gain)  # FrontierAgent(info_gain_weight=...), the baseline option
     rows = play()
     return [{k: r[k] for k in ("seed", "success", "spl", "episode_length", "stopped")} for r in rows]
 

@@ -385,22 +385,18 @@ def test_frontier_cost_hook_changes_only_the_choice_of_frontier():
     assert d < np.hypot(*(goals["south"] - pose[:2])) + 1e-9  # the rule's is the nearest (by path ~ straight here)
 
 
-def test_frontier_headroom_info_gain_cost_prefers_unknown_surroundings():
-    """scripts/frontier_headroom.py's map-only cost: −W × the unknown share within 1 m, read from the
-    agent's own map (so lower beside unexplored space, 0 where all is known)."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "frontier_headroom.py"
-    spec = importlib.util.spec_from_file_location("frontier_headroom", path)
-    fh = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fh)
-    fa = FrontierAgent(cell=0.1, extent=5.0)
+def test_info_gain_weight_prefers_frontiers_beside_unknown_space():
+    """FrontierAgent(info_gain_weight=W): the unknown share within info_gain_radius of a cell, read
+    from the agent's own map (0 where all is known, 1 in unknown space), and W × it taken off a
+    frontier's path length; bad values are refused."""
+    fa = FrontierAgent(cell=0.1, extent=5.0, info_gain_weight=3.0)
     mem = fa._new_memory()
     grid = np.meshgrid(np.arange(-2.5, 0.5, 0.05), np.arange(-2.5, 2.5, 0.05), indexing="ij")
     ij = fa._to_cell(np.stack(grid, -1).reshape(-1, 2))
-    mem["free"][ij[:, 0], ij[:, 1]] = True  # the west of the map known, the east unknown
-    fa._memory = [mem]
-    cost = fh._info_gain_cost(fa, weight=3.0)(np.array([[-1.5, 0.0], [0.4, 0.0], [2.0, 0.0]]))
-    assert cost[0] == pytest.approx(0.0, abs=1e-6)  # all known around it
-    assert -3.0 <= cost[2] < cost[1] < cost[0]  # more unknown around it, cheaper
-    assert cost[2] == pytest.approx(-3.0, abs=0.05)
+    mem["free"][ij[:, 0], ij[:, 1]] = True  # the west known, the east unknown
+    share = fa._unknown_share(mem, fa._to_cell(np.array([[-1.5, 0.0], [0.4, 0.0], [1.8, 0.0]])))
+    assert share[0] == pytest.approx(0.0, abs=1e-6) and share[2] == pytest.approx(1.0, abs=1e-6)
+    assert 0.0 < share[1] < 1.0
+    for bad in (0.0, -1.0, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="info_gain_weight"):
+            FrontierAgent(info_gain_weight=bad)
