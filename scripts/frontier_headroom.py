@@ -70,7 +70,7 @@ def _info_gain(env, play, weight: float):
 def main(argv: list[str] | None = None) -> int:
     from agents.evaluate import check_rollout_args, rollout_parser, task_env_or_exit
     from agents.rollout import frontier_rollouts
-    from agents.stats import proportion_interval
+    from agents.stats import confidence_interval, proportion_interval
     from vfe.fileio import write_json
 
     ap = rollout_parser(__doc__, episodes=40, seed=95000)
@@ -103,8 +103,6 @@ def main(argv: list[str] | None = None) -> int:
         arms[name] = [e for p in parts for e in p]
         if len(arms[name]) != args.episodes:
             sys.exit(f"frontier_headroom.py: {name}: {len(arms[name])} episodes, expected {args.episodes}")
-    from scipy import stats
-
     report = {"task": args.task, "split": "train", "features": args.features, "episodes": args.episodes,
               "seed": args.seed, "relaxed_inflation": args.relaxed_inflation, "env_overrides": overrides,
               "info_gain_radius_m": 1.0, "arms": {}, "minus_nearest": {}}
@@ -123,10 +121,9 @@ def main(argv: list[str] | None = None) -> int:
             continue
         report["minus_nearest"][name] = {}
         for metric in ("success", "spl"):
-            d = np.array([float(a[metric]) - float(b[metric]) for a, b in zip(arms[name], arms["nearest"])])
-            half = float(stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))) if d.std() > 0 else 0.0
-            report["minus_nearest"][name][metric] = {"mean": float(d.mean()),
-                                                     "ci95": [float(d.mean() - half), float(d.mean() + half)]}
+            d = [float(a[metric]) - float(b[metric]) for a, b in zip(arms[name], arms["nearest"])]
+            mean, lo, hi = confidence_interval(d)  # Student-t over the paired episodes
+            report["minus_nearest"][name][metric] = {"mean": mean, "ci95": [lo, hi]}
     report["per_episode"] = [{"seed": s, **{name: rows[i] for name, rows in arms.items()}}
                              for i, s in enumerate(seeds)]
     report["seconds"] = round(time.time() - t0, 1)
