@@ -375,12 +375,13 @@ class FrontierAgent:
                 if len(fronts):
                     field, _, _, (i0, j0), _ = pl
                     d = field[fronts[:, 0], fronts[:, 1]]
+                    cells = fronts + np.array([i0, j0])  # crop -> grid indices
                     if self.info_gain_weight is not None:
-                        d = d - self.info_gain_weight * self._unknown_share(mem, fronts + np.array([i0, j0]))
+                        d = d - self.info_gain_weight * self._unknown_share(mem, cells)
                     if self.frontier_cost is not None:
-                        extra = np.asarray(self.frontier_cost(self._to_xy(fronts + np.array([i0, j0]))), float)
+                        extra = np.asarray(self.frontier_cost(self._to_xy(cells)), float)
                         d = d + np.where(np.isfinite(extra), extra, 1e6)
-                    goal, use = fronts[int(np.argmin(d))] + np.array([i0, j0]), p
+                    goal, use = cells[int(np.argmin(d))], p
                     break
         mem["goal"] = goal
         use = _get(use)

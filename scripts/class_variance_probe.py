@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     from vfe.evaluate import accuracy_report, paired_hits
     from vfe.fileio import write_json
     from vfe.priors import class_posteriors
-    from vfe.splits import VAL_FRACTION, VAL_SEED, split_names
+    from vfe.splits import split_names, split_settings
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", default="modelnet10")
@@ -96,8 +96,7 @@ def main(argv=None) -> int:
     dcfg = (enc.train_config or {}).get("data") or {}
     if dcfg.get("val", "val") == "test":
         ap.error(f"--checkpoint {args.checkpoint} was trained with data.val: test: it has no validation split")
-    split = {"val_fraction": float(dcfg.get("val_fraction", VAL_FRACTION)),
-             "val_seed": int(dcfg.get("val_seed", VAL_SEED))}
+    split = split_settings(dcfg)
     (tr, mu_tr, y_tr), (va, mu_va, y_va) = class_posteriors(enc, ds, split, args.train_samples, args.seed,
                                                             split_names(dcfg))
     means = enc.prior_means("class").astype(np.float64)

@@ -25,6 +25,7 @@ paired differences (each arm − nearest) with t intervals over the episodes.
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from pathlib import Path
@@ -46,25 +47,12 @@ def _oracle_cost(env):
     return cost
 
 
-def _play(env, play, oracle: bool = False, info_gain: float | None = None) -> list[dict]:
+def _play(env, play, oracle: bool = False) -> list[dict]:
+    """One arm's episodes in this process (a :func:`agents.rollout.frontier_rollouts` worker); the
+    information-gain arms differ only in the agent's keywords, the oracle arm in its hook."""
     if oracle:
         play.agent.frontier_cost = _oracle_cost(env)
-    elif info_gain is not None:
-        play.agent.info_gain_weight = float(info_gain)  # FrontierAgent(info_gain_weight=...), the baseline option
-    rows = play()
-    return [{k: r[k] for k in ("seed", "success", "spl", "episode_length", "stopped")} for r in rows]
-
-
-def _oracle(env, play):
-    return _play(env, play, True)
-
-
-def _nearest(env, play):
-    return _play(env, play, False)
-
-
-def _info_gain(env, play, weight: float):
-    return _play(env, play, info_gain=weight)
+    return [{k: r[k] for k in ("seed", "success", "spl", "episode_length", "stopped")} for r in play()]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,13 +81,11 @@ def main(argv: list[str] | None = None) -> int:
     seeds = range(args.seed, args.seed + args.episodes)
     agent_kw = {"relaxed_inflation": args.relaxed_inflation}
     t0 = time.time()
-    import functools
-
     arms = {}
-    workers = [("nearest", _nearest), ("oracle_choice", _oracle)]
-    workers += [(f"info_gain_{w:g}", functools.partial(_info_gain, weight=w)) for w in args.info_gain]
-    for name, worker in workers:
-        parts = frontier_rollouts(worker, env_kw, seeds, args.workers, agent_kw=agent_kw)
+    runs = [("nearest", _play, agent_kw), ("oracle_choice", functools.partial(_play, oracle=True), agent_kw)]
+    runs += [(f"info_gain_{w:g}", _play, {**agent_kw, "info_gain_weight": w}) for w in args.info_gain]
+    for name, worker, kw in runs:
+        parts = frontier_rollouts(worker, env_kw, seeds, args.workers, agent_kw=kw)
         arms[name] = [e for p in parts for e in p]
         if len(arms[name]) != args.episodes:
             sys.exit(f"frontier_headroom.py: {name}: {len(arms[name])} episodes, expected {args.episodes}")

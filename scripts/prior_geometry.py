@@ -35,7 +35,7 @@ from vfe.dataset import VoxelDataset
 from vfe.evaluate import plot_prior_distances, prior_distances
 from vfe.losses import LossConfig, prior_separation_loss, prior_spread_loss
 from vfe.priors import class_posteriors, fit_prior_means, score_prior_means
-from vfe.splits import VAL_FRACTION, VAL_SEED, split_names
+from vfe.splits import split_names, split_settings
 
 PAIRS = [("desk", "table"), ("night_stand", "dresser"), ("bed", "monitor")]
 
@@ -72,8 +72,7 @@ def main():
     data_cfg = cfg.get("data") or {}
     delta = float(loss_cfg.delta["class"]) if args.delta is None else args.delta
     floor = loss_cfg.rg_floor if args.floor is None else args.floor
-    split = {"val_fraction": float(data_cfg.get("val_fraction", VAL_FRACTION)),
-             "val_seed": int(data_cfg.get("val_seed", VAL_SEED))}
+    split = split_settings(data_cfg)
     try:
         (tr, mu_tr, y_tr), (va, mu_va, y_va) = class_posteriors(enc, ds, split, args.train_samples, args.seed,
                                                                  names=split_names(data_cfg))

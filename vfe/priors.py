@@ -154,7 +154,7 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
     from vfe.api import load_encoder
     from vfe.dataset import VoxelDataset
     from vfe.losses import LossConfig, prior_separation_loss, prior_spread_loss
-    from vfe.splits import VAL_FRACTION, VAL_SEED, split_names
+    from vfe.splits import split_names, split_settings
 
     if mode not in ("spread", "hinge"):
         raise ValueError(f"mode must be 'spread' or 'hinge', got {mode!r}")
@@ -173,8 +173,7 @@ def refit_class_priors(checkpoint, data, mode: str = "spread", train_samples: in
     if (loss_cfg.free_bits or {}).get("class"):
         raise ValueError(f"checkpoint {checkpoint} was trained with free bits on the class factor; the refit "
                          f"objective (the full class KL's μ-term) would not be its training objective")
-    split = {"val_fraction": float(dcfg.get("val_fraction", VAL_FRACTION)),
-             "val_seed": int(dcfg.get("val_seed", VAL_SEED))}
+    split = split_settings(dcfg)
     d_c = float(loss_cfg.delta["class"]) if delta is None else float(delta)
     f = float(loss_cfg.rg_floor) if floor is None else float(floor)
     names = split_names(dcfg)  # the split the checkpoint trained on, and the one it held out

@@ -173,6 +173,14 @@ def split_names(data_cfg: dict | None) -> tuple[str, str]:
     return "train", "val"
 
 
+def split_settings(data_cfg: dict | None) -> dict:
+    """``{"val_fraction", "val_seed"}`` of a run's ``data`` config section, the defaults where it has
+    none (an older checkpoint): the keywords of :func:`split_indices` and
+    :func:`vfe.protocol.test_samples` that redraw the run's own validation split."""
+    d = data_cfg or {}
+    return {"val_fraction": float(d.get("val_fraction", VAL_FRACTION)), "val_seed": int(d.get("val_seed", VAL_SEED))}
+
+
 def split_indices(ds, split: str, fraction: float = VAL_FRACTION, seed: int = VAL_SEED) -> np.ndarray:
     """Sample indices of ``split`` of a :class:`vfe.dataset.VoxelDataset`: "train" (the train split minus
     the held-out models), "val" (the held-out train models), "train_all" (the whole train split),

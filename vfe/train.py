@@ -782,7 +782,7 @@ class _Trainer:
         A stop mid-epoch saves a checkpoint there; a stop at the epoch's end leaves ``batch_done``
         at 0 so that :meth:`_end_epoch` validates and saves."""
         tc, dd = self.tc, self.dd
-        perm = epoch_order(self.train_idx, self.ds.label_class, float(tc.get("class_balance") or 0.0),
+        perm = epoch_order(self.train_idx, self.ds.label_class, float(tc["class_balance"]),
                            np.random.default_rng([self.seed, self.epoch]))
         bar = None
         if dd.main and tc.get("progress", True):

@@ -834,7 +834,10 @@ class VFEObjectSearchEnv(gym.Env):
         lms = self.mapper.landmarks
         if not lms:
             return np.zeros(0, np.int64)
-        rel = world_to_robot(self.mapper.pose, np.array([lm.position for lm in lms]))
+        return self._slot_order(world_to_robot(self.mapper.pose, np.array([lm.position for lm in lms])))
+
+    def _slot_order(self, rel: np.ndarray) -> np.ndarray:
+        """:meth:`slot_landmarks` from the landmarks' robot-frame positions ``rel`` (n, 2)."""
         return np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable")[: self.cfg.n_slots]
 
     def _observation(self) -> dict:
@@ -855,7 +858,7 @@ class VFEObjectSearchEnv(gym.Env):
         obs["target"][self.target] = 1.0
         if lms:
             rel = world_to_robot(pose, np.array([lm.position for lm in lms]))
-            for slot, j in enumerate(self.slot_landmarks()):
+            for slot, j in enumerate(self._slot_order(rel)):  # rel once per step, not again in slot_landmarks
                 lm = lms[j]
                 obs["landmark_position"][slot] = np.clip(rel[j], -20, 20)
                 if lm.class_logbelief is not None:
