@@ -75,6 +75,12 @@ class FrontierAgent:
         veto_threshold: None (the default): with a ``goal_scorer``, its probability replaces the
             belief. A number v: the belief stays (and ``belief_threshold`` applies to it), and the
             scorer only vetoes: a landmark whose P(class = target) is below v cannot be the goal.
+        info_gain_weight: None (the default): the nearest frontier. W (m): a new frontier is chosen by
+            path length − W × the unknown share of the map within ``info_gain_radius`` m of it.
+        frontier_value: None (the default). A :class:`agents.frontier_value.FrontierValue` or the path
+            of one (``scripts/fit_frontier_value.py``): a new frontier is chosen by path length + its
+            predicted distance from the frontier to the target (a value learned from a privileged
+            expert, :mod:`agents.frontier_value`). Any object with ``cost(features, xy) -> (n,)`` works.
     """
 
     def __init__(self, robot: dict | RobotConfig | None = None, cell: float = 0.1, extent: float = 21.0,
@@ -83,7 +89,7 @@ class FrontierAgent:
                  free_range: float = 4.0, lookahead: float = 0.5, min_frontier_distance: float = 0.6,
                  scan_turns: int = 12, seed: int | None = 0, relaxed_inflation: float | None = None,
                  goal_scorer=None, veto_threshold: float | None = None, info_gain_weight: float | None = None,
-                 info_gain_radius: float = 1.0):
+                 info_gain_radius: float = 1.0, frontier_value=None):
         self.robot = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         self.mapper = OccupancyMapper(self.robot, cell=cell, extent=extent, floor_height=floor_height,
                                       obstacle_height=obstacle_height, free_range=free_range)
@@ -124,6 +130,11 @@ class FrontierAgent:
                 raise ConfigError(f"{name} must be None or a positive number of metres, got {v!r}")
         self.info_gain_weight = None if info_gain_weight is None else float(info_gain_weight)
         self.info_gain_radius = float(info_gain_radius)
+        if frontier_value is not None and not hasattr(frontier_value, "cost"):
+            from agents.frontier_value import FrontierValue
+
+            frontier_value = FrontierValue.load(frontier_value)
+        self.frontier_value = frontier_value
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
         self.scan_turns = int(scan_turns)
@@ -168,7 +179,7 @@ class FrontierAgent:
 
     def _new_memory(self) -> dict:
         mem = self.mapper.new_memory()
-        mem.update(scanned=0, goal=None, last_action=None, last_pose=None)
+        mem.update(scanned=0, goal=None, last_action=None, last_pose=None, steps=0, obs=None)
         return mem
 
     def _to_cell(self, xy: np.ndarray) -> np.ndarray:
@@ -276,8 +287,10 @@ class FrontierAgent:
 
     def _act(self, o: dict, mem: dict) -> int:
         pose, blocked = self._observe(o, mem)
+        mem["obs"] = o  # this step's landmark slots, for the frontier value's features
         action = self._choose(o, pose, mem, blocked)
         mem["last_action"], mem["last_pose"] = action, pose
+        mem["steps"] += 1
         return action
 
     def _choose(self, o: dict, pose: np.ndarray, mem: dict, blocked: bool) -> int:
@@ -374,10 +387,16 @@ class FrontierAgent:
                 fronts = self._frontiers(mem, pl)
                 if len(fronts):
                     field, _, _, (i0, j0), _ = pl
-                    d = field[fronts[:, 0], fronts[:, 1]]
+                    path = field[fronts[:, 0], fronts[:, 1]]
+                    d = path.copy()
                     cells = fronts + np.array([i0, j0])  # crop -> grid indices
                     if self.info_gain_weight is not None:
                         d = d - self.info_gain_weight * self._unknown_share(mem, cells)
+                    if self.frontier_value is not None:
+                        from agents.frontier_value import frontier_features
+
+                        feats = frontier_features(self, mem, cells, path, pose, mem.get("obs"))
+                        d = d + np.asarray(self.frontier_value.cost(feats, self._to_xy(cells)), float)
                     if self.frontier_cost is not None:
                         extra = np.asarray(self.frontier_cost(self._to_xy(cells)), float)
                         d = d + np.where(np.isfinite(extra), extra, 1e6)

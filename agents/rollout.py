@@ -268,6 +268,7 @@ def _frontier_chunk(job):
             return [run_episode(agent, env, seed, on_step=on_step) for seed in seeds]
 
         play.agent = agent  # for workers that read the agent's own counters (fit_verifier's vetoes)
+        play.seeds = seeds  # for workers that play the episodes themselves (fit_frontier_value's recorder)
         return worker(env, play)
     finally:
         env.close()
@@ -409,3 +410,16 @@ def record_video(agent, kwargs: dict, seed: int, path: str | os.PathLike, determ
         return final
     finally:
         env.close()
+
+
+def oracle_goal_distance(env):
+    """A function of map positions (n, 2) (the frame of the agent's map and ``obs["pose"]``) to the env's
+    true geodesic distance (m) from there to the success region (``env.unwrapped._dist``; inf where the
+    room's free space does not reach). Privileged: for analysis scripts and experts, never for agents."""
+    u = env.unwrapped
+
+    def distance(xy_map: np.ndarray) -> np.ndarray:
+        world = u.world_from_map(np.asarray(xy_map, np.float64).reshape(-1, 2))
+        return np.array([u._dist[u.room.to_cell(p)] for p in world], np.float64)
+
+    return distance

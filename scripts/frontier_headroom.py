@@ -12,6 +12,9 @@ path length to it + the true remaining distance from it to the target. Everythin
 landmark rule, the STOP) is the rule's. It is an upper bound of what a smarter choice of *where to
 explore* could add to this planner with these features, not an agent: the oracle knows the room.
 
+``--frontier-value PATH ...`` adds an arm per learned frontier value (``scripts/fit_frontier_value.py``):
+``FrontierAgent(frontier_value=PATH)``, the choice by path length + the value's predicted distance to the target.
+
 ``--info-gain W ...`` adds, per weight W (m), an arm that needs no oracle: the classical
 information-gain frontier choice (Yamauchi 1997's frontiers, scored by the unknown area they open, as in
 Bourgault et al. 2002), path length − W × the unknown share of the agent's own map within 1 m of the
@@ -35,23 +38,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def _oracle_cost(env):
-    """The hook: frontier positions in the mapper's frame -> the env's geodesic distance (m) to the
-    success region from there (inf where the room's free space does not reach)."""
-    u = env.unwrapped
-
-    def cost(xy_map: np.ndarray) -> np.ndarray:
-        world = u.world_from_map(np.asarray(xy_map, np.float64).reshape(-1, 2))
-        return np.array([u._dist[u.room.to_cell(p)] for p in world], np.float64)
-
-    return cost
-
-
 def _play(env, play, oracle: bool = False) -> list[dict]:
     """One arm's episodes in this process (a :func:`agents.rollout.frontier_rollouts` worker); the
     information-gain arms differ only in the agent's keywords, the oracle arm in its hook."""
     if oracle:
-        play.agent.frontier_cost = _oracle_cost(env)
+        from agents.rollout import oracle_goal_distance
+
+        play.agent.frontier_cost = oracle_goal_distance(env)
     return [{k: r[k] for k in ("seed", "success", "spl", "episode_length", "stopped")} for r in play()]
 
 
@@ -67,6 +60,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the agent's relaxed_inflation (m; default 0.0: the frontier_relaxed baseline)")
     ap.add_argument("--info-gain", type=float, nargs="*", default=[], metavar="W",
                     help="also play the information-gain choice with these weights (m; > 0)")
+    ap.add_argument("--frontier-value", nargs="*", default=[], metavar="PATH",
+                    help="also play the agent with these learned frontier values (scripts/fit_frontier_value.py)")
     ap.add_argument("--out", default=None, help="write the report here (JSON)")
     args = ap.parse_args(argv)
     if any(not w > 0 for w in args.info_gain):
@@ -84,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     arms = {}
     runs = [("nearest", _play, agent_kw), ("oracle_choice", functools.partial(_play, oracle=True), agent_kw)]
     runs += [(f"info_gain_{w:g}", _play, {**agent_kw, "info_gain_weight": w}) for w in args.info_gain]
+    runs += [(f"value_{Path(v).stem}", _play, {**agent_kw, "frontier_value": str(v)}) for v in args.frontier_value]
     for name, worker, kw in runs:
         parts = frontier_rollouts(worker, env_kw, seeds, args.workers, agent_kw=kw)
         arms[name] = [e for p in parts for e in p]
