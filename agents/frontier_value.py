@@ -200,6 +200,15 @@ def fit_frontier_value(x: np.ndarray, y: np.ndarray, hidden=(64, 64), epochs: in
                          f"n > 0, got {x.shape} and {y.shape}")
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
         raise ValueError("fit_frontier_value: non-finite features or targets (drop unreachable cells first)")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a net this small only loses to thread start-up (7x slower on 2 threads)
+    try:
+        return _fit(torch, x, y, hidden, epochs, batch, lr, weight_decay, huber, seed, meta)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fit(torch, x, y, hidden, epochs, batch, lr, weight_decay, huber, seed, meta) -> FrontierValue:
     mean, std = x.mean(0), x.std(0)
     std = np.where(std > 1e-8, std, 1.0)
     offset = float(y.mean())

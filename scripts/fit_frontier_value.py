@@ -86,6 +86,10 @@ def choice_regret(events: list[dict], score) -> float:
     return float(np.mean(out)) if out else float("nan")
 
 
+def _value_rule(value, a: np.ndarray) -> np.ndarray:
+    return a[:, 0] + value.predict(a.astype(np.float64))
+
+
 def main(argv: list[str] | None = None) -> int:
     from agents.evaluate import check_rollout_args, rollout_parser, task_env_or_exit
     from agents.frontier_value import FEATURE_NAMES, fit_frontier_value
@@ -130,37 +134,40 @@ def main(argv: list[str] | None = None) -> int:
         events = [e for p in parts for e in p[1]]
         fit_events += [e for e in events if e["seed"] not in held]
         held_events += [e for e in events if e["seed"] in held]
+        if not fit_events:
+            sys.exit(f"fit_frontier_value.py: no frontier choice was recorded on the fitted episodes of rounds "
+                     f"0-{r}: play more --episodes")
         x = np.concatenate([e["x"] for e in fit_events]).astype(np.float64)
         y = np.concatenate([e["y"] for e in fit_events]).astype(np.float64)
         value = fit_frontier_value(x, y, hidden=args.hidden, epochs=args.epochs, seed=args.fit_seed,
                                    meta={"task": args.task, "rounds": r + 1, "episodes": len(seeds) * (r + 1),
                                          "first_seed": args.seed})
         value.save(tmp_value)
-        xh = np.concatenate([e["x"] for e in held_events]).astype(np.float64)
-        yh = np.concatenate([e["y"] for e in held_events]).astype(np.float64)
+        xh = np.concatenate([e["x"] for e in held_events] or [np.zeros((0, x.shape[1]))]).astype(np.float64)
+        yh = np.concatenate([e["y"] for e in held_events] or [np.zeros(0)]).astype(np.float64)
         succ = np.array([float(e["success"]) for e in episodes])
         _, lo, hi = proportion_interval(succ)
-        iu = FEATURE_NAMES.index("unknown_1m")
+        rules = {"nearest": lambda a: a[:, 0],
+                 "info_gain_1.5": lambda a: a[:, 0] - 1.5 * a[:, FEATURE_NAMES.index("unknown_1m")],
+                 "value": functools.partial(_value_rule, value)}
         row = {
-            "round": r, "seeds": [seeds[0], seeds[-1]], "roll_in": "nearest frontier" if r == 0 else f"value of round {r - 1}",
+            "round": r, "seeds": [seeds[0], seeds[-1]],
+            "roll_in": "nearest frontier" if r == 0 else f"value of round {r - 1}",
             "success": float(succ.mean()), "success_wilson95": [lo, hi],
             "spl": float(np.mean([e["spl"] for e in episodes])), "choice_events": len(events),
             "rows_fitted": int(len(x)), "heldout_events": len(held_events),
-            "heldout_mae_m": float(np.mean(np.abs(value.predict(xh) - yh))),
-            "heldout_mae_constant_m": float(np.mean(np.abs(yh - y.mean()))),
-            "heldout_regret_m": {
-                "nearest": choice_regret(held_events, lambda a: a[:, 0]),
-                "info_gain_1.5": choice_regret(held_events, lambda a: a[:, 0] - 1.5 * a[:, iu]),
-                "value": choice_regret(held_events, lambda a: a[:, 0] + value.predict(a.astype(np.float64))),
-            },
+            "heldout_mae_m": float(np.mean(np.abs(value.predict(xh) - yh))) if len(yh) else None,
+            "heldout_mae_constant_m": float(np.mean(np.abs(yh - y.mean()))) if len(yh) else None,
+            "heldout_regret_m": {k: choice_regret(held_events, f) for k, f in rules.items()},
             "seconds": round(time.time() - t1, 1),
         }
         rounds.append(row)
+        mae = "no held-out choices" if row["heldout_mae_m"] is None else (
+            f"held-out MAE {row['heldout_mae_m']:.2f} m (constant {row['heldout_mae_constant_m']:.2f}), regret "
+            + ", ".join(f"{k} {v:.2f}" for k, v in row["heldout_regret_m"].items()))
         print(f"round {r}: roll-in success {row['success']:.3f} SPL {row['spl']:.3f}, {len(events)} choices, "
-              f"held-out MAE {row['heldout_mae_m']:.2f} m (constant {row['heldout_mae_constant_m']:.2f}), regret "
-              + ", ".join(f"{k} {v:.2f}" for k, v in row["heldout_regret_m"].items()) + f" ({row['seconds']} s)",
-              flush=True)
-    value.meta["command"] = "python scripts/fit_frontier_value.py " + " ".join(argv if argv is not None else sys.argv[1:])
+              f"{mae} ({row['seconds']} s)", flush=True)
+    value.meta["command"] = "python scripts/fit_frontier_value.py " + " ".join(sys.argv[1:] if argv is None else argv)
     value.save(out)
     tmp_value.unlink(missing_ok=True)
     print(f"wrote {out}")
