@@ -186,11 +186,17 @@ class FrontierValue:
             raise ConfigError(f"frontier value {path}: {e!r}") from e
 
 
-def fit_frontier_value(x: np.ndarray, y: np.ndarray, hidden=(64, 64), epochs: int = 60, batch: int = 512,
-                       lr: float = 3e-3, weight_decay: float = 1e-4, huber: float = 1.0, seed: int = 0,
-                       meta: dict | None = None) -> FrontierValue:
+def fit_frontier_value(x: np.ndarray, y: np.ndarray, groups: np.ndarray | None = None, hidden=(64, 64),
+                       epochs: int = 60, batch: int = 512, lr: float = 3e-3, weight_decay: float = 1e-4,
+                       huber: float = 1.0, seed: int = 0, meta: dict | None = None) -> FrontierValue:
     """Fit :class:`FrontierValue` on features ``x`` (n, d) and oracle distances ``y`` (n,) (m, finite)
-    with a Huber loss (``huber`` m) and AdamW; deterministic for a seed on one thread."""
+    with a Huber loss (``huber`` m) and AdamW; deterministic for a seed on one thread.
+
+    ``groups`` (n,) ints: the choice each row belongs to. Then the loss compares the predictions with the
+    targets *within* each choice, both minus their choice's mean: only the ranking of the candidates of
+    one choice matters to the agent, while the level of the distances (how far the target is in that
+    episode) is most of their variance and is not in the map. The value is then defined up to a constant
+    per choice (its ``offset`` is 0). Minibatches are whole choices (about ``batch`` rows)."""
     import torch
 
     x = np.asarray(x, np.float64)
@@ -200,18 +206,22 @@ def fit_frontier_value(x: np.ndarray, y: np.ndarray, hidden=(64, 64), epochs: in
                          f"n > 0, got {x.shape} and {y.shape}")
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
         raise ValueError("fit_frontier_value: non-finite features or targets (drop unreachable cells first)")
+    if groups is not None:
+        groups = np.asarray(groups).reshape(-1)
+        if len(groups) != len(x):
+            raise ValueError(f"fit_frontier_value: {len(groups)} group ids for {len(x)} rows")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a net this small only loses to thread start-up (7x slower on 2 threads)
     try:
-        return _fit(torch, x, y, hidden, epochs, batch, lr, weight_decay, huber, seed, meta)
+        return _fit(torch, x, y, groups, hidden, epochs, batch, lr, weight_decay, huber, seed, meta)
     finally:
         torch.set_num_threads(threads)
 
 
-def _fit(torch, x, y, hidden, epochs, batch, lr, weight_decay, huber, seed, meta) -> FrontierValue:
+def _fit(torch, x, y, groups, hidden, epochs, batch, lr, weight_decay, huber, seed, meta) -> FrontierValue:
     mean, std = x.mean(0), x.std(0)
     std = np.where(std > 1e-8, std, 1.0)
-    offset = float(y.mean())
+    offset = float(y.mean()) if groups is None else 0.0
     g = torch.Generator().manual_seed(int(seed))
     torch.manual_seed(int(seed))
     widths = [x.shape[1], *[int(h) for h in hidden], 1]
@@ -223,16 +233,34 @@ def _fit(torch, x, y, hidden, epochs, batch, lr, weight_decay, huber, seed, meta
     net = torch.nn.Sequential(*mods).double()
     xt = torch.from_numpy((x - mean) / std)
     yt = torch.from_numpy(y - offset)
+    if groups is None:
+        units = None  # minibatches of rows
+        n_units, per_batch = len(x), max(1, int(batch))
+    else:
+        _, inverse = np.unique(groups, return_inverse=True)
+        order = np.argsort(inverse, kind="stable")
+        units = np.split(order, np.flatnonzero(np.diff(inverse[order])) + 1)  # the rows of each choice
+        n_units, per_batch = len(units), max(1, round(int(batch) * len(units) / len(x)))
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
-    steps = epochs * max(1, math.ceil(len(x) / batch))
+    steps = epochs * max(1, math.ceil(n_units / per_batch))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
     loss_fn = torch.nn.HuberLoss(delta=huber)
     last = math.nan
     for _ in range(epochs):
-        perm = torch.randperm(len(x), generator=g)
-        for k in range(0, len(x), batch):
-            idx = perm[k:k + batch]
-            loss = loss_fn(net(xt[idx])[:, 0], yt[idx])
+        perm = torch.randperm(n_units, generator=g).numpy()
+        for k in range(0, n_units, per_batch):
+            if units is None:
+                idx = torch.from_numpy(perm[k:k + per_batch])
+            else:
+                chosen = [units[u] for u in perm[k:k + per_batch]]
+                idx = torch.from_numpy(np.concatenate(chosen))
+            pred, target = net(xt[idx])[:, 0], yt[idx]
+            if units is not None:  # within-choice deviations
+                gid = torch.from_numpy(np.repeat(np.arange(len(chosen)), [len(c) for c in chosen]))
+                count = torch.bincount(gid).double()
+                pred = pred - (torch.zeros(len(chosen), dtype=pred.dtype).index_add(0, gid, pred) / count)[gid]
+                target = target - (torch.zeros(len(chosen), dtype=target.dtype).index_add(0, gid, target) / count)[gid]
+            loss = loss_fn(pred, target)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -243,5 +271,6 @@ def _fit(torch, x, y, hidden, epochs, batch, lr, weight_decay, huber, seed, meta
     layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
               for m in net if isinstance(m, torch.nn.Linear)]
     m = {**(meta or {}), "train_huber": last, "n_rows": int(len(x)), "hidden": list(widths[1:-1]),
-         "epochs": int(epochs), "lr": lr, "weight_decay": weight_decay, "seed": int(seed)}
+         "epochs": int(epochs), "lr": lr, "weight_decay": weight_decay, "seed": int(seed),
+         "target": "absolute" if groups is None else "within-choice"}
     return FrontierValue(layers, mean, std, offset, FEATURE_NAMES, m)

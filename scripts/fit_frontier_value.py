@@ -101,10 +101,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="DAgger rounds (round 0 rolls in with the rule)")
     ap.add_argument("--max-candidates", type=int, default=64, help="candidate cells recorded per choice")
     ap.add_argument("--holdout", type=float, default=0.2, help="share of each round's episodes held out")
+    ap.add_argument("--target", choices=("within-choice", "absolute"), default="within-choice",
+                    help="regress the distances minus their choice's mean (default) or as they are")
     ap.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
     ap.add_argument("--epochs", type=int, default=60)
+    ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--relaxed-inflation", type=float, default=0.0)
+    ap.add_argument("--events", default=None, metavar="NPZ",
+                    help="the recorded choices of every round (written after each round, atomically); rounds "
+                         "already in it are not played again, so a collection resumes and settings can be refitted")
     ap.add_argument("--out", required=True, help="write the fitted value here (JSON)")
     ap.add_argument("--report", default=None, help="write the report here (JSON)")
     args = ap.parse_args(argv)
@@ -116,6 +123,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("the expert's labels need the train split and vfe features: do not override features or split")
     env_kw, overrides = task_env_or_exit(ap, args.task, args.env)
     env_kw = {**env_kw, "split": "train", "features": "vfe"}
+    fit_kw = {"hidden": args.hidden, "epochs": args.epochs, "lr": args.lr, "weight_decay": args.weight_decay,
+              "seed": args.fit_seed, "target": args.target}
+    collection = {"task": args.task, "env_overrides": overrides, "first_seed": args.seed,
+                  "episodes_per_round": args.episodes, "max_candidates": args.max_candidates,
+                  "relaxed_inflation": args.relaxed_inflation, "feature_names": list(FEATURE_NAMES)}
+    stored = load_events(args.events, collection) if args.events and Path(args.events).exists() else []
     out = Path(args.out)
     tmp_value = out.with_name(out.stem + ".round.json")
     t0 = time.time()
@@ -125,13 +138,20 @@ def main(argv: list[str] | None = None) -> int:
         seeds = list(range(args.seed + r * args.episodes, args.seed + (r + 1) * args.episodes))
         held = set(np.random.default_rng([args.seed, r]).choice(seeds, size=max(1, round(args.holdout * len(seeds))),
                                                                    replace=False).tolist())
-        worker = functools.partial(_collect, value_path=str(tmp_value) if value is not None else None,
-                                   max_candidates=args.max_candidates, seed=args.seed + r)
         t1 = time.time()
-        parts = frontier_rollouts(worker, env_kw, seeds, args.workers,
-                                  agent_kw={"relaxed_inflation": args.relaxed_inflation})
-        episodes = [e for p in parts for e in p[0]]
-        events = [e for p in parts for e in p[1]]
+        if r < len(stored):
+            episodes, events, roll_in_fit = stored[r]["episodes"], stored[r]["events"], stored[r]["roll_in_fit"]
+        else:
+            worker = functools.partial(_collect, value_path=str(tmp_value) if value is not None else None,
+                                       max_candidates=args.max_candidates, seed=args.seed + r)
+            parts = frontier_rollouts(worker, env_kw, seeds, args.workers,
+                                      agent_kw={"relaxed_inflation": args.relaxed_inflation})
+            episodes = [e for p in parts for e in p[0]]
+            events = [e for p in parts for e in p[1]]
+            roll_in_fit = None if r == 0 else dict(fit_kw)
+            stored.append({"episodes": episodes, "events": events, "roll_in_fit": roll_in_fit})
+            if args.events:
+                save_events(args.events, collection, stored)
         fit_events += [e for e in events if e["seed"] not in held]
         held_events += [e for e in events if e["seed"] in held]
         if not fit_events:
@@ -139,12 +159,13 @@ def main(argv: list[str] | None = None) -> int:
                      f"0-{r}: play more --episodes")
         x = np.concatenate([e["x"] for e in fit_events]).astype(np.float64)
         y = np.concatenate([e["y"] for e in fit_events]).astype(np.float64)
-        value = fit_frontier_value(x, y, hidden=args.hidden, epochs=args.epochs, seed=args.fit_seed,
+        groups = np.repeat(np.arange(len(fit_events)), [len(e["y"]) for e in fit_events])
+        value = fit_frontier_value(x, y, groups=groups if args.target == "within-choice" else None,
+                                   hidden=args.hidden, epochs=args.epochs, lr=args.lr,
+                                   weight_decay=args.weight_decay, seed=args.fit_seed,
                                    meta={"task": args.task, "rounds": r + 1, "episodes": len(seeds) * (r + 1),
                                          "first_seed": args.seed})
         value.save(tmp_value)
-        xh = np.concatenate([e["x"] for e in held_events] or [np.zeros((0, x.shape[1]))]).astype(np.float64)
-        yh = np.concatenate([e["y"] for e in held_events] or [np.zeros(0)]).astype(np.float64)
         succ = np.array([float(e["success"]) for e in episodes])
         _, lo, hi = proportion_interval(succ)
         rules = {"nearest": lambda a: a[:, 0],
@@ -152,18 +173,19 @@ def main(argv: list[str] | None = None) -> int:
                  "value": functools.partial(_value_rule, value)}
         row = {
             "round": r, "seeds": [seeds[0], seeds[-1]],
-            "roll_in": "nearest frontier" if r == 0 else f"value of round {r - 1}",
+            "roll_in": "nearest frontier" if r == 0 else f"value of round {r - 1}", "roll_in_fit": roll_in_fit,
             "success": float(succ.mean()), "success_wilson95": [lo, hi],
             "spl": float(np.mean([e["spl"] for e in episodes])), "choice_events": len(events),
             "rows_fitted": int(len(x)), "heldout_events": len(held_events),
-            "heldout_mae_m": float(np.mean(np.abs(value.predict(xh) - yh))) if len(yh) else None,
-            "heldout_mae_constant_m": float(np.mean(np.abs(yh - y.mean()))) if len(yh) else None,
+            "heldout_mae_within_choice_m": _within_mae(held_events, value),
+            "heldout_mae_within_choice_constant_m": _within_mae(held_events, None),
             "heldout_regret_m": {k: choice_regret(held_events, f) for k, f in rules.items()},
             "seconds": round(time.time() - t1, 1),
         }
         rounds.append(row)
-        mae = "no held-out choices" if row["heldout_mae_m"] is None else (
-            f"held-out MAE {row['heldout_mae_m']:.2f} m (constant {row['heldout_mae_constant_m']:.2f}), regret "
+        mae = "no held-out choices" if not held_events else (
+            f"held-out within-choice MAE {row['heldout_mae_within_choice_m']:.2f} m (constant "
+            f"{row['heldout_mae_within_choice_constant_m']:.2f}), regret "
             + ", ".join(f"{k} {v:.2f}" for k, v in row["heldout_regret_m"].items()))
         print(f"round {r}: roll-in success {row['success']:.3f} SPL {row['spl']:.3f}, {len(events)} choices, "
               f"{mae} ({row['seconds']} s)", flush=True)
@@ -172,14 +194,72 @@ def main(argv: list[str] | None = None) -> int:
     tmp_value.unlink(missing_ok=True)
     print(f"wrote {out}")
     if args.report:
-        write_json(args.report, {"task": args.task, "split": "train", "env_overrides": overrides,
-                                 "episodes_per_round": args.episodes, "first_seed": args.seed,
-                                 "max_candidates": args.max_candidates, "holdout": args.holdout,
-                                 "relaxed_inflation": args.relaxed_inflation, "value": str(out),
-                                 "feature_names": list(FEATURE_NAMES), "rounds": rounds,
-                                 "seconds": round(time.time() - t0, 1), "command": value.meta["command"]})
+        write_json(args.report, {**collection, "split": "train", "holdout": args.holdout, "fit": fit_kw,
+                                 "value": str(out), "rounds": rounds, "seconds": round(time.time() - t0, 1),
+                                 "command": value.meta["command"]})
         print(f"wrote {args.report}")
     return 0
+
+
+def _within_mae(events: list[dict], value) -> float | None:
+    """Mean |prediction − target| over held-out rows, both minus their choice's mean (None: no events);
+    ``value`` None scores the constant prediction."""
+    if not events:
+        return None
+    err = []
+    for e in events:
+        p = np.zeros(len(e["y"])) if value is None else value.predict(e["x"].astype(np.float64))
+        err.append(np.abs((p - p.mean()) - (e["y"] - e["y"].mean())))
+    return float(np.concatenate(err).mean())
+
+
+def save_events(path, collection: dict, stored: list[dict]) -> None:
+    """The recorded rounds as one npz (atomic): the rows, their round / choice / seed, and a JSON header
+    (the collection's settings, each round's episode metrics and roll-in)."""
+    import json
+
+    from vfe.fileio import atomic_path
+
+    rows = [(r, k, e) for r, rd in enumerate(stored) for k, e in enumerate(rd["events"])]
+    n = [len(e["y"]) for _, _, e in rows]
+    header = {"collection": collection, "rounds": [{"episodes": rd["episodes"], "roll_in_fit": rd["roll_in_fit"],
+                                                    "choices": len(rd["events"])} for rd in stored]}
+    width = len(collection["feature_names"])
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez_compressed(
+            tmp, header=np.array(json.dumps(header)),
+            x=np.concatenate([e["x"] for _, _, e in rows]) if rows else np.zeros((0, width), np.float32),
+            y=np.concatenate([e["y"] for _, _, e in rows]) if rows else np.zeros(0, np.float32),
+            round=np.repeat([r for r, _, _ in rows], n).astype(np.int32),
+            choice=np.repeat([k for _, k, _ in rows], n).astype(np.int32),
+            seed=np.repeat([e["seed"] for _, _, e in rows], n).astype(np.int64))
+
+
+def load_events(path, collection: dict) -> list[dict]:
+    """The rounds of :func:`save_events`; refuses, naming the file, a collection with other settings."""
+    import json
+
+    try:
+        with np.load(path) as z:
+            header = json.loads(str(z["header"]))
+            x, y, rnd, choice, seed = z["x"], z["y"], z["round"], z["choice"], z["seed"]
+    except (OSError, KeyError, ValueError) as e:
+        sys.exit(f"fit_frontier_value.py: cannot read the events file {path}: {e}")
+    if header.get("collection") != json.loads(json.dumps(collection)):
+        sys.exit(f"fit_frontier_value.py: {path} was collected with other settings ({header.get('collection')}); "
+                 f"this run has {collection}: give another --events file")
+    # the rows are stored choice by choice, round by round: split where (round, choice) changes
+    cuts = np.flatnonzero((np.diff(rnd) != 0) | (np.diff(choice) != 0)) + 1
+    blocks = np.split(np.arange(len(y)), cuts) if len(y) else []
+    stored, b = [], 0
+    for rd in header["rounds"]:
+        events = []
+        for _ in range(rd["choices"]):
+            i = blocks[b]
+            b += 1
+            events.append({"seed": int(seed[i[0]]), "x": x[i], "y": y[i]})
+        stored.append({"episodes": rd["episodes"], "events": events, "roll_in_fit": rd["roll_in_fit"]})
+    return stored
 
 
 if __name__ == "__main__":

@@ -137,19 +137,41 @@ def test_choice_regret_scores_a_rule_against_the_best_candidate():
     assert np.isnan(mod.choice_regret([], lambda a: a[:, 0]))
 
 
-def test_fit_script_runs_dagger_rounds_on_train_episodes(tmp_path):
-    """Two DAgger rounds of one short small-room episode each: the second rolls in with the first's value;
-    the value file and the report are written, and every recorded label is the env's true distance."""
+def test_fit_script_runs_dagger_rounds_on_train_episodes(tmp_path, monkeypatch):
+    """Two DAgger rounds of short small-room episodes: the second rolls in with the first's value; the value
+    file and the report are written, every recorded label is finite; the events file resumes a collection
+    (rounds in it are not played again) and refuses other collection settings."""
+    import agents.rollout
+
     mod = _script()
-    out, report = tmp_path / "v.json", tmp_path / "r.json"
-    rc = mod.main(["--task", "small_room", "--env", "include_depth=true", "max_steps=60", "--episodes", "2",
-                   "--rounds", "2", "--workers", "1", "--seed", "5", "--epochs", "2", "--hidden", "8",
-                   "--holdout", "0.5", "--out", str(out), "--report", str(report)])
-    assert rc == 0
+    played = []
+    real = agents.rollout.frontier_rollouts
+
+    def counting(worker, env_kw, seeds, workers=1, agent_kw=None):
+        played.append(list(seeds))
+        return real(worker, env_kw, seeds, workers, agent_kw)
+
+    monkeypatch.setattr(agents.rollout, "frontier_rollouts", counting)
+    out, report, events = tmp_path / "v.json", tmp_path / "r.json", tmp_path / "events.npz"
+    common = ["--task", "small_room", "--env", "include_depth=true", "max_steps=60", "--episodes", "2",
+              "--workers", "1", "--seed", "5", "--epochs", "2", "--hidden", "8", "--holdout", "0.5",
+              "--events", str(events), "--out", str(out), "--report", str(report)]
+    assert mod.main(common + ["--rounds", "1"]) == 0
+    assert played == [[5, 6]] and events.exists()
+    assert mod.main(common + ["--rounds", "2"]) == 0
+    assert played == [[5, 6], [7, 8]]  # round 0 came from the events file
     v = FrontierValue.load(out)
     assert v.meta["rounds"] == 2 and "fit_frontier_value.py" in v.meta["command"]
+    assert v.meta["target"] == "within-choice" and v.offset == 0.0
     r = json.loads(report.read_text())
     assert [row["roll_in"] for row in r["rounds"]] == ["nearest frontier", "value of round 0"]
     assert r["rounds"][0]["seeds"] == [5, 6] and r["rounds"][1]["seeds"] == [7, 8]
+    assert r["rounds"][1]["roll_in_fit"]["hidden"] == [8]
     assert all(row["rows_fitted"] > 0 for row in r["rounds"])
     assert not (tmp_path / "v.round.json").exists()
+    keys = ("task", "env_overrides", "first_seed", "episodes_per_round", "max_candidates", "relaxed_inflation",
+            "feature_names")
+    stored = mod.load_events(events, {k: r[k] for k in keys})
+    assert len(stored) == 2 and all(np.isfinite(e["y"]).all() for rd in stored for e in rd["events"])
+    with pytest.raises(SystemExit, match="collected with other settings"):
+        mod.main([*common[:-6], "--max-candidates", "8", "--events", str(events), "--out", str(out), "--rounds", "1"])
