@@ -103,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--holdout", type=float, default=0.2, help="share of each round's episodes held out")
     ap.add_argument("--target", choices=("within-choice", "absolute"), default="within-choice",
                     help="regress the distances minus their choice's mean (default) or as they are")
-    ap.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
+    ap.add_argument("--hidden", type=int, nargs="*", default=[64, 64],
+                    help="hidden layer widths of the MLP (none: a linear value)")
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--weight-decay", type=float, default=1e-4)
