@@ -66,6 +66,17 @@ def test_named_tasks_are_the_env_defaults_the_small_room_and_multiroom():
     assert 8 <= multi["n_objects"] <= 12 and multi["layout"] == "grid" and multi["target_hidden"]
 
 
+def test_multiroom_odometry_is_multiroom_with_the_slam_odometry_model_of_the_robot():
+    """multiroom_odometry differs from multiroom only in the SLAM's odometry sigma, which is the robot's own
+    odometry noise (the two cannot drift apart unnoticed)."""
+    from vfe_env.robot import RobotConfig
+
+    multi, odo = vfe_env.load_task("multiroom"), vfe_env.load_task("multiroom_odometry")
+    assert {k: v for k, v in odo.items() if k != "mapper"} == multi
+    assert "mapper" not in multi and set(odo["mapper"]) == {"odometry_sigma"}
+    assert odo["mapper"]["odometry_sigma"] == tuple(RobotConfig(**odo["robot"]).odometry_noise)
+
+
 def test_load_task_refuses_unknown_names_keys_and_values(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"task 'nope'.*multiroom"):
         vfe_env.load_task("nope")
