@@ -175,3 +175,19 @@ def test_fit_script_runs_dagger_rounds_on_train_episodes(tmp_path, monkeypatch):
     assert len(stored) == 2 and all(np.isfinite(e["y"]).all() for rd in stored for e in rd["events"])
     with pytest.raises(SystemExit, match="collected with other settings"):
         mod.main([*common[:-6], "--max-candidates", "8", "--events", str(events), "--out", str(out), "--rounds", "1"])
+
+
+def test_frontier_headroom_plays_a_value_arm(tmp_path):
+    """scripts/frontier_headroom.py --frontier-value PATH: one more arm, paired with the nearest frontier."""
+    spec = importlib.util.spec_from_file_location("frontier_headroom", ROOT / "scripts" / "frontier_headroom.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(2)
+    value = fit_frontier_value(rng.normal(size=(100, len(FEATURE_NAMES))), rng.normal(size=100), hidden=(4,), epochs=1)
+    path = value.save(tmp_path / "tiny.json")
+    out = tmp_path / "report.json"
+    assert mod.main(["--task", "small_room", "--env", "include_depth=true", "max_steps=40", "--episodes", "1",
+                     "--seed", "3", "--frontier-value", str(path), "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert set(r["arms"]) == {"nearest", "oracle_choice", "value_tiny"}
+    assert set(r["minus_nearest"]["value_tiny"]) == {"success", "spl"}
