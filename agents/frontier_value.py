@@ -21,7 +21,6 @@ The model is a small MLP (two hidden layers), fitted with torch and evaluated in
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -169,14 +168,10 @@ class FrontierValue:
 
     @classmethod
     def load(cls, path: str | Path) -> FrontierValue:
+        from vfe.fileio import read_json_artifact
+
         path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ConfigError(f"cannot read the frontier value {path}: {e}") from e
-        if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise ConfigError(f"{path} is not a frontier value (expected 'format': {FORMAT!r}; write one with "
-                              f"scripts/fit_frontier_value.py)")
+        d = read_json_artifact(path, FORMAT, "frontier value", "scripts/fit_frontier_value.py")
         if list(d.get("feature_names", [])) != list(FEATURE_NAMES):
             raise ConfigError(f"frontier value {path} was fitted on the features {d.get('feature_names')}; this "
                               f"version computes {list(FEATURE_NAMES)}: fit it again")

@@ -25,7 +25,6 @@ dependency of this project, and the model is 28 × 11 numbers, saved as JSON (at
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -107,14 +106,10 @@ class LandmarkVerifier:
 
     @classmethod
     def load(cls, path: str | Path) -> LandmarkVerifier:
+        from vfe.fileio import read_json_artifact
+
         path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ConfigError(f"cannot read the landmark verifier {path}: {e}") from e
-        if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise ConfigError(f"{path} is not a landmark verifier (expected 'format': {FORMAT!r}; "
-                             f"write one with scripts/fit_verifier.py)")
+        d = read_json_artifact(path, FORMAT, "landmark verifier", "scripts/fit_verifier.py")
         try:
             return cls(d["weights"], d["mean"], d["std"], d["classes"], d.get("meta"))
         except (KeyError, TypeError, ValueError) as e:

@@ -39,3 +39,21 @@ def write_json(path: str | os.PathLike, obj, indent: int = 2) -> Path:
     import json
 
     return atomic_write_text(path, json.dumps(obj, indent=indent) + "\n")
+
+
+def read_json_artifact(path: str | os.PathLike, fmt: str, what: str, writer: str) -> dict:
+    """The JSON object of a small fitted artefact (a landmark verifier, a frontier value), checked to be
+    of format ``fmt``; a :class:`vfe.config.ConfigError` naming the file, ``what`` it should be and the
+    ``writer`` that makes one otherwise (unreadable, not JSON, another format)."""
+    import json
+
+    from vfe.config import ConfigError
+
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"cannot read the {what} {path}: {e}") from e
+    if not isinstance(d, dict) or d.get("format") != fmt:
+        raise ConfigError(f"{path} is not a {what} (expected 'format': {fmt!r}; write one with {writer})")
+    return d
