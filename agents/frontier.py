@@ -396,7 +396,8 @@ class FrontierAgent:
                         from agents.frontier_value import frontier_features
 
                         feats = frontier_features(self, mem, cells, path, pose, mem.get("obs"))
-                        d = d + np.asarray(self.frontier_value.cost(feats, self._to_xy(cells)), float)
+                        extra = np.asarray(self.frontier_value.cost(feats, self._to_xy(cells)), float)
+                        d = d + np.where(np.isfinite(extra), extra, 1e6)  # a NaN must not win argmin
                     if self.frontier_cost is not None:
                         extra = np.asarray(self.frontier_cost(self._to_xy(cells)), float)
                         d = d + np.where(np.isfinite(extra), extra, 1e6)

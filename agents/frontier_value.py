@@ -92,8 +92,9 @@ def frontier_features(agent, mem: dict, cells: np.ndarray, path: np.ndarray, pos
             d = np.hypot(xy[:, None, 0] - world[None, :, 0], xy[:, None, 1] - world[None, :, 1])  # (n, k)
             lm_near = np.where(d <= 1.5, b[None, :], 0.0).max(1)
             k = int(np.argmax(b))
-            lm_dist = np.minimum(d[:, k], 10.0)
-            lm_best = float(b[k])
+            if b[k] > 0:  # else no landmark is a candidate: the no-landmark values stay
+                lm_dist = np.minimum(d[:, k], 10.0)
+                lm_best = float(b[k])
     cols = [
         path, path - path.min(), euclid, np.cos(bearing), np.sin(bearing), np.hypot(xy[:, 0], xy[:, 1]),
         around(unknown, 0.5), around(unknown, 1.0), around(unknown, 2.0),
@@ -122,6 +123,9 @@ class FrontierValue:
         d = len(self.feature_names)
         if self.mean.shape != (d,) or self.std.shape != (d,) or not self.layers:
             raise ValueError(f"frontier value: mean and std must be ({d},) for {d} features, with >= 1 layer")
+        if not (np.isfinite(self.mean).all() and np.isfinite(self.std).all() and (self.std > 0).all()
+                and all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in self.layers)):
+            raise ValueError("frontier value: non-finite weights or a std that is not positive")
         width = d
         for i, (w, b) in enumerate(self.layers):
             if w.ndim != 2 or w.shape[0] != width or b.shape != (w.shape[1],):

@@ -125,11 +125,18 @@ def main(argv: list[str] | None = None) -> int:
     env_kw, overrides = task_env_or_exit(ap, args.task, args.env)
     env_kw = {**env_kw, "split": "train", "features": "vfe"}
     fit_kw = {"hidden": args.hidden, "epochs": args.epochs, "lr": args.lr, "weight_decay": args.weight_decay,
-              "seed": args.fit_seed, "target": args.target}
+              "seed": args.fit_seed, "target": args.target, "holdout": args.holdout}
     collection = {"task": args.task, "env_overrides": overrides, "first_seed": args.seed,
                   "episodes_per_round": args.episodes, "max_candidates": args.max_candidates,
-                  "relaxed_inflation": args.relaxed_inflation, "feature_names": list(FEATURE_NAMES)}
+                  "relaxed_inflation": args.relaxed_inflation, "feature_names": list(FEATURE_NAMES),
+                  # one candidate-subsampling generator per worker process: the rows depend on the split
+                  "workers": args.workers}
     stored = load_events(args.events, collection) if args.events and Path(args.events).exists() else []
+    mixed = [r for r, rd in enumerate(stored) if rd["roll_in_fit"] not in (None, fit_kw)]
+    if args.rounds > len(stored) and mixed:
+        sys.exit(f"fit_frontier_value.py: rounds {mixed} of {args.events} were rolled in with a value fitted with "
+                 f"{stored[mixed[0]]['roll_in_fit']}; this run's fit settings are {fit_kw}: refit the stored rounds "
+                 f"(--rounds {len(stored)}) or give the same settings to play more")
     out = Path(args.out)
     tmp_value = out.with_name(out.stem + ".round.json")
     t0 = time.time()
@@ -246,12 +253,20 @@ def load_events(path, collection: dict) -> list[dict]:
             x, y, rnd, choice, seed = z["x"], z["y"], z["round"], z["choice"], z["seed"]
     except (OSError, KeyError, ValueError) as e:
         sys.exit(f"fit_frontier_value.py: cannot read the events file {path}: {e}")
+    if not isinstance(header, dict) or not isinstance(header.get("rounds"), list) or not (
+            len(x) == len(y) == len(rnd) == len(choice) == len(seed)):
+        sys.exit(f"fit_frontier_value.py: {path} is not an events file of this script (header or row arrays "
+                 f"do not match): give another --events file")
     if header.get("collection") != json.loads(json.dumps(collection)):
         sys.exit(f"fit_frontier_value.py: {path} was collected with other settings ({header.get('collection')}); "
                  f"this run has {collection}: give another --events file")
     # the rows are stored choice by choice, round by round: split where (round, choice) changes
     cuts = np.flatnonzero((np.diff(rnd) != 0) | (np.diff(choice) != 0)) + 1
     blocks = np.split(np.arange(len(y)), cuts) if len(y) else []
+    n_choices = sum(int(rd.get("choices", -1)) for rd in header["rounds"])
+    if n_choices != len(blocks):
+        sys.exit(f"fit_frontier_value.py: {path} holds {len(blocks)} recorded choices, its header {n_choices}: "
+                 f"a damaged events file; give another --events file")
     stored, b = [], 0
     for rd in header["rounds"]:
         events = []

@@ -80,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     runs = [("nearest", _play, agent_kw), ("oracle_choice", functools.partial(_play, oracle=True), agent_kw)]
     runs += [(f"info_gain_{w:g}", _play, {**agent_kw, "info_gain_weight": w}) for w in args.info_gain]
     runs += [(f"value_{Path(v).stem}", _play, {**agent_kw, "frontier_value": str(v)}) for v in args.frontier_value]
+    names = [name for name, _, _ in runs]
+    if len(set(names)) != len(names):
+        ap.error(f"two arms would share a name ({names}): give the --frontier-value files different names")
     for name, worker, kw in runs:
         parts = frontier_rollouts(worker, env_kw, seeds, args.workers, agent_kw=kw)
         arms[name] = [e for p in parts for e in p]

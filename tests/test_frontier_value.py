@@ -54,6 +54,8 @@ def test_frontier_features_read_the_map_and_the_landmarks():
     assert f["landmark_belief_1.5m"].tolist() == pytest.approx([0.0, 0.4, 0.0])
     assert f["landmark_best_belief"].tolist() == pytest.approx([0.4] * 3)
     assert f["landmark_dist_m"][1] < 0.5 < f["landmark_dist_m"][0]
+    zero = frontier_features(fa, mem, cells, path, pose, {**obs, "landmark_target": np.zeros(2)})
+    assert zero[:, FEATURE_NAMES.index("landmark_dist_m")].tolist() == [10.0] * 3  # no candidate landmark
     none = frontier_features(fa, mem, cells, path, pose, None)
     assert none[:, FEATURE_NAMES.index("landmark_dist_m")].tolist() == [10.0] * 3
     with pytest.raises(ValueError, match="3 cells but 2 path"):
@@ -91,6 +93,8 @@ def test_fit_learns_a_function_of_the_features_and_round_trips(tmp_path):
         FrontierValue.load(tmp_path / "missing.json")
     with pytest.raises(ValueError, match="non-finite"):
         fit_frontier_value(x[:10], np.r_[np.inf, y[1:10]])
+    with pytest.raises(ValueError, match="not positive"):
+        FrontierValue(v.layers, v.mean, np.zeros_like(v.std))
 
 
 def test_agent_goes_where_the_value_says_and_loads_it_from_a_path(tmp_path):
@@ -170,9 +174,28 @@ def test_fit_script_runs_dagger_rounds_on_train_episodes(tmp_path, monkeypatch):
     assert all(row["rows_fitted"] > 0 for row in r["rounds"])
     assert not (tmp_path / "v.round.json").exists()
     keys = ("task", "env_overrides", "first_seed", "episodes_per_round", "max_candidates", "relaxed_inflation",
-            "feature_names")
-    stored = mod.load_events(events, {k: r[k] for k in keys})
+            "feature_names", "workers")
+    collection = {k: r[k] for k in keys}
+    stored = mod.load_events(events, collection)
     assert len(stored) == 2 and all(np.isfinite(e["y"]).all() for rd in stored for e in rd["events"])
+    assert [len(rd["events"]) for rd in stored] == [row["choice_events"] for row in r["rounds"]]
+    copy = tmp_path / "copy.npz"  # the round trip is exact
+    mod.save_events(copy, collection, stored)
+    again = mod.load_events(copy, collection)
+    for a, b in zip(stored, again):
+        assert a["episodes"] == b["episodes"] and a["roll_in_fit"] == b["roll_in_fit"]
+        assert all(ea["seed"] == eb["seed"] and np.array_equal(ea["x"], eb["x"]) and np.array_equal(ea["y"], eb["y"])
+                   for ea, eb in zip(a["events"], b["events"]))
+    # more rounds on top of roll-ins fitted with other settings are refused; refitting the stored ones is not
+    with pytest.raises(SystemExit, match="rolled in with a value fitted with"):
+        mod.main(common + ["--rounds", "3", "--epochs", "3"])
+    assert mod.main([*common, "--rounds", "2", "--epochs", "3"]) == 0
+    damaged = tmp_path / "damaged.npz"
+    with np.load(events) as z:
+        arrays = dict(z)
+    np.savez(damaged, **{**arrays, "y": arrays["y"][:-1]})
+    with pytest.raises(SystemExit, match="damaged.npz is not an events file"):
+        mod.load_events(damaged, collection)
     with pytest.raises(SystemExit, match="collected with other settings"):
         mod.main([*common[:-6], "--max-candidates", "8", "--events", str(events), "--out", str(out), "--rounds", "1"])
 
