@@ -33,6 +33,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from agents.frontier_value import FrontierValue, frontier_features
 from vfe.config import ConfigError
 from vfe_env.occupancy import OccupancyMapper
 from vfe_env.robot import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, RobotConfig
@@ -119,11 +120,6 @@ class FrontierAgent:
                                   f"{veto_threshold!r} with goal_scorer={goal_scorer!r}")
         self.veto_threshold = None if veto_threshold is None else float(veto_threshold)
         self.vetoes = 0  # calls of _target_landmark (one per step) in which the veto changed the goal
-        # An analysis hook, not an agent option: a function of frontier positions (n, 2) in the map's
-        # frame to a cost (n,) in metres, added to the path length when a new frontier is chosen
-        # (None: the nearest, the rule). scripts/frontier_headroom.py sets the env's true geodesic
-        # distance to the target there, to measure what a better choice of frontier could be worth.
-        self.frontier_cost = None
         for name, v in (("info_gain_weight", info_gain_weight), ("info_gain_radius", info_gain_radius)):
             number = isinstance(v, (int, float)) and not isinstance(v, bool)
             if v is not None and not (number and math.isfinite(v) and v > 0):
@@ -131,9 +127,9 @@ class FrontierAgent:
         self.info_gain_weight = None if info_gain_weight is None else float(info_gain_weight)
         self.info_gain_radius = float(info_gain_radius)
         if frontier_value is not None and not hasattr(frontier_value, "cost"):
-            from agents.frontier_value import FrontierValue
-
             frontier_value = FrontierValue.load(frontier_value)
+        # also the analysis scripts' hook: scripts/frontier_headroom.py sets a PositionCost of the env's
+        # true distance to the target here, to measure what a better choice of frontier could be worth
         self.frontier_value = frontier_value
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
@@ -393,14 +389,9 @@ class FrontierAgent:
                     if self.info_gain_weight is not None:
                         d = d - self.info_gain_weight * self._unknown_share(mem, cells)
                     if self.frontier_value is not None:
-                        from agents.frontier_value import frontier_features
-
                         feats = frontier_features(self, mem, cells, path, pose, mem.get("obs"))
                         extra = np.asarray(self.frontier_value.cost(feats, self._to_xy(cells)), float)
-                        d = d + np.where(np.isfinite(extra), extra, 1e6)  # a NaN must not win argmin
-                    if self.frontier_cost is not None:
-                        extra = np.asarray(self.frontier_cost(self._to_xy(cells)), float)
-                        d = d + np.where(np.isfinite(extra), extra, 1e6)
+                        d = d + np.where(np.isfinite(extra), extra, 1e6)  # inf or NaN must not win argmin
                     goal, use = cells[int(np.argmin(d))], p
                     break
         mem["goal"] = goal
@@ -421,11 +412,18 @@ class FrontierAgent:
         """The share of the square of side 2·``info_gain_radius`` + 1 cell around each grid cell (n, 2)
         that is neither free nor occupied on the map (beyond the grid's edge counts as known): the
         information a frontier opens, as in information-gain frontier exploration (Bourgault et al. 2002)."""
-        from scipy import ndimage
+        return self._window_share(~(mem["free"] | mem["occ"]), cells, self.info_gain_radius)
 
-        size = 2 * self._cells(self.info_gain_radius) + 1
-        unknown = ndimage.uniform_filter((~(mem["free"] | mem["occ"])).astype(np.float32), size=size, mode="constant")
-        return unknown[cells[:, 0], cells[:, 1]].astype(np.float64)
+    def _window_share(self, grid: np.ndarray, cells: np.ndarray, metres: float) -> np.ndarray:
+        """(n,) share of the cells of the boolean / 0-1 ``grid`` set within the square of side 2·``metres``
+        + 1 cell around each grid cell of ``cells`` (n, 2); beyond the grid's edge counts as unset. Only the
+        candidates' bounding box (plus the window's reach) is filtered: the same values as filtering the
+        whole grid (uniform_filter's constant padding), at a fraction of the cost."""
+        r = self._cells(metres)
+        i0, j0 = max(0, int(cells[:, 0].min()) - r), max(0, int(cells[:, 1].min()) - r)
+        i1, j1 = min(self.n, int(cells[:, 0].max()) + r + 1), min(self.n, int(cells[:, 1].max()) + r + 1)
+        f = ndimage.uniform_filter(np.asarray(grid[i0:i1, j0:j1], np.float32), size=2 * r + 1, mode="constant")
+        return f[cells[:, 0] - i0, cells[:, 1] - j0].astype(np.float64)
 
     def _is_frontier(self, mem: dict, plan, goal: np.ndarray) -> bool:
         """Whether the grid cell ``goal`` is one of ``plan``'s reachable frontier cells."""

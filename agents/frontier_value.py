@@ -55,8 +55,6 @@ def frontier_features(agent, mem: dict, cells: np.ndarray, path: np.ndarray, pos
     (n, 2)) with path lengths ``path`` (n,), for a :class:`agents.frontier.FrontierAgent` ``agent``
     whose episode memory is ``mem``, at ``pose`` (x, y, yaw in the map frame), with the (unbatched)
     observation ``obs`` of this step (its landmark slots; None: no landmarks)."""
-    from scipy import ndimage
-
     cells = np.asarray(cells, np.int64).reshape(-1, 2)
     path = np.asarray(path, np.float64).reshape(-1)
     if len(cells) != len(path):
@@ -67,18 +65,13 @@ def frontier_features(agent, mem: dict, cells: np.ndarray, path: np.ndarray, pos
     euclid = np.hypot(rel[:, 0], rel[:, 1])
     bearing = np.arctan2(rel[:, 1], rel[:, 0]) - pose[2]
     known = mem["free"] | mem["occ"]
-    unknown = (~known).astype(np.float32)
+    unknown = ~known
 
     def around(grid: np.ndarray, metres: float) -> np.ndarray:
-        # only the bounding box of the candidates (+ the filter's reach) is filtered
-        r = agent._cells(metres)
-        i0, j0 = max(0, int(cells[:, 0].min()) - r), max(0, int(cells[:, 1].min()) - r)
-        i1, j1 = min(agent.n, int(cells[:, 0].max()) + r + 1), min(agent.n, int(cells[:, 1].max()) + r + 1)
-        f = ndimage.uniform_filter(grid[i0:i1, j0:j1], size=2 * r + 1, mode="constant")
-        return f[cells[:, 0] - i0, cells[:, 1] - j0].astype(np.float64)
+        return agent._window_share(grid, cells, metres)
 
     front = np.zeros_like(unknown)
-    front[cells[:, 0], cells[:, 1]] = 1.0
+    front[cells[:, 0], cells[:, 1]] = True
     lm_near = np.zeros(n)
     lm_dist = np.full(n, 10.0)
     lm_best = 0.0
@@ -98,11 +91,23 @@ def frontier_features(agent, mem: dict, cells: np.ndarray, path: np.ndarray, pos
     cols = [
         path, path - path.min(), euclid, np.cos(bearing), np.sin(bearing), np.hypot(xy[:, 0], xy[:, 1]),
         around(unknown, 0.5), around(unknown, 1.0), around(unknown, 2.0),
-        around(mem["occ"].astype(np.float32), 1.0), around(front, 1.0),
+        around(mem["occ"], 1.0), around(front, 1.0),
         np.full(n, float(known.sum()) * agent.cell ** 2 / 100.0), np.full(n, mem.get("steps", 0) / 500.0),
         lm_near, lm_dist, np.full(n, lm_best),
     ]
     return np.stack(cols, axis=1)
+
+
+class PositionCost:
+    """A frontier value from a function of the candidates' map positions alone, ``fn(xy (n, 2)) -> (n,)``
+    metres (inf: never chosen): the privileged oracle of ``scripts/frontier_headroom.py``
+    (:func:`agents.rollout.oracle_goal_distance`), through the agent's one ``frontier_value`` hook."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def cost(self, features: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        return np.asarray(self.fn(xy), np.float64)
 
 
 class FrontierValue:

@@ -6,7 +6,7 @@ against the same agent choosing the frontier that an oracle says is on the short
 
 Both arms are :class:`agents.frontier.FrontierAgent` with the same options (``--relaxed-inflation``,
 vfe features by default) on the same **train-split** episodes (no eval episode is read). The oracle arm
-sets the agent's ``frontier_cost`` hook to the env's true geodesic distance (``env.unwrapped._dist``, the
+sets the agent's ``frontier_value`` hook to the env's true geodesic distance (``env.unwrapped._dist``, the
 distance field to the success region) from each candidate frontier, so that a new frontier is chosen by
 path length to it + the true remaining distance from it to the target. Everything else (the map, the
 landmark rule, the STOP) is the rule's. It is an upper bound of what a smarter choice of *where to
@@ -42,9 +42,10 @@ def _play(env, play, oracle: bool = False) -> list[dict]:
     """One arm's episodes in this process (a :func:`agents.rollout.frontier_rollouts` worker); the
     information-gain arms differ only in the agent's keywords, the oracle arm in its hook."""
     if oracle:
+        from agents.frontier_value import PositionCost
         from agents.rollout import oracle_goal_distance
 
-        play.agent.frontier_cost = oracle_goal_distance(env)
+        play.agent.frontier_value = PositionCost(oracle_goal_distance(env))
     return [{k: r[k] for k in ("seed", "success", "spl", "episode_length", "stopped")} for r in play()]
 
 

@@ -10,6 +10,7 @@ import yaml
 
 import vfe_env
 from agents.frontier import FrontierAgent
+from agents.frontier_value import PositionCost
 from agents.options import (
     OPT_EXPLORE,
     OPT_STOP,
@@ -356,8 +357,8 @@ def test_timeout_study_classes_by_hand():
 
 
 def test_frontier_cost_hook_changes_only_the_choice_of_frontier():
-    """FrontierAgent.frontier_cost (the hook of scripts/frontier_headroom.py): None keeps the nearest
-    frontier (the rule); a cost in metres over frontier positions moves the choice towards cheap ones."""
+    """A PositionCost as FrontierAgent's frontier_value (the hook of scripts/frontier_headroom.py): None keeps
+    the nearest frontier (the rule); a cost in metres over frontier positions moves the choice towards cheap ones."""
     def world(fa):
         mem = fa._new_memory()
         grid = np.meshgrid(np.arange(-1.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05), indexing="ij")
@@ -371,7 +372,7 @@ def test_frontier_cost_hook_changes_only_the_choice_of_frontier():
     for name, cost in (("rule", None), ("south", lambda xy: 100.0 * np.abs(xy[:, 1] + 1.0)),
                        ("north", lambda xy: 100.0 * np.abs(xy[:, 1] - 1.0))):
         fa = FrontierAgent(cell=0.1, extent=5.0)
-        fa.frontier_cost = cost
+        fa.frontier_value = None if cost is None else PositionCost(cost)
         mem = world(fa)
         fa._choose({"landmark_mask": np.zeros(4)}, pose, mem, blocked=False)
         assert mem["goal"] is not None
