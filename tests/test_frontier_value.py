@@ -214,3 +214,20 @@ def test_frontier_headroom_plays_a_value_arm(tmp_path):
     r = json.loads(out.read_text())
     assert set(r["arms"]) == {"nearest", "oracle_choice", "value_tiny"}
     assert set(r["minus_nearest"]["value_tiny"]) == {"success", "spl"}
+
+
+def test_pose_error_probe_reports_the_estimate_against_the_truth(tmp_path):
+    """scripts/pose_error_probe.py: per train episode the pose error of every step (mean, max, each 100th
+    step) and the blocked moves, and their means."""
+    spec = importlib.util.spec_from_file_location("pose_error_probe", ROOT / "scripts" / "pose_error_probe.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "pose.json"
+    assert mod.main(["--task", "small_room", "--env", "include_depth=true", "max_steps=30", "--episodes", "1",
+                     "--seed", "4", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    (ep,) = r["episodes"]
+    assert r["split"] == "train" and 0 < ep["steps"] <= 30 and 0 <= ep["blocked"] <= ep["steps"]
+    assert 0.0 <= ep["mean_error_m"] <= ep["max_error_m"] < 5.0
+    assert len(ep["error_every_100_m"]) == ep["steps"] // 100
+    assert r["mean"]["max_error_m"] == ep["max_error_m"]
