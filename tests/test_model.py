@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import torch
 import yaml
 
 from vfe.losses import LossConfig, gaussian_class_loglik, vfe_loss, voxel_iou
-from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
+from vfe.model import FACTORS, VFE, Encoder, VFEConfig, count_parameters
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _synthetic import make_synthetic_dataset  # noqa: E402
@@ -318,3 +319,45 @@ def test_decoder_last_layer_is_subpixel_and_bundled_weights_load():
     x = torch.randn(2, last.in_channels, 16, 16, 16)
     with torch.no_grad():
         torch.testing.assert_close(last(x), ref(x), rtol=1e-5, atol=1e-5)
+
+
+def test_occlusion_channel_marks_what_lies_behind_the_surface():
+    from vfe.model import occlusion_channel
+
+    g = torch.zeros(2, 1, 32, 32, 32)
+    g[0, 0, 10, 5, 20] = 1                        # one voxel
+    flat = occlusion_channel(g, 0.0)
+    # horizontal rays: the voxel and everything behind it (larger x) in its row, nothing in front
+    assert flat[0, 0, 10:, 5, 20].eq(1).all() and flat[0, 0, :10, 5, 20].eq(0).all()
+    assert flat[0].sum() == 22 and flat[1].sum() == 0
+    tilted = occlusion_channel(g, 15.0)
+    assert tilted[0].sum() == 22
+    xs, zs = torch.nonzero(tilted[0, 0, :, 5, :], as_tuple=True)
+    assert xs.min() == 10 and zs.max() == 20 and zs.min() < 20        # the ray descends away from the camera
+    assert torch.all(zs[1:] <= zs[:-1])
+    # a wall at x = 4, z < 24, hides the voxels behind it whose descending ray crossed x = 4 below z = 24:
+    # (x, z) with z + shift(x) − shift(4) < 24, shift(x) = round(tan 15° · x); the rays above pass over it
+    w = torch.zeros(1, 1, 32, 32, 32)
+    w[0, 0, 4, :, :24] = 1
+    occ = occlusion_channel(w, 15.0)
+    shift = [round(math.tan(math.radians(15.0)) * x) for x in range(32)]
+    want = torch.tensor([[float(x >= 4 and z + shift[x] - shift[4] < 24) for z in range(32)] for x in range(32)])
+    assert torch.equal(occ[0, 0, :, 7, :], want) and torch.equal(occ[0, 0, :, 0, :], want)
+    assert set(occ.unique().tolist()) <= {0.0, 1.0}
+    with pytest.raises(ValueError, match="expects"):
+        occlusion_channel(torch.zeros(2, 32, 32, 32), 15.0)
+
+
+def test_encoder_with_an_occlusion_channel():
+    cfg = VFEConfig(occlusion_elevation_deg=15.0)
+    assert VFEConfig.from_dict(cfg.to_dict()) == cfg
+    assert VFEConfig().occlusion_elevation_deg is None  # bundled checkpoints: the occupancy grid alone
+    torch.manual_seed(0)
+    enc = Encoder(cfg).eval()
+    assert enc.convs[0].in_channels == 2 and Encoder(VFEConfig()).convs[0].in_channels == 1
+    x = (torch.rand(3, 1, 32, 32, 32) > 0.9).float()
+    out = enc(x)
+    assert out["mu"]["class"].shape == (3, cfg.z_class) and torch.isfinite(out["mu"]["class"]).all()
+    for bad in (-1.0, 60.0, float("nan"), True, "15"):
+        with pytest.raises(ValueError, match="occlusion_elevation_deg"):
+            VFEConfig(occlusion_elevation_deg=bad)

@@ -81,6 +81,12 @@ class VFEConfig:
     bn_max_spatial: int = 8
     dropout: float = 0.2
     prior_hidden: int = 64
+    # None (the default, every bundled checkpoint): the encoder sees the occupancy grid alone. A number
+    # θ (degrees): the encoder also gets an occlusion channel, 1 at every voxel at or behind the first
+    # occupied voxel along a ray from the camera side, rays running along +x and descending tan θ voxels
+    # per voxel (a camera θ above the object, looking along the grid's x axis: :mod:`vfe.voxel`);
+    # 0 where the view shows free space. :func:`occlusion_channel`.
+    occlusion_elevation_deg: float | None = None
 
     def __post_init__(self) -> None:
         self.enc_channels = tuple(int(c) for c in self.enc_channels)
@@ -136,6 +142,11 @@ class VFEConfig:
                              f"{self.dec_channels}")
         if not 0.0 <= float(self.dropout) < 1.0:
             raise ValueError(f"VFEConfig.dropout must be in [0, 1), got {self.dropout}")
+        el = self.occlusion_elevation_deg
+        if el is not None and (isinstance(el, bool) or not isinstance(el, (int, float))
+                               or not math.isfinite(el) or not 0.0 <= el < 60.0):
+            raise ValueError(f"VFEConfig.occlusion_elevation_deg must be None or a number of degrees in "
+                             f"[0, 60), got {el!r}")
 
     # -- (de)serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -153,6 +164,38 @@ class VFEConfig:
         return cls(**d)
 
 
+def occlusion_channel(grid: torch.Tensor, elevation_deg: float) -> torch.Tensor:
+    """(N, 1, X, Y, Z) occupancy -> (N, 1, X, Y, Z) float: 1 at every voxel at or behind the first
+    occupied voxel along its ray, 0 in front of it (space the view shows free).
+
+    The rays run along +x (away from the camera, :mod:`vfe.voxel`'s grid frame) and descend
+    tan(``elevation_deg``) voxels in z per voxel in x: parallel rays, a camera far compared to the object
+    (the dataset's is 1.1 bounding radii / tan(fov / 2) away, 15° up). The grid is sheared so that each ray
+    is one row along x, a cumulative maximum runs along it, and the result is sheared back; the
+    ray through a voxel is found by rounding its z offset to whole voxels.
+    VoxNet's occupancy grids (Maturana & Scherer 2015) and 3D ShapeNets' 2.5D input tell free space and
+    unknown space apart in the same way; here it is a function of the single view alone, so the
+    environment and the dataset need nothing new."""
+    if grid.dim() != 5 or grid.shape[1] != 1:
+        raise ValueError(f"occlusion_channel expects (N, 1, X, Y, Z), got {tuple(grid.shape)}")
+    n, _, nx, ny, nz = grid.shape
+    shift = torch.round(math.tan(math.radians(float(elevation_deg))) * torch.arange(nx, dtype=torch.float64))
+    shift = shift.long().to(grid.device)                        # (X,) z drop of the ray at x
+    pad = int(shift.max())
+    g = grid.float()
+    # sheared[x, r] = g[x, r - shift[x]]: ray r (its z at x = 0 is r) is row r for every x
+    r = torch.arange(nz + pad, device=grid.device)
+    z_of = r[None, :] - shift[:, None]                          # (X, R) z of ray r at x
+    valid = (z_of >= 0) & (z_of < nz)
+    idx = z_of.clamp(0, nz - 1)
+    sheared = torch.take_along_dim(g, idx[None, None, :, None, :].expand(n, 1, nx, ny, nz + pad), dim=4)
+    sheared = sheared * valid[None, None, :, None, :]
+    behind = torch.cummax(sheared, dim=2).values
+    # back: voxel (x, z) lies on ray r = z + shift[x]
+    back = torch.arange(nz, device=grid.device)[None, :] + shift[:, None]  # (X, Z)
+    return torch.take_along_dim(behind, back[None, None, :, None, :].expand(n, 1, nx, ny, nz), dim=4)
+
+
 # ---------------------------------------------------------------------------------------------------
 class Encoder(nn.Module):
     """q_φ(z|s°): (N, 1, G, G, G) float single view -> {"mu": {ω: (N, Z_ω)}, "sigma": {ω: (N, Z_ω)}}."""
@@ -161,7 +204,7 @@ class Encoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         layers: list[nn.Module] = []
-        c_in, size = 1, cfg.grid
+        c_in, size = (1 if cfg.occlusion_elevation_deg is None else 2), cfg.grid
         for c_out, s in zip(cfg.enc_channels, cfg.enc_strides):
             size //= s
             bn = size <= cfg.bn_max_spatial
@@ -185,6 +228,9 @@ class Encoder(nn.Module):
                              f"got {tuple(single_view.shape)}")
         if not single_view.is_floating_point():
             single_view = single_view.float()
+        if self.cfg.occlusion_elevation_deg is not None:
+            single_view = torch.cat([single_view, occlusion_channel(single_view, self.cfg.occlusion_elevation_deg)
+                                     .to(single_view.dtype)], dim=1)
         h = self.convs(single_view)                      # (N, C, g', g', g')
         h = self.hidden(h.flatten(1))                    # (N, enc_hidden)
         with torch.autocast(h.device.type, enabled=False):  # μ, σ in fp32 (they are the features)
