@@ -82,6 +82,14 @@ class FrontierAgent:
             of one (``scripts/fit_frontier_value.py``): a new frontier is chosen by path length + its
             predicted distance from the frontier to the target (a value learned from a privileged
             expert, :mod:`agents.frontier_value`). Any object with ``cost(features, xy) -> (n,)`` works.
+        switch_weight: None (the default): off. λ ≥ 0 (no unit): a new frontier's cost (of whichever rule
+            above) also gets λ × its distance (m) from the frontier chosen before it in the episode, so
+            that a choice that is not the nearest one is followed through rather than traded for
+            another as soon as the one before is reached or seen (hysteresis). The nearest-frontier rule
+            has that by itself: the next nearest frontier lies where the last one was.
+
+    The frontiers chosen in the current episode are logged per env in its memory's ``choices`` (map
+    metres, in order; :attr:`choices` for a single env).
     """
 
     def __init__(self, robot: dict | RobotConfig | None = None, cell: float = 0.1, extent: float = 21.0,
@@ -90,7 +98,7 @@ class FrontierAgent:
                  free_range: float = 4.0, lookahead: float = 0.5, min_frontier_distance: float = 0.6,
                  scan_turns: int = 12, seed: int | None = 0, relaxed_inflation: float | None = None,
                  goal_scorer=None, veto_threshold: float | None = None, info_gain_weight: float | None = None,
-                 info_gain_radius: float = 1.0, frontier_value=None):
+                 info_gain_radius: float = 1.0, frontier_value=None, switch_weight: float | None = None):
         self.robot = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         self.mapper = OccupancyMapper(self.robot, cell=cell, extent=extent, floor_height=floor_height,
                                       obstacle_height=obstacle_height, free_range=free_range)
@@ -131,6 +139,10 @@ class FrontierAgent:
         # also the analysis scripts' hook: scripts/frontier_headroom.py sets a PositionCost of the env's
         # true distance to the target here, to measure what a better choice of frontier could be worth
         self.frontier_value = frontier_value
+        number = isinstance(switch_weight, (int, float)) and not isinstance(switch_weight, bool)
+        if switch_weight is not None and not (number and math.isfinite(switch_weight) and switch_weight >= 0):
+            raise ConfigError(f"switch_weight must be None or a number >= 0, got {switch_weight!r}")
+        self.switch_weight = None if switch_weight is None else float(switch_weight)
         self.lookahead = lookahead
         self.min_frontier_distance = min_frontier_distance
         self.scan_turns = int(scan_turns)
@@ -175,8 +187,15 @@ class FrontierAgent:
 
     def _new_memory(self) -> dict:
         mem = self.mapper.new_memory()
-        mem.update(scanned=0, goal=None, last_action=None, last_pose=None, steps=0, obs=None)
+        mem.update(scanned=0, goal=None, last_action=None, last_pose=None, steps=0, obs=None, choices=[])
         return mem
+
+    @property
+    def choices(self) -> list[tuple[float, float]]:
+        """The frontiers chosen so far in the episode of a single env (map metres, in order)."""
+        if len(self._memory) > 1:
+            raise ValueError(f"choices is per env: this agent plays {len(self._memory)}; read _memory[i]['choices']")
+        return list(self._memory[0]["choices"]) if self._memory else []
 
     def _to_cell(self, xy: np.ndarray) -> np.ndarray:
         return self.mapper.to_cell(xy)
@@ -392,7 +411,10 @@ class FrontierAgent:
                         feats = frontier_features(self, mem, cells, path, pose, mem.get("obs"))
                         extra = np.asarray(self.frontier_value.cost(feats, self._to_xy(cells)), float)
                         d = d + np.where(np.isfinite(extra), extra, 1e6)  # inf or NaN must not win argmin
+                    if self.switch_weight is not None and mem["choices"]:
+                        d = d + self.switch_weight * np.hypot(*(self._to_xy(cells) - np.asarray(mem["choices"][-1])).T)
                     goal, use = cells[int(np.argmin(d))], p
+                    mem["choices"].append(tuple(float(v) for v in self._to_xy(goal)))
                     break
         mem["goal"] = goal
         use = _get(use)

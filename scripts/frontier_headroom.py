@@ -40,13 +40,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def _play(env, play, oracle: bool = False) -> list[dict]:
     """One arm's episodes in this process (a :func:`agents.rollout.frontier_rollouts` worker); the
-    information-gain arms differ only in the agent's keywords, the oracle arm in its hook."""
+    information-gain arms differ only in the agent's keywords, the oracle arm in its hook. Each row
+    also has the episode's frontier choices: how many, and the mean distance (m) from each to the one before."""
+    from agents.rollout import run_episode
+
     if oracle:
         from agents.frontier_value import PositionCost
         from agents.rollout import oracle_goal_distance
 
         play.agent.frontier_value = PositionCost(oracle_goal_distance(env))
-    return [{k: r[k] for k in ("seed", "success", "spl", "episode_length", "stopped")} for r in play()]
+    rows = []
+    for seed in play.seeds:
+        r = run_episode(play.agent, env, seed)
+        xy = np.asarray(play.agent.choices, float).reshape(-1, 2)
+        jumps = np.hypot(*np.diff(xy, axis=0).T) if len(xy) > 1 else np.zeros(0)
+        rows.append({**{k: r[k] for k in ("seed", "success", "spl", "episode_length", "stopped")},
+                     "choices": int(len(xy)), "mean_jump_m": float(jumps.mean()) if len(jumps) else 0.0})
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,10 +73,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="also play the information-gain choice with these weights (m; > 0)")
     ap.add_argument("--frontier-value", nargs="*", default=[], metavar="PATH",
                     help="also play the agent with these learned frontier values (scripts/fit_frontier_value.py)")
+    ap.add_argument("--switch-weight", type=float, nargs="*", default=[], metavar="LAMBDA",
+                    help="also play every --frontier-value arm with these switch weights "
+                         "(FrontierAgent(switch_weight=); >= 0)")
     ap.add_argument("--out", default=None, help="write the report here (JSON)")
     args = ap.parse_args(argv)
     if any(not w > 0 for w in args.info_gain):
         ap.error(f"--info-gain weights must be > 0 m, got {args.info_gain}")
+    if any(not (np.isfinite(w) and w >= 0) for w in args.switch_weight):
+        ap.error(f"--switch-weight values must be numbers >= 0, got {args.switch_weight}")
+    if args.switch_weight and not args.frontier_value:
+        ap.error("--switch-weight applies to the --frontier-value arms: give at least one")
     check_rollout_args(ap, args)
     if args.relaxed_inflation is not None and not 0 <= args.relaxed_inflation <= 0.05:
         ap.error("--relaxed-inflation must be a margin in [0, 0.05] m (the agent's inflation)")
@@ -81,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     runs = [("nearest", _play, agent_kw), ("oracle_choice", functools.partial(_play, oracle=True), agent_kw)]
     runs += [(f"info_gain_{w:g}", _play, {**agent_kw, "info_gain_weight": w}) for w in args.info_gain]
     runs += [(f"value_{Path(v).stem}", _play, {**agent_kw, "frontier_value": str(v)}) for v in args.frontier_value]
+    runs += [(f"value_{Path(v).stem}_switch_{w:g}", _play, {**agent_kw, "frontier_value": str(v), "switch_weight": w})
+             for v in args.frontier_value for w in args.switch_weight]
     names = [name for name, _, _ in runs]
     if len(set(names)) != len(names):
         ap.error(f"two arms would share a name ({names}): give the --frontier-value files different names")
@@ -101,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
             "timeouts": int(sum(1 for r in rows if not r["success"] and not r["stopped"])),
             "wrong_stops": int(sum(1 for r in rows if not r["success"] and r["stopped"])),
             "mean_length": float(np.mean([r["episode_length"] for r in rows])),
+            "mean_choices": float(np.mean([r["choices"] for r in rows])),
+            "mean_jump_m": float(np.mean([r["mean_jump_m"] for r in rows if r["choices"] > 1] or [0.0])),
         }
     for name in arms:
         if name == "nearest":
@@ -116,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     report["command"] = "python scripts/frontier_headroom.py " + " ".join(argv if argv is not None else sys.argv[1:])
     for name, r in report["arms"].items():
         print(f"{name:14s} success {r['success']:.3f} [{r['success_wilson95'][0]:.3f}, {r['success_wilson95'][1]:.3f}] "
-              f"SPL {r['spl']:.3f}  time-outs {r['timeouts']}  wrong STOPs {r['wrong_stops']}")
+              f"SPL {r['spl']:.3f}  time-outs {r['timeouts']}  wrong STOPs {r['wrong_stops']}  "
+              f"choices {r['mean_choices']:.1f} (jump {r['mean_jump_m']:.2f} m)")
     for name, per in report["minus_nearest"].items():
         for m, r in per.items():
             print(f"{name} - nearest, {m}: {r['mean']:+.3f} [{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}]")

@@ -210,10 +210,14 @@ def test_frontier_headroom_plays_a_value_arm(tmp_path):
     path = value.save(tmp_path / "tiny.json")
     out = tmp_path / "report.json"
     assert mod.main(["--task", "small_room", "--env", "include_depth=true", "max_steps=40", "--episodes", "1",
-                     "--seed", "3", "--frontier-value", str(path), "--out", str(out)]) == 0
+                     "--seed", "3", "--frontier-value", str(path), "--switch-weight", "0.5", "--out", str(out)]) == 0
     r = json.loads(out.read_text())
-    assert set(r["arms"]) == {"nearest", "oracle_choice", "value_tiny"}
+    assert set(r["arms"]) == {"nearest", "oracle_choice", "value_tiny", "value_tiny_switch_0.5"}
     assert set(r["minus_nearest"]["value_tiny"]) == {"success", "spl"}
+    row = r["per_episode"][0]["nearest"]
+    assert row["choices"] >= 0 and row["mean_jump_m"] >= 0.0
+    with pytest.raises(SystemExit):
+        mod.main(["--task", "small_room", "--switch-weight", "0.5"])  # needs a --frontier-value arm
 
 
 def test_pose_error_probe_reports_the_estimate_against_the_truth(tmp_path):

@@ -386,6 +386,35 @@ def test_frontier_cost_hook_changes_only_the_choice_of_frontier():
     assert d < np.hypot(*(goals["south"] - pose[:2])) + 1e-9  # the rule's is the nearest (by path ~ straight here)
 
 
+def test_switch_weight_follows_the_previous_choice_through():
+    """FrontierAgent(switch_weight=λ): λ × the distance from the frontier chosen before is added to a new
+    frontier's cost, so a strong λ keeps the choice beside the last one; each choice is logged; bad λ refused."""
+    def world(fa):
+        mem = fa._new_memory()
+        grid = np.meshgrid(np.arange(-1.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05), indexing="ij")
+        ij = fa._to_cell(np.stack(grid, -1).reshape(-1, 2))
+        mem["free"][ij[:, 0], ij[:, 1]] = True
+        mem["scanned"] = fa.scan_turns
+        return mem
+
+    pose = np.array([0.0, 0.0, 0.0])
+    south = PositionCost(lambda xy: 1.0 * np.abs(xy[:, 1] + 1.0))  # prefers the south edge (y = -1)
+    goals = {}
+    for lam in (None, 0.0, 100.0):
+        fa = FrontierAgent(cell=0.1, extent=5.0, frontier_value=south, switch_weight=lam)
+        fa._memory = [world(fa)]
+        mem = fa._memory[0]
+        mem["choices"].append((0.5, 1.0))  # the frontier chosen before lay in the north
+        fa._choose({"landmark_mask": np.zeros(4)}, pose, mem, blocked=False)
+        assert len(fa.choices) == 2 and np.allclose(fa.choices[-1], fa._to_xy(mem["goal"]))
+        goals[lam] = fa._to_xy(mem["goal"])
+    assert goals[None][1] < -0.5 and np.allclose(goals[0.0], goals[None])  # λ = 0 is the value alone
+    assert goals[100.0][1] > 0.5 and np.hypot(*(goals[100.0] - (0.5, 1.0))) < 0.3
+    for bad in (-1.0, float("nan"), True, "1"):
+        with pytest.raises(ConfigError, match="switch_weight"):
+            FrontierAgent(switch_weight=bad)
+
+
 def test_info_gain_weight_prefers_frontiers_beside_unknown_space():
     """FrontierAgent(info_gain_weight=W): the unknown share within info_gain_radius of a cell, read
     from the agent's own map (0 where all is known, 1 in unknown space), and W × it taken off a
