@@ -356,29 +356,32 @@ def test_timeout_study_classes_by_hand():
     assert out["by_kind"]["mapped_below_threshold"]["first_mapped_step_mean"] == 10.0
 
 
+def _free_box_memory(fa):
+    """A memory of ``fa`` whose map is free in the box x ∈ [−1, 2), y ∈ [−1, 1) m and unknown around it,
+    the initial look-around done: its frontiers are the box's edges."""
+    mem = fa._new_memory()
+    grid = np.meshgrid(np.arange(-1.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05), indexing="ij")
+    ij = fa._to_cell(np.stack(grid, -1).reshape(-1, 2))
+    mem["free"][ij[:, 0], ij[:, 1]] = True
+    mem["scanned"] = fa.scan_turns
+    return mem
+
+
 def test_frontier_cost_hook_changes_only_the_choice_of_frontier():
     """A PositionCost as FrontierAgent's frontier_value (the hook of scripts/frontier_headroom.py): None keeps
     the nearest frontier (the rule); a cost in metres over frontier positions moves the choice towards cheap ones."""
-    def world(fa):
-        mem = fa._new_memory()
-        grid = np.meshgrid(np.arange(-1.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05), indexing="ij")
-        ij = fa._to_cell(np.stack(grid, -1).reshape(-1, 2))
-        mem["free"][ij[:, 0], ij[:, 1]] = True
-        mem["scanned"] = fa.scan_turns
-        return mem
-
     pose = np.array([0.0, 0.0, 0.0])
     goals = {}
     for name, cost in (("rule", None), ("south", lambda xy: 100.0 * np.abs(xy[:, 1] + 1.0)),
                        ("north", lambda xy: 100.0 * np.abs(xy[:, 1] - 1.0))):
         fa = FrontierAgent(cell=0.1, extent=5.0)
         fa.frontier_value = None if cost is None else PositionCost(cost)
-        mem = world(fa)
+        mem = _free_box_memory(fa)
         fa._choose({"landmark_mask": np.zeros(4)}, pose, mem, blocked=False)
         assert mem["goal"] is not None
         goals[name] = fa._to_xy(mem["goal"])
     plan = FrontierAgent(cell=0.1, extent=5.0)
-    mem = world(plan)
+    mem = _free_box_memory(plan)
     fronts = plan._frontiers(mem, plan._plan(mem, plan._to_cell(pose[:2])))
     assert len(fronts) > 0
     assert goals["south"][1] < -0.5 and goals["north"][1] > 0.5  # the cost decides
@@ -389,20 +392,12 @@ def test_frontier_cost_hook_changes_only_the_choice_of_frontier():
 def test_switch_weight_follows_the_previous_choice_through():
     """FrontierAgent(switch_weight=λ): λ × the distance from the frontier chosen before is added to a new
     frontier's cost, so a strong λ keeps the choice beside the last one; each choice is logged; bad λ refused."""
-    def world(fa):
-        mem = fa._new_memory()
-        grid = np.meshgrid(np.arange(-1.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05), indexing="ij")
-        ij = fa._to_cell(np.stack(grid, -1).reshape(-1, 2))
-        mem["free"][ij[:, 0], ij[:, 1]] = True
-        mem["scanned"] = fa.scan_turns
-        return mem
-
     pose = np.array([0.0, 0.0, 0.0])
     south = PositionCost(lambda xy: 1.0 * np.abs(xy[:, 1] + 1.0))  # prefers the south edge (y = -1)
     goals = {}
     for lam in (None, 0.0, 100.0):
         fa = FrontierAgent(cell=0.1, extent=5.0, frontier_value=south, switch_weight=lam)
-        fa._memory = [world(fa)]
+        fa._memory = [_free_box_memory(fa)]
         mem = fa._memory[0]
         mem["choices"].append((0.5, 1.0))  # the frontier chosen before lay in the north
         fa._choose({"landmark_mask": np.zeros(4)}, pose, mem, blocked=False)
