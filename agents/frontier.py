@@ -89,7 +89,8 @@ class FrontierAgent:
             has that by itself: the next nearest frontier lies where the last one was.
 
     The frontiers chosen in the current episode are logged per env in its memory's ``choices`` (map
-    metres, in order; :attr:`choices` for a single env).
+    metres, in order; :attr:`choices` for a single env). A choice the planner then finds no step towards
+    (dropped at once, as visited) is logged too, and it is the one a ``switch_weight`` measures from.
     """
 
     def __init__(self, robot: dict | RobotConfig | None = None, cell: float = 0.1, extent: float = 21.0,

@@ -72,6 +72,7 @@ def test_evaluate_end_to_end_with_baseline(tmp_path, caplog):
     # the classifier trains without the validation models and reports their accuracy: one of each
     # class's two train models is held out, 3 models × 4 clean views
     assert clf["val_samples"] == 12 and 0.0 <= clf["val_accuracy"] <= 1.0 and clf["train_samples"] == 12
+    assert clf["model_overrides"] == cfg["model"]  # the metrics say which network was trained
     assert load_classifier(tmp_path / "clf" / "model.pt").input == "full"
     res = evaluate(out / "last.pt", data, out=tmp_path / "eval", baselines={"full": tmp_path / "clf" / "model.pt"},
                    precision="fp32")

@@ -180,7 +180,8 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
         grids = ds.single_views(idx, centre) if input_kind == "single" else ds.full_shapes(idx, centre)
         return float((clf.predict(grids) == ds.label_class[idx]).mean())
 
-    metrics = {"input": input_kind, "arch": arch, "val_accuracy": accuracy(val_idx),
+    metrics = {"input": input_kind, "arch": arch, "model_overrides": dict(model_overrides or {}),
+               "val_accuracy": accuracy(val_idx),
                "test_accuracy": accuracy(test_idx), "epochs": len(history), "history": history,
                "seconds": round(time.perf_counter() - t0, 1), "data": str(data), "train_samples": int(len(train_idx)),
                "val_split": val_split if held_out else None,

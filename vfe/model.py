@@ -175,7 +175,9 @@ def occlusion_channel(grid: torch.Tensor, elevation_deg: float) -> torch.Tensor:
     ray through a voxel is found by rounding its z offset to whole voxels.
     VoxNet's occupancy grids (Maturana & Scherer 2015) and 3D ShapeNets' 2.5D input tell free space and
     unknown space apart in the same way; here it is a function of the single view alone, so the
-    environment and the dataset need nothing new."""
+    environment and the dataset need no new code; the rays' slope is the dataset's, and the environment's
+    camera sees objects from other elevations (its robot's height against the object's), so an encoder
+    trained with this channel reads the env's views with rays that are off by that difference."""
     if grid.dim() != 5 or grid.shape[1] != 1:
         raise ValueError(f"occlusion_channel expects (N, 1, X, Y, Z), got {tuple(grid.shape)}")
     n, _, nx, ny, nz = grid.shape
