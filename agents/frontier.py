@@ -406,16 +406,18 @@ class FrontierAgent:
                     path = field[fronts[:, 0], fronts[:, 1]]
                     d = path.copy()
                     cells = fronts + np.array([i0, j0])  # crop -> grid indices
+                    xy = self._to_xy(cells)
                     if self.info_gain_weight is not None:
                         d = d - self.info_gain_weight * self._unknown_share(mem, cells)
                     if self.frontier_value is not None:
                         feats = frontier_features(self, mem, cells, path, pose, mem.get("obs"))
-                        extra = np.asarray(self.frontier_value.cost(feats, self._to_xy(cells)), float)
+                        extra = np.asarray(self.frontier_value.cost(feats, xy), float)
                         d = d + np.where(np.isfinite(extra), extra, 1e6)  # inf or NaN must not win argmin
                     if self.switch_weight is not None and mem["choices"]:
-                        d = d + self.switch_weight * np.hypot(*(self._to_xy(cells) - np.asarray(mem["choices"][-1])).T)
-                    goal, use = cells[int(np.argmin(d))], p
-                    mem["choices"].append(tuple(float(v) for v in self._to_xy(goal)))
+                        d = d + self.switch_weight * np.hypot(*(xy - np.asarray(mem["choices"][-1])).T)
+                    best = int(np.argmin(d))
+                    goal, use = cells[best], p
+                    mem["choices"].append(tuple(float(v) for v in xy[best]))
                     break
         mem["goal"] = goal
         use = _get(use)

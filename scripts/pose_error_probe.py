@@ -24,6 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def _probe(env, play) -> list[dict]:
     """A :func:`agents.rollout.frontier_rollouts` worker: each episode's pose errors and blocked moves."""
+    from agents.rollout import run_episode
+
     u = env.unwrapped
     out = []
     for seed in play.seeds:
@@ -33,8 +35,6 @@ def _probe(env, play) -> list[dict]:
             est = u.world_from_map(np.asarray(u.mapper.pose[:2], np.float32).astype(np.float64)[None])[0]  # obs["pose"]
             errors.append(float(np.hypot(*(est - u._pose[:2]))))
             blocked[0] += int(bool(u._collided))
-
-        from agents.rollout import run_episode
 
         r = run_episode(play.agent, env, int(seed), on_step=on_step)
         out.append({"seed": int(seed), "success": bool(r["success"]), "steps": int(r["episode_length"]),
