@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -123,7 +124,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     out and scored as ``val_accuracy``; training uses the train split without it."""
     from tqdm import tqdm
 
-    from vfe.runtime import bf16_supported
+    from vfe.runtime import bf16_supported, guard_bf16_convs
 
     if input_kind not in INPUTS:
         raise ValueError(f"input must be one of {INPUTS}, got {input_kind!r}")
@@ -139,6 +140,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     model = build_classifier(arch, cfg)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     bf16 = bf16_supported()
+    bf16_fp32_layers = None
     # train on the train split without the validation models (vfe.splits); val_fraction None: on all of it
     held_out = val_fraction is not None and val_fraction > 0
     rest = split_names({"val": val_split})[0]  # the train split without the held-out one
@@ -160,6 +162,11 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
                 continue
             x = _inputs(ds, idx, input_kind)
             y = torch.from_numpy(ds.label_class[idx].astype(np.int64))
+            if bf16 and bf16_fp32_layers is None:  # once: the layers this CPU's bf16 kernels get wrong
+                bf16_fp32_layers = guard_bf16_convs(model, lambda x=x: model(x))
+                if bf16_fp32_layers:
+                    print(f"vfe.classifier: bf16 kernels wrong on this CPU for {', '.join(bf16_fp32_layers)}: "
+                          f"those run in fp32", file=sys.stderr)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 logits = model(x)
             loss = nn.functional.cross_entropy(logits.float(), y)
@@ -186,7 +193,8 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
                "seconds": round(time.perf_counter() - t0, 1), "data": str(data), "train_samples": int(len(train_idx)),
                "val_split": val_split if held_out else None,
                "val_fraction": val_fraction if held_out else None, "val_seed": val_seed if held_out else None,
-               "val_samples": int(len(val_idx)) if val_idx is not None else 0}
+               "val_samples": int(len(val_idx)) if val_idx is not None else 0,
+               "bf16": bf16, "bf16_fp32_layers": bf16_fp32_layers or []}
     outp = Path(out)
     save_checkpoint(outp / "model.pt", {"model": model.state_dict(), "model_config": cfg.to_dict(),
                                         "kind": "softmax_classifier", "arch": arch, "input": input_kind,

@@ -114,3 +114,129 @@ def bf16_supported_on(device) -> bool:
     if getattr(device, "type", str(device)) == "cuda":
         return os.environ.get("VFE_FORCE_FP32", "").strip() in ("", "0") and torch.cuda.is_bf16_supported()
     return bf16_supported()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Layers whose bf16 gradients this CPU computes wrongly
+#
+# On a 2-core AMD EPYC with avx512_bf16 (Zen 4 class; session 26), oneDNN's bf16 weight-gradient kernels
+# of Conv3d / ConvTranspose3d returned wrong values (relative error ~1, or inf / NaN) for layers whose
+# output is 1³ or 2³ voxels, while the same layers' forward and input gradients were right (relative
+# error ~0.003, bf16's usual). The bundled networks end their encoders at 2³, so every bf16 training step
+# there had a corrupt gradient in the last encoder layers and the decoder's first one, and the tests' tiny
+# trainings reached NaN. Native bf16 flags therefore do not make every bf16 kernel right: a training run
+# under bf16 checks each of its convolutions once, on the shape it really sees, against fp32, and runs
+# the few that fail in fp32 (they are the smallest layers: a negligible share of a step's FLOPs).
+# ---------------------------------------------------------------------------------------------------
+
+#: a layer's bf16 output / weight gradient / input gradient may differ from fp32 by this relative L2
+#: error at most (bf16 with fp32 accumulation: ~0.003; the broken kernels: ~1, inf or NaN)
+BF16_GRAD_RTOL = 0.05
+
+
+def _rel_err(a, b) -> float:
+    import torch
+
+    den = float(torch.linalg.vector_norm(b.float()))
+    num = float(torch.linalg.vector_norm(a.float() - b.float()))
+    return num / den if den > 0 else (0.0 if num == 0 else float("inf"))
+
+
+@functools.cache
+def _probe_bf16_grads(key: str, module_bytes: bytes, input_shape: tuple, channels_last: bool) -> float:
+    """The largest relative error of a bf16-autocast forward / weight gradient / input gradient against
+    fp32 for the pickled module ``module_bytes`` on a random input of ``input_shape`` (cached by ``key``:
+    the module's repr and class, the shape and layout). inf where anything is not finite."""
+    import io
+
+    import torch
+
+    with torch.random.fork_rng(devices=[]):  # the probe must not move the seeded RNG of a run
+        torch.manual_seed(0)
+        mod = torch.load(io.BytesIO(module_bytes), weights_only=False).float().train()
+        x = torch.randn(input_shape)
+        if channels_last and x.dim() == 5:
+            mod = mod.to(memory_format=torch.channels_last_3d)
+            x = x.contiguous(memory_format=torch.channels_last_3d)
+        results = []
+        for bf16 in (False, True):
+            xin = x.clone().requires_grad_(True)
+            mod.zero_grad(set_to_none=True)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                y = mod(xin)
+            y = y.float()
+            g = torch.randn(y.shape, generator=torch.Generator().manual_seed(1))
+            (y * g).sum().backward()
+            results.append([y.detach(), xin.grad] + [p.grad for p in mod.parameters() if p.grad is not None])
+    errs = []
+    for a, b in zip(results[1], results[0]):
+        if not bool(torch.isfinite(a).all()):
+            return float("inf")
+        errs.append(_rel_err(a, b))
+    return max(errs, default=0.0)
+
+
+def bf16_grad_error(module, input_shape: tuple, channels_last: bool = False) -> float:
+    """:func:`_probe_bf16_grads` for a live module (its weights are copied, not changed)."""
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(module, buf)
+    key = f"{type(module).__module__}.{type(module).__qualname__}:{module!r}"
+    return _probe_bf16_grads(key, buf.getvalue(), tuple(int(s) for s in input_shape), bool(channels_last))
+
+
+def _fp32_forward(forward, *args, **kwargs):
+    import torch
+
+    if not torch.is_autocast_enabled("cpu"):
+        return forward(*args, **kwargs)
+    with torch.autocast("cpu", enabled=False):
+        args = tuple(a.float() if isinstance(a, torch.Tensor) and a.is_floating_point() else a for a in args)
+        return forward(*args, **kwargs)
+
+
+def run_in_fp32(module) -> None:
+    """Make ``module`` compute in fp32 under CPU bf16 autocast (its input cast up, autocast off inside).
+    Only the instance's ``forward`` changes: its parameters and ``state_dict`` are untouched."""
+    if getattr(module, "_vfe_fp32", False):
+        return
+    module.forward = functools.partial(_fp32_forward, module.forward)
+    module._vfe_fp32 = True
+
+
+def guard_bf16_convs(model, forward, channels_last: bool = False, rtol: float = BF16_GRAD_RTOL) -> list[str]:
+    """Check every convolution of ``model`` under bf16 autocast on the input shape it sees in
+    ``forward()`` (a callable running one forward pass of ``model``; run here once without gradients,
+    in eval mode and with the RNG restored, so that it changes no state), and make those whose bf16
+    output or gradients differ from fp32 by more than ``rtol`` (or are not finite) run in fp32
+    (:func:`run_in_fp32`). Returns their names (empty on a CPU whose kernels are right)."""
+    import torch
+    from torch import nn
+
+    convs = {name: m for name, m in model.named_modules() if isinstance(m, nn.modules.conv._ConvNd)}
+    shapes: dict[str, tuple] = {}
+
+    def record(name):
+        def hook(mod, args):  # returns None: the inputs pass unchanged
+            shapes.setdefault(name, tuple(args[0].shape))
+        return hook
+
+    hooks = [m.register_forward_pre_hook(record(name)) for name, m in convs.items()]
+    modes = {m: m.training for m in model.modules()}
+    try:
+        model.eval()
+        with torch.random.fork_rng(devices=[]), torch.no_grad():
+            forward()
+    finally:
+        for h in hooks:
+            h.remove()
+        for m, mode in modes.items():
+            m.training = mode
+    bad = [name for name, m in convs.items() if name in shapes
+           and not bf16_grad_error(m, shapes[name], channels_last) <= rtol]
+    for name in bad:
+        run_in_fp32(convs[name])
+    return bad

@@ -66,7 +66,14 @@ from vfe.fileio import atomic_write_text
 from vfe.losses import LossConfig, gaussian_class_loglik, vfe_loss, voxel_iou
 from vfe.model import FACTORS, VFE, VFEConfig, count_parameters
 from vfe.protocol import centre_translation
-from vfe.runtime import bf16_supported, bf16_supported_on, resolve_bool, resolve_device
+from vfe.runtime import (
+    BF16_GRAD_RTOL,
+    bf16_supported,
+    bf16_supported_on,
+    guard_bf16_convs,
+    resolve_bool,
+    resolve_device,
+)
 from vfe.splits import VAL_FRACTION, VAL_SEED, split_names
 from vfe.splits import split_indices as split_samples
 from vfe.voxel import translation_label, translation_offset
@@ -774,8 +781,8 @@ class _Trainer:
         last = self.out_dir / "last.pt"
         return {"epoch": self.epoch, "step": self.step, "stopped": stopped, "metrics": self.last_metrics,
                 "checkpoint": str(last) if last.is_file() else None, "best_val_acc": self.best_acc,
-                "bf16": self.bf16, "channels_last": self.cl, "world_size": self.dd.world,
-                "wall_s": time.perf_counter() - self.t_start}
+                "bf16": self.bf16, "bf16_fp32_layers": getattr(self, "bf16_fp32_layers", []),
+                "channels_last": self.cl, "world_size": self.dd.world, "wall_s": time.perf_counter() - self.t_start}
 
     def _train_epoch(self) -> str | None:
         """The remaining batches of ``self.epoch``; returns why it stopped early (None: finished).
@@ -842,6 +849,8 @@ class _Trainer:
     def _step(self, x: torch.Tensor, target: torch.Tensor, labels: dict) -> list[float]:
         """One optimizer step; refuses (:class:`NonFiniteError`) to apply non-finite loss terms or
         gradients. Returns the step's term values (TERMS, then IoU)."""
+        if self.bf16 and x.device.type == "cpu" and not getattr(self, "_bf16_checked", False):
+            self._check_bf16_layers(x, target, labels)
         with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             terms = self.net(x, target, labels)
         values = [float(terms[k].detach()) for k in TERMS] + [float(terms["iou"])]
@@ -862,6 +871,18 @@ class _Trainer:
         self.acc += torch.tensor(values, dtype=torch.float64)
         self.acc_n += 1
         return values
+
+    def _check_bf16_layers(self, x: torch.Tensor, target: torch.Tensor, labels: dict) -> None:
+        """Once per run, before the first bf16 step on a CPU: every convolution's bf16 output and
+        gradients against fp32 on the shapes of this batch (:func:`vfe.runtime.guard_bf16_convs`); the
+        layers this CPU's bf16 kernels get wrong run in fp32 from then on (logged)."""
+        bad = guard_bf16_convs(self.model, lambda: self.net(x, target, labels), self.cl)
+        self._bf16_checked = True
+        self.bf16_fp32_layers = bad
+        if bad and self.dd.rank == 0:
+            print(f"vfe.train: this CPU's bf16 kernels get {len(bad)} layer(s) wrong (output or gradient off "
+                  f"fp32 by > {BF16_GRAD_RTOL:g}): {', '.join(bad)} run in fp32, the rest in bf16",
+                  file=sys.stderr)
 
     def _non_finite(self, step: int, terms: list[str], where: str, done: str) -> None:
         if self.saved_step is not None:
