@@ -40,7 +40,7 @@ import torch
 from vfe.checkpoint import load_model, save_checkpoint
 from vfe.losses import LossConfig
 from vfe.model import FACTORS, VFE, SubpixelConvTranspose3d, VFEConfig, count_parameters
-from vfe.runtime import bf16_supported
+from vfe.runtime import bf16_supported, guard_bf16_convs
 from vfe.train import _TrainModule
 
 
@@ -106,6 +106,8 @@ def train_step(cfg: VFEConfig, batch: int, bf16: bool, reference: bool = False,
     x = x.contiguous(memory_format=torch.channels_last_3d)
     target = torch.rand(batch, 1, g, g, g, generator=gen) < 0.1
     labels = {f: torch.randint(0, cfg.n_labels[f], (batch,), generator=gen) for f in FACTORS}
+    if bf16:  # as vfe.train does: the layers this CPU's bf16 kernels get wrong run in fp32
+        guard_bf16_convs(model, lambda: net(x, target, labels), channels_last=True)
 
     def step():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):

@@ -649,3 +649,38 @@ def test_resume_on_other_data_is_refused(data_path, tmp_path):
         train(_cfg(other, part, "train.epochs=2"), resume=True)
     s = train(_cfg(same, part, "train.epochs=2"), resume=True)
     assert s["step"] == 12
+
+
+def test_stretch_augmentation_stretches_view_and_shape_alike(data_path, tmp_path):
+    """train.augment_stretch: s° and s^f of a sample stretched by the same factors before the
+    translation, drawn from the batch's seeded generator (the same batch twice: the same grids)."""
+    import numpy as np
+
+    from vfe.dataset import VoxelDataset
+    from vfe.protocol import centre_translation
+    from vfe.train import to_batch
+    from vfe.voxel import stretch_factors, stretch_grids, translate
+
+    ds = VoxelDataset.load(data_path)
+    idx = np.arange(8)
+    x1, t1, l1 = to_batch(ds, idx, False, rng_key=[0, 1, 2], translate=True, stretch=1.3)
+    x2, t2, _ = to_batch(ds, idx, False, rng_key=[0, 1, 2], translate=True, stretch=1.3)
+    assert torch.equal(x1, x2) and torch.equal(t1, t2)
+    x0, t0, l0 = to_batch(ds, idx, False, rng_key=[0, 1, 2], translate=True)
+    assert torch.equal(l0["translation"], l1["translation"]) and not torch.equal(x0, x1)
+    # by hand: the same generator draws the translation, then the factors
+    rng = np.random.default_rng([0, 1, 2])
+    tl = rng.integers(0, ds.n_translations, len(idx))
+    c = np.full(len(idx), centre_translation(ds))
+    views, full = ds.single_views(idx, c), ds.full_shapes(idx, c)
+    f = stretch_factors(views, rng, 1.3)
+    k = ds.translation_max
+
+    def shift(grids):
+        return translate(grids, tl, k) if k else grids
+
+    assert (f != 1).any()
+    assert np.array_equal(x1[:, 0].numpy() > 0.5, shift(stretch_grids(views, f)))
+    assert np.array_equal(t1[:, 0].numpy(), shift(stretch_grids(full, f)))
+    s = train(_cfg(data_path, tmp_path / "run", "train.augment_stretch=1.2"))
+    assert s["step"] == 6

@@ -323,3 +323,51 @@ def test_single_view_densifies_sparse_views_only(renderer):
     assert (sparse.grid & ~near_dense).sum() < 0.1 * n_sparse
     with pytest.raises(ValueError, match="max_pixel_spacing"):
         single_view(depth, seg == body, small, pose, max_pixel_spacing=-1.0)
+
+
+def test_stretch_grids_identity_planes_and_closed_surfaces():
+    from vfe.voxel import DEFAULT_PAD, stretch_grids
+
+    rng = np.random.default_rng(0)
+    g = rng.random((3, 32, 32, 32)) < 0.05
+    assert np.array_equal(stretch_grids(g, np.ones((3, 3))), g)  # factors of 1 return the grid
+    plane = np.zeros((1, 32, 32, 32), bool)
+    plane[0, 10, 5:25, 5:25] = True  # perpendicular to x (the viewing direction), anchored at the pad
+    for s in (0.6, 0.8, 1.0, 1.25, 1.6):
+        out = stretch_grids(plane, np.array([[s, 1.0, 1.0]]))
+        xs = np.unique(np.argwhere(out[0])[:, 0])
+        # a 1-voxel surface stays whole and max(1, ~s) voxels thick, around where its centre maps to
+        assert out.sum() == 400 * len(xs) and len(xs) == (1 if s <= 1.25 else 2), s
+        assert math.floor(DEFAULT_PAD + s * (10.5 - DEFAULT_PAD)) in xs, s
+    # a surface along x shrunk or grown along x: one unbroken run about s times as long, no holes
+    wall = np.zeros((1, 32, 32, 32), bool)
+    wall[0, 3:23, 16, 8:24] = True
+    for s in (0.6, 0.75, 1.2):
+        out = stretch_grids(wall, np.array([[s, 1.0, 1.0]]))[0]
+        run = out[:, 16, 12]
+        idx = np.flatnonzero(run)
+        assert idx.max() - idx.min() + 1 == len(idx), s  # contiguous
+        assert abs(len(idx) - 20 * s) <= 1.0, s
+        assert out.sum() == len(idx) * 16  # and unchanged across y, z
+    with pytest.raises(ValueError, match="factors"):
+        stretch_grids(plane, np.ones((2, 3)))
+    with pytest.raises(ValueError, match=r"\[0.5, 2\]"):
+        stretch_grids(plane, np.array([[3.0, 1.0, 1.0]]))
+
+
+def test_stretch_factors_keep_the_largest_extent_and_are_seeded():
+    from vfe.voxel import stretch_factors, stretch_grids
+
+    v = np.zeros((4, 32, 32, 32), bool)
+    v[:, 3:29, 10:20, 12:18] = True  # x is the largest extent (26 voxels, G - 2 pad)
+    f = stretch_factors(v, np.random.default_rng(1), 1.2)
+    assert np.array_equal(f, stretch_factors(v, np.random.default_rng(1), 1.2))
+    assert f.shape == (4, 3) and (f >= 1 / 1.2**2 - 1e-9).all() and (f <= 1.2**2 + 1e-9).all()
+    out = stretch_grids(v, f)
+    for n in range(4):
+        occ = np.argwhere(out[n])
+        ext = occ.max(0) - occ.min(0) + 1
+        assert abs(ext.max() - 26) <= 1  # the frame's normalised extent stays
+    assert np.array_equal(stretch_factors(v, np.random.default_rng(1), 1.0), np.ones((4, 3)))
+    with pytest.raises(ValueError, match="max_stretch"):
+        stretch_factors(v, np.random.default_rng(1), 0.9)

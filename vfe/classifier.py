@@ -118,10 +118,11 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
                      lr: float = 1e-3, seed: int = 0, model_overrides: dict | None = None,
                      time_budget_s: float | None = None, progress: bool = True, arch: str = "vfe",
                      val_fraction: float | None = VAL_FRACTION, val_seed: int = VAL_SEED,
-                     val_split: str = "val") -> dict:
+                     val_split: str = "val", augment_stretch: float = 1.0) -> dict:
     """Train the baseline; writes ``out/model.pt`` and ``out/metrics.json``; returns the metrics.
     ``val_split``: "val" (vfe.splits' random draw) or "val_shift" (held-out shape clusters) is held
-    out and scored as ``val_accuracy``; training uses the train split without it."""
+    out and scored as ``val_accuracy``; training uses the train split without it. ``augment_stretch``
+    m > 1 stretches each training sample per axis (:meth:`VoxelDataset.stretched`; 1 = off)."""
     from tqdm import tqdm
 
     from vfe.runtime import bf16_supported, guard_bf16_convs
@@ -132,6 +133,8 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
         raise ValueError(f"val_split must be 'val' or 'val_shift', got {val_split!r}")
     if arch not in ARCHS:
         raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
+    if not 1.0 <= augment_stretch <= 1.4:
+        raise ValueError(f"augment_stretch must be in [1, 1.4] (1 = off), got {augment_stretch!r}")
     if arch != "vfe" and model_overrides:
         raise ValueError(f"model overrides (VFEConfig fields) apply to arch 'vfe' only, not {arch!r}")
     ds = VoxelDataset.load(data)
@@ -160,7 +163,12 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
             idx = np.sort(perm[s:s + batch_size])
             if len(idx) < 2:
                 continue
-            x = _inputs(ds, idx, input_kind)
+            if augment_stretch > 1.0:  # the stored translation labels, as _inputs
+                rng = np.random.default_rng([seed, epoch, s, 29])
+                v, f = ds.stretched(idx, rng, augment_stretch, shapes=input_kind == "full")
+                x = torch.from_numpy(v if input_kind == "single" else f).float()[:, None]
+            else:
+                x = _inputs(ds, idx, input_kind)
             y = torch.from_numpy(ds.label_class[idx].astype(np.int64))
             if bf16 and bf16_fp32_layers is None:  # once: the layers this CPU's bf16 kernels get wrong
                 bf16_fp32_layers = guard_bf16_convs(model, lambda x=x: model(x))
@@ -188,6 +196,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
         return float((clf.predict(grids) == ds.label_class[idx]).mean())
 
     metrics = {"input": input_kind, "arch": arch, "model_overrides": dict(model_overrides or {}),
+               "augment_stretch": augment_stretch,
                "val_accuracy": accuracy(val_idx),
                "test_accuracy": accuracy(test_idx), "epochs": len(history), "history": history,
                "seconds": round(time.perf_counter() - t0, 1), "data": str(data), "train_samples": int(len(train_idx)),
@@ -238,8 +247,13 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's, every core); give 1 when several runs share the "
                          "machine, whose threads would otherwise oversubscribe the cores")
+    ap.add_argument("--augment-stretch", type=float, default=1.0, metavar="M",
+                    help="stretch each training sample per axis by factors log-uniform in [1/M, M], the view's "
+                         "largest extent kept (vfe.voxel.stretch_factors); 1 = off (default)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
+    if not 1.0 <= args.augment_stretch <= 1.4:
+        ap.error(f"--augment-stretch must be in [1, 1.4] (1 = off), got {args.augment_stretch}")
     if args.threads is not None:
         if args.threads < 1:
             ap.error(f"--threads must be >= 1, got {args.threads}")
@@ -257,7 +271,8 @@ def main(argv=None) -> int:
             ap.error(f"--model: {err}")
     m = train_classifier(args.data, args.input, args.out, args.epochs, args.batch_size, args.lr, args.seed,
                          overrides, args.time_budget_s, progress=not args.no_progress, arch=args.arch,
-                         val_fraction=args.val_fraction, val_seed=args.val_seed, val_split=args.val_split)
+                         val_fraction=args.val_fraction, val_seed=args.val_seed, val_split=args.val_split,
+                         augment_stretch=args.augment_stretch)
     print(json.dumps({k: v for k, v in m.items() if k != "history"}, indent=2))
     return 0
 

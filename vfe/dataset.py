@@ -211,6 +211,24 @@ class VoxelDataset:
         idx = np.atleast_1d(np.asarray(idx))
         return self._translated(unpack_grids(self.full_shape[self.full_index[idx]], self.grid), idx, translation)
 
+    def stretched(self, idx, rng: np.random.Generator, max_stretch: float, translation=None,
+                  shapes: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Single views and (``shapes``) full shapes of samples ``idx``, each sample stretched by
+        per-axis factors from :func:`vfe.voxel.stretch_factors` (``max_stretch``, drawn from ``rng``;
+        s° and s^f by the same factors) before its translation (as :meth:`single_views`): training
+        augmentation for objects of other proportions. Returns (views, shapes or None)."""
+        from vfe.voxel import DEFAULT_PAD, stretch_factors, stretch_grids
+
+        idx = np.atleast_1d(np.asarray(idx))
+        pad = int(self.meta.get("pad", DEFAULT_PAD))
+        views = unpack_grids(self.single_view[idx], self.grid)
+        factors = stretch_factors(views, rng, max_stretch)
+        views = self._translated(stretch_grids(views, factors, pad), idx, translation)
+        if not shapes:
+            return views, None
+        full = stretch_grids(unpack_grids(self.full_shape[self.full_index[idx]], self.grid), factors, pad)
+        return views, self._translated(full, idx, translation)
+
     def _translated(self, grids, idx, translation):
         from vfe.voxel import translate
 

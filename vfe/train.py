@@ -98,6 +98,11 @@ TRAIN_KEYS: dict[str, Key] = {
                                "false: the label drawn when the dataset was built"),
     "augment_mirror": Key(0.0, float, "probability of mirroring a training sample left-right "
                           "(mirror_samples); 0 = off, as the paper", lo=0, hi=1),
+    "augment_stretch": Key(1.0, float, "m >= 1: stretch each training sample's s° and s^f per axis by "
+                           "factors log-uniform in [1/m, m], rescaled so that the view's largest extent "
+                           "stays (vfe.voxel.stretch_factors: objects of other proportions in the same "
+                           "grid frame; an axis moves by at most m² against another); 1 = off, as the paper",
+                           lo=1, hi=1.4),
     "class_balance": Key(0.0, float, "alpha of the epoch's class mix: class c fills a share ∝ n_c^(1-alpha) "
                          "of the epoch (n_c: its training samples), each class's samples tiled by repeated "
                          "permutations (epoch_order); 0 = every sample once (the plain permutation), 1 = equal "
@@ -338,13 +343,15 @@ def mirror_samples(views: np.ndarray, shapes: np.ndarray, labels: dict, flip: np
 
 
 def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: float = 0.0,
-             rng_key=None, translate: bool = False, translation=None, device=None):
+             rng_key=None, translate: bool = False, translation=None, device=None, stretch: float = 1.0):
     """Tensors of samples ``idx``.
 
     With ``translate``, each sample gets a fresh translation label l^t drawn uniformly from
     ``default_rng(rng_key)`` (seed, epoch, batch, rank: the same on --resume), and s° and s^f are
     shifted by its offset (the stored grids are untranslated); ``translation`` (n,) gives the labels
-    instead (validation: the centre). With ``mirror`` > 0 each sample is then mirrored
+    instead (validation: the centre). With ``stretch`` m > 1 each sample's s° and s^f are stretched
+    per axis (:meth:`VoxelDataset.stretched`, factors drawn from the same generator after the
+    translation) before their translation. With ``mirror`` > 0 each sample is then mirrored
     (:func:`mirror_samples`) with that probability, drawn from the same generator. ``device``: a
     CUDA device gets the tensors through pinned memory, asynchronously."""
     idx = np.sort(idx)  # contiguous reads; the set, not the order, matters within a batch
@@ -355,7 +362,10 @@ def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: flo
     if translation is not None:
         translation = np.broadcast_to(np.asarray(translation, dtype=np.int64), (len(idx),)).copy()
         labels["translation"] = translation
-    views, shapes = ds.single_views(idx, translation), ds.full_shapes(idx, translation)
+    if stretch > 1.0:
+        views, shapes = ds.stretched(idx, rng, stretch, translation)
+    else:
+        views, shapes = ds.single_views(idx, translation), ds.full_shapes(idx, translation)
     if mirror > 0:
         flip = rng.random(len(idx)) < mirror
         views, shapes, labels = mirror_samples(views, shapes, labels, flip, ds.views,
@@ -830,7 +840,8 @@ class _Trainer:
             lo = k * self.total_batch + self.dd.rank * self.per_rank
             return to_batch(self.ds, perm[lo:lo + self.per_rank], self.cl, float(self.tc.get("augment_mirror") or 0.0),
                             [self.seed, self.epoch, k, self.dd.rank, 17],
-                            translate=bool(self.tc.get("augment_translation")), device=self.dd.device)
+                            translate=bool(self.tc.get("augment_translation")), device=self.dd.device,
+                            stretch=float(self.tc.get("augment_stretch") or 1.0))
 
         if self.dd.device.type != "cuda":
             return build(b)

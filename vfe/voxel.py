@@ -392,6 +392,80 @@ def translate(grids: np.ndarray, labels, k: int) -> np.ndarray:
     return out
 
 
+def stretch_factors(views: np.ndarray, rng: np.random.Generator, max_stretch: float) -> np.ndarray:
+    """Per-axis scale factors (n, 3) for :func:`stretch_grids`: each axis of each sample drawn
+    log-uniformly in [1/m, m] (``m = max_stretch`` ≥ 1), then all three multiplied by one number so
+    that the single view's largest extent (its occupied bounding box, the extent that
+    :func:`frame_from_points` maps to G − 2·pad voxels) stays what it was. So a stretched sample is
+    what the grid frame would make of an object of other proportions: the frame normalises only the
+    largest visible extent, and instances of a class differ in the others (a deeper desk, a taller
+    night stand). The factors lie in [1/m², m²]. ``views`` (n, G, G, G) bool; an empty view keeps
+    factor 1."""
+    if not max_stretch >= 1.0:
+        raise ValueError(f"max_stretch must be >= 1 (1 = no stretch), got {max_stretch!r}")
+    views = np.asarray(views, dtype=bool)
+    n = len(views)
+    a = np.exp(rng.uniform(-np.log(max_stretch), np.log(max_stretch), (n, 3)))
+    ext = np.ones((n, 3))
+    for axis in range(3):
+        other = tuple(i for i in (1, 2, 3) if i != axis + 1)
+        occ = views.any(axis=other)  # (n, G): occupied slices along this axis
+        any_ = occ.any(1)
+        lo = np.argmax(occ, 1)
+        hi = occ.shape[1] - 1 - np.argmax(occ[:, ::-1], 1)
+        ext[:, axis] = np.where(any_, hi - lo + 1, 1)
+    f = ext.max(1) / (a * ext).max(1)
+    out = a * f[:, None]
+    out[~views.reshape(n, -1).any(1)] = 1.0
+    return out
+
+
+def stretch_grids(grids: np.ndarray, factors: np.ndarray, pad: int = DEFAULT_PAD) -> np.ndarray:
+    """Scale each grid (n, G, G, G) bool by its per-axis ``factors`` (n, 3) in [0.5, 2] about the grid
+    frame's anchor: x (the viewing direction) about the front face at ``pad`` voxels, y and z about
+    the grid centre (:func:`frame_from_points`); what is mapped outside the grid is dropped.
+
+    Separable, one axis after the other, with u -> a + s·(u − a) on voxel coordinates: an output
+    voxel is occupied when its centre's preimage lies in an occupied voxel (nearest-neighbour
+    sampling: no gaps where the grid grows) or an occupied voxel's centre lands in it (forward
+    splatting: no holes where it shrinks). A 1-voxel surface comes out max(1, ~s) voxels thick and
+    closed; factors of exactly 1 return the grid. Written here rather than with
+    ``scipy.ndimage.zoom`` / ``affine_transform``: interpolating a 1-voxel shell and thresholding it
+    either opens holes (shrinking) or thickens it (growing)."""
+    grids = np.asarray(grids, dtype=bool)
+    factors = np.asarray(factors, dtype=np.float64)
+    if grids.ndim != 4 or factors.shape != (len(grids), 3):
+        raise ValueError(f"stretch_grids needs grids (n, G, G, G) and factors (n, 3), got {grids.shape} and "
+                         f"{factors.shape}")
+    if not (np.isfinite(factors).all() and ((factors >= 0.5) & (factors <= 2.0)).all()):
+        raise ValueError("stretch factors must be finite and lie in [0.5, 2]")
+    g = grids.shape[1]
+    anchors = (float(pad), 0.5 * g, 0.5 * g)
+    j = np.arange(g)
+    out = grids.copy()
+    for n in range(len(grids)):
+        x = out[n]
+        for axis in range(3):
+            s = float(factors[n, axis])
+            if s == 1.0 or not x.any():
+                continue
+            a = anchors[axis]
+            shape = [1, 1, 1]
+            shape[axis] = g
+            inv = np.floor(a + (j + 0.5 - a) / s).astype(np.int64)  # the input voxel under each output centre
+            ok = (inv >= 0) & (inv < g)
+            y = np.take(x, np.clip(inv, 0, g - 1), axis=axis) & ok.reshape(shape)
+            fwd = np.floor(a + s * (j + 0.5 - a)).astype(np.int64)  # the output voxel of each input centre
+            for k in (-1, 1):  # the inputs that land in an output voxel are inv - 1 .. inv + 1 (s >= 0.5)
+                cols = np.clip(inv + k, 0, g - 1)
+                hit = (inv + k >= 0) & (inv + k < g) & (fwd[cols] == j)
+                if hit.any():
+                    y |= np.take(x, cols, axis=axis) & hit.reshape(shape)
+            x = y
+        out[n] = x
+    return out
+
+
 def add_voxel_noise(grid: np.ndarray, rng: np.random.Generator, drop: float = 0.15,
                     spawn: float = 0.05) -> np.ndarray:
     """The noisy copy of a single view: each occupied voxel is dropped with probability ``drop``
