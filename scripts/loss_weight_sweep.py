@@ -18,6 +18,7 @@ import torch
 from vfe.dataset import VoxelDataset
 from vfe.losses import LossConfig, gaussian_class_loglik
 from vfe.model import VFE
+from vfe.runtime import bf16_supported, guard_bf16_convs
 from vfe.train import _to_batch, _TrainModule, load_config, model_config_for, split_indices
 
 
@@ -42,9 +43,12 @@ def main():
     test = ds.indices("test")
     val = np.sort(np.random.default_rng(1).choice(test, 800, replace=False))
     perm = np.random.default_rng(args.seed).permutation(train_idx)
+    bf16 = bf16_supported()  # bf16 only where native, its wrong layers in fp32 (vfe.runtime), as vfe.train
     for i in range(args.steps):
         x, t, lab = _to_batch(ds, perm[i * 32:(i + 1) * 32], True)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        if bf16 and i == 0:
+            guard_bf16_convs(model, lambda x=x, t=t, lab=lab: net(x, t, lab), channels_last=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             terms = net(x, t, lab)
         opt.zero_grad()
         terms["loss"].backward()
@@ -54,7 +58,7 @@ def main():
     with torch.no_grad():
         for s in range(0, len(val), 200):
             x, _, lab = _to_batch(ds, val[s:s + 200], True)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 out = model(x, sample=False)
             pred = gaussian_class_loglik(out["mu"]["class"], model.prior_means("class").float()).argmax(1)
             correct += int((pred == lab["class"]).sum())

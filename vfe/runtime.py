@@ -235,8 +235,9 @@ def guard_bf16_convs(model, forward, channels_last: bool = False, rtol: float = 
             h.remove()
         for m, mode in modes.items():
             m.training = mode
+    # a layer made fp32 by an earlier check stays so (probing it again would measure its fp32 path)
     bad = [name for name, m in convs.items() if name in shapes
-           and not bf16_grad_error(m, shapes[name], channels_last) <= rtol]
+           and (getattr(m, "_vfe_fp32", False) or not bf16_grad_error(m, shapes[name], channels_last) <= rtol)]
     for name in bad:
         run_in_fp32(convs[name])
     return bad
