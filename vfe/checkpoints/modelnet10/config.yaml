@@ -54,6 +54,7 @@ model:
   bn_max_spatial: 8
   dropout: 0.2
   prior_hidden: 64
+  occlusion_elevation_deg: null
 loss:
   kl_weight: 1.0
   rc_weight: 0.002
@@ -68,28 +69,30 @@ loss:
   free_bits:
     instance: 4.0
 train:
-  epochs: 3
-  batch_size: 64
-  lr: 0.0003
+  epochs: 10
+  batch_size: 32
+  lr: 0.001
   lr_schedule: cosine
   lr_min: 1.0e-05
-  init_from: vfe/checkpoints/modelnet10/model.pt
+  init_from: null
   betas:
   - 0.9
   - 0.999
   weight_decay: 0.0
   augment_translation: true
   augment_mirror: 0.0
+  augment_stretch: 1.15
+  class_balance: 0.0
   seed: 0
   time_budget_s: null
   max_steps: null
   device: cpu
-  bf16: false
+  bf16: auto
   channels_last: auto
-  num_threads: 1
+  num_threads: null
   log_every: 20
   progress: false
-  out_dir: runs/vae/wr_rc002
+  out_dir: runs/vae/s26_st115
 data:
   path: data/modelnet10_12v.npz
   val: val
