@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,7 @@ import numpy as np
 from vfe.classifier import load_classifier
 from vfe.dataset import VoxelDataset
 from vfe.evaluate import paired_hits
-from vfe.fileio import write_json
+from vfe.fileio import report_json
 from vfe.protocol import centre_translation, test_samples
 
 
@@ -59,10 +58,7 @@ def main(argv=None) -> int:
     res = {"split": args.split, "samples": int(len(idx)), "objects": int(len(np.unique(ds.model_index[idx]))),
            "a": str(args.a), "b": str(args.b), "accuracy_a": float(hits["a"].mean()),
            "accuracy_b": float(hits["b"].mean()), **paired_hits(hits["a"], hits["b"], ds.model_index[idx])}
-    if args.out:
-        write_json(args.out, res)
-    json.dump(res, sys.stdout, indent=2)
-    print()
+    report_json(res, args.out)
     return 0
 
 

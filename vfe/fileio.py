@@ -41,6 +41,16 @@ def write_json(path: str | os.PathLike, obj, indent: int = 2) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=indent) + "\n")
 
 
+def report_json(obj, out: str | os.PathLike | None = None, indent: int = 2) -> None:
+    """An analysis script's result: printed as JSON, and written atomically to ``out`` when given."""
+    import json
+    import sys
+
+    if out:
+        write_json(out, obj, indent)
+    sys.stdout.write(json.dumps(obj, indent=indent) + "\n")
+
+
 def read_json_artifact(path: str | os.PathLike, fmt: str, what: str, writer: str) -> dict:
     """The JSON object of a small fitted artefact (a landmark verifier, a frontier value), checked to be
     of format ``fmt``; a :class:`vfe.config.ConfigError` naming the file, ``what`` it should be and the
