@@ -142,11 +142,10 @@ def _rel_err(a, b) -> float:
     return num / den if den > 0 else (0.0 if num == 0 else float("inf"))
 
 
-@functools.cache
-def _probe_bf16_grads(key: str, module_bytes: bytes, input_shape: tuple, channels_last: bool) -> float:
+def _probe_bf16_grads(module_bytes: bytes, input_shape: tuple, channels_last: bool) -> float:
     """The largest relative error of a bf16-autocast forward / weight gradient / input gradient against
-    fp32 for the pickled module ``module_bytes`` on a random input of ``input_shape`` (cached by ``key``:
-    the module's repr and class, the shape and layout). inf where anything is not finite."""
+    fp32 for the pickled module ``module_bytes`` on a random input of ``input_shape``; inf where anything
+    is not finite."""
     import io
 
     import torch
@@ -176,16 +175,23 @@ def _probe_bf16_grads(key: str, module_bytes: bytes, input_shape: tuple, channel
     return max(errs, default=0.0)
 
 
+_BF16_PROBES: dict[tuple, float] = {}  # (class, repr, input shape, layout) -> error: kernels, not weights, decide
+
+
 def bf16_grad_error(module, input_shape: tuple, channels_last: bool = False) -> float:
-    """:func:`_probe_bf16_grads` for a live module (its weights are copied, not changed)."""
+    """:func:`_probe_bf16_grads` for a live module (its weights are copied, not changed), once per
+    process for each layer type, configuration, input shape and layout."""
     import io
 
     import torch
 
-    buf = io.BytesIO()
-    torch.save(module, buf)
-    key = f"{type(module).__module__}.{type(module).__qualname__}:{module!r}"
-    return _probe_bf16_grads(key, buf.getvalue(), tuple(int(s) for s in input_shape), bool(channels_last))
+    shape = tuple(int(s) for s in input_shape)
+    key = (f"{type(module).__module__}.{type(module).__qualname__}", repr(module), shape, bool(channels_last))
+    if key not in _BF16_PROBES:
+        buf = io.BytesIO()
+        torch.save(module, buf)
+        _BF16_PROBES[key] = _probe_bf16_grads(buf.getvalue(), shape, bool(channels_last))
+    return _BF16_PROBES[key]
 
 
 def _fp32_forward(forward, *args, **kwargs):
