@@ -421,3 +421,33 @@ def test_class_variance_probe_fits_and_scores_diagonal_priors():
         cvp.fit_variances(mu[y == 0], y[y == 0], means, "per_class")
     with pytest.raises(ValueError, match="must agree"):
         cvp.diag_gaussian_loglik(mu, means, var[:, :1])
+
+
+def test_classifier_ema_is_a_shadow_copy_of_the_same_training(tmp_path):
+    """--ema: the trained weights are those of a run without it (one run gives the paired comparison);
+    the average is updated every step (a decay near 0 gives the last weights) and saved, loadable."""
+    import torch
+
+    from vfe.checkpoint import load_checkpoint
+    from vfe.classifier import load_classifier, train_classifier
+
+    data = tmp_path / "syn.npz"
+    ds = make_synthetic_dataset(n_classes=3, models_per_class=2, test_per_class=1, views=2)
+    ds.save(data)
+    kw = dict(epochs=2, batch_size=4, progress=False, arch="voxnet", val_fraction=None)
+    plain = train_classifier(str(data), "full", str(tmp_path / "plain"), **kw)
+    m = train_classifier(str(data), "full", str(tmp_path / "ema"), ema=0.9, **kw)
+    assert plain["ema"] is None and not (tmp_path / "plain" / "model_ema.pt").exists()
+    a, b = (load_checkpoint(tmp_path / d / "model.pt")["model"] for d in ("plain", "ema"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert m["test_accuracy"] == plain["test_accuracy"]
+    steps = sum(len(range(0, len(ds.indices("train")[~ds.noisy[ds.indices("train")]]), 4)) for _ in range(2))
+    assert m["ema"]["decay"] == 0.9 and m["ema"]["steps"] == steps and 0.0 <= m["ema"]["test_accuracy"] <= 1.0
+    e = load_checkpoint(tmp_path / "ema" / "model_ema.pt")["model"]
+    assert any(not torch.equal(b[k], e[k]) for k in b if b[k].is_floating_point())
+    load_classifier(tmp_path / "ema" / "model_ema.pt")
+    train_classifier(str(data), "full", str(tmp_path / "last"), ema=1e-9, **kw)
+    last, e = (load_checkpoint(tmp_path / "last" / n)["model"] for n in ("model.pt", "model_ema.pt"))
+    assert all(torch.allclose(last[k].float(), e[k].float(), atol=1e-6) for k in last if k.endswith("weight"))
+    with pytest.raises(ValueError, match="ema must be a decay"):
+        train_classifier(str(data), "full", str(tmp_path / "x"), ema=1.0, **kw)

@@ -118,11 +118,15 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
                      lr: float = 1e-3, seed: int = 0, model_overrides: dict | None = None,
                      time_budget_s: float | None = None, progress: bool = True, arch: str = "vfe",
                      val_fraction: float | None = VAL_FRACTION, val_seed: int = VAL_SEED,
-                     val_split: str = "val", augment_stretch: float = 1.0) -> dict:
+                     val_split: str = "val", augment_stretch: float = 1.0, ema: float = 0.0) -> dict:
     """Train the baseline; writes ``out/model.pt`` and ``out/metrics.json``; returns the metrics.
     ``val_split``: "val" (vfe.splits' random draw) or "val_shift" (held-out shape clusters) is held
     out and scored as ``val_accuracy``; training uses the train split without it. ``augment_stretch``
-    m > 1 stretches each training sample per axis (:meth:`VoxelDataset.stretched`; 1 = off)."""
+    m > 1 stretches each training sample per axis (:meth:`VoxelDataset.stretched`; 1 = off). ``ema`` d in
+    (0, 1) also keeps an exponential moving average of the weights and BatchNorm statistics (decay d per
+    step, :class:`torch.optim.swa_utils.AveragedModel`), written to ``out/model_ema.pt`` and scored under
+    ``metrics["ema"]``; it is a shadow copy, so the trained weights (``model.pt``, ``val_accuracy``) are
+    the same as without it, and one run gives the paired comparison of the two."""
     from tqdm import tqdm
 
     from vfe.runtime import bf16_supported, guard_bf16_convs
@@ -135,6 +139,8 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
         raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
     if not 1.0 <= augment_stretch <= 1.4:
         raise ValueError(f"augment_stretch must be in [1, 1.4] (1 = off), got {augment_stretch!r}")
+    if not 0.0 <= ema < 1.0:
+        raise ValueError(f"ema must be a decay in [0, 1) (0 = off), got {ema!r}")
     if arch != "vfe" and model_overrides:
         raise ValueError(f"model overrides (VFEConfig fields) apply to arch 'vfe' only, not {arch!r}")
     ds = VoxelDataset.load(data)
@@ -142,6 +148,9 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     cfg = VFEConfig.from_dict({**(model_overrides or {}), "grid": ds.grid, "n_classes": len(ds.classes)})
     model = build_classifier(arch, cfg)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    # made before the first step, so that it copies the plain model (the bf16 check below may wrap layers)
+    averaged = (torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(ema),
+                                                    use_buffers=True) if ema > 0 else None)
     bf16 = bf16_supported()
     bf16_fp32_layers = None
     # train on the train split without the validation models (vfe.splits); val_fraction None: on all of it
@@ -181,16 +190,17 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if averaged is not None:
+                averaged.update_parameters(model)
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.3f}")
         history.append({"epoch": epoch, "loss": float(np.mean(losses))})
         if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
             break
-    clf = LoadedClassifier(model, input_kind, ds.classes)
-
-    def accuracy(idx):
+    def accuracy(idx, net=model):
         if idx is None or not len(idx):
             return None
+        clf = LoadedClassifier(net, input_kind, ds.classes)
         centre = np.full(len(idx), centre_translation(ds))
         grids = ds.single_views(idx, centre) if input_kind == "single" else ds.full_shapes(idx, centre)
         return float((clf.predict(grids) == ds.label_class[idx]).mean())
@@ -203,11 +213,16 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
                "val_split": val_split if held_out else None,
                "val_fraction": val_fraction if held_out else None, "val_seed": val_seed if held_out else None,
                "val_samples": int(len(val_idx)) if val_idx is not None else 0,
-               "bf16": bf16, "bf16_fp32_layers": bf16_fp32_layers or []}
+               "bf16": bf16, "bf16_fp32_layers": bf16_fp32_layers or [],
+               "ema": None if averaged is None else {
+                   "decay": ema, "steps": int(averaged.n_averaged), "val_accuracy": accuracy(val_idx, averaged.module),
+                   "test_accuracy": accuracy(test_idx, averaged.module)}}
     outp = Path(out)
-    save_checkpoint(outp / "model.pt", {"model": model.state_dict(), "model_config": cfg.to_dict(),
-                                        "kind": "softmax_classifier", "arch": arch, "input": input_kind,
-                                        "meta": {"classes": ds.classes, "grid": ds.grid}, "metrics": metrics})
+    for name, net in (("model.pt", model), ("model_ema.pt", None if averaged is None else averaged.module)):
+        if net is not None:
+            save_checkpoint(outp / name, {"model": net.state_dict(), "model_config": cfg.to_dict(),
+                                          "kind": "softmax_classifier", "arch": arch, "input": input_kind,
+                                          "meta": {"classes": ds.classes, "grid": ds.grid}, "metrics": metrics})
     write_json(outp / "metrics.json", metrics)
     return metrics
 
@@ -250,8 +265,13 @@ def main(argv=None) -> int:
     ap.add_argument("--augment-stretch", type=float, default=1.0, metavar="M",
                     help="stretch each training sample per axis by factors log-uniform in [1/M, M], the view's "
                          "largest extent kept (vfe.voxel.stretch_factors); 1 = off (default)")
+    ap.add_argument("--ema", type=float, default=0.0, metavar="D",
+                    help="also keep an exponential moving average of the weights (decay D per step, e.g. 0.999), "
+                         "saved as model_ema.pt and scored as metrics['ema']; 0 = off (default)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
+    if not 0.0 <= args.ema < 1.0:
+        ap.error(f"--ema must be a decay in [0, 1) (0 = off), got {args.ema}")
     if not 1.0 <= args.augment_stretch <= 1.4:
         ap.error(f"--augment-stretch must be in [1, 1.4] (1 = off), got {args.augment_stretch}")
     if args.threads is not None:
@@ -272,7 +292,7 @@ def main(argv=None) -> int:
     m = train_classifier(args.data, args.input, args.out, args.epochs, args.batch_size, args.lr, args.seed,
                          overrides, args.time_budget_s, progress=not args.no_progress, arch=args.arch,
                          val_fraction=args.val_fraction, val_seed=args.val_seed, val_split=args.val_split,
-                         augment_stretch=args.augment_stretch)
+                         augment_stretch=args.augment_stretch, ema=args.ema)
     print(json.dumps({k: v for k, v in m.items() if k != "history"}, indent=2))
     return 0
 
