@@ -21,14 +21,18 @@ from vfe.dataset import VoxelDataset
 from vfe.evaluate import paired_hits
 from vfe.fileio import report_json
 from vfe.protocol import centre_translation, test_samples
+from vfe.splits import VAL_FRACTION, VAL_SEED
 
 
-def held_out_split(model_path: Path) -> str | None:
-    """The split the classifier held out, from the metrics.json beside it (None where absent)."""
+def held_out(model_path: Path) -> dict | None:
+    """What the classifier held out, from the metrics.json beside it: {"split", "fraction", "seed"}
+    ("split" None: it trained on the whole train split); None where there is no metrics.json."""
     metrics = model_path.parent / "metrics.json"
     if not metrics.is_file():
         return None
-    return json.loads(metrics.read_text()).get("val_split")
+    m = json.loads(metrics.read_text())
+    return {"split": m.get("val_split"), "fraction": m.get("val_fraction", VAL_FRACTION),
+            "seed": m.get("val_seed", VAL_SEED)}
 
 
 def main(argv=None) -> int:
@@ -39,15 +43,26 @@ def main(argv=None) -> int:
     ap.add_argument("--b", required=True, type=Path, help="model.pt of the baseline")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
+    draws = set()
     for name in ("a", "b"):
         path = getattr(args, name)
         if not path.is_file():
             ap.error(f"--{name}: {path} is not a file (a vfe.classifier model.pt)")
-        held = held_out_split(path)
-        if args.split != "test" and held is not None and held != args.split:
-            ap.error(f"--{name}: {path} held out {held!r}, not --split {args.split!r}: it trained on those models")
+        held = held_out(path)
+        if args.split == "test" or held is None:
+            continue
+        if held["split"] is None:
+            ap.error(f"--{name}: {path} held nothing out (it trained on the whole train split, --split "
+                     f"{args.split!r} included)")
+        if held["split"] != args.split:
+            ap.error(f"--{name}: {path} held out {held['split']!r}, not --split {args.split!r}: it trained on "
+                     f"those models")
+        draws.add((held["fraction"], held["seed"]))
+    if len(draws) > 1:
+        ap.error(f"--a and --b held out different draws of {args.split!r} (val fraction, seed): {sorted(draws)}")
+    fraction, seed = draws.pop() if draws else (VAL_FRACTION, VAL_SEED)
     ds = VoxelDataset.load(args.data)
-    idx = test_samples(ds, args.split)
+    idx = test_samples(ds, args.split, val_fraction=fraction, val_seed=seed)  # the draw they held out
     grids = ds.single_views(idx, np.full(len(idx), centre_translation(ds)))
     hits = {}
     for name in ("a", "b"):

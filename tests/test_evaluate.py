@@ -446,6 +446,10 @@ def test_classifier_ema_is_a_shadow_copy_of_the_same_training(tmp_path):
     e = load_checkpoint(tmp_path / "ema" / "model_ema.pt")["model"]
     assert any(not torch.equal(b[k], e[k]) for k in b if b[k].is_floating_point())
     load_classifier(tmp_path / "ema" / "model_ema.pt")
+    em = load_checkpoint(tmp_path / "ema" / "model_ema.pt")["metrics"]
+    assert em["weights"] == "ema" and em["test_accuracy"] == m["ema"]["test_accuracy"]
+    train_classifier(str(data), "full", str(tmp_path / "ema"), **kw)  # the same folder without --ema
+    assert not (tmp_path / "ema" / "model_ema.pt").exists()
     train_classifier(str(data), "full", str(tmp_path / "last"), ema=1e-9, **kw)
     last, e = (load_checkpoint(tmp_path / "last" / n)["model"] for n in ("model.pt", "model_ema.pt"))
     assert all(torch.allclose(last[k].float(), e[k].float(), atol=1e-6) for k in last if k.endswith("weight"))

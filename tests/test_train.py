@@ -684,3 +684,18 @@ def test_stretch_augmentation_stretches_view_and_shape_alike(data_path, tmp_path
     assert np.array_equal(t1[:, 0].numpy(), shift(stretch_grids(full, f)))
     s = train(_cfg(data_path, tmp_path / "run", "train.augment_stretch=1.2"))
     assert s["step"] == 6
+
+
+def test_stretch_reads_the_files_pad_and_refuses_other_frames(data_path):
+    """VoxelDataset.stretched anchors at the pad the file was built with (its build_config) and refuses a
+    frame whose largest extent does not fill the grid (canonical, footprint)."""
+    import numpy as np
+
+    from vfe.dataset import VoxelDataset
+
+    ds = VoxelDataset.load(data_path)
+    ds.meta["build_config"] = {**(ds.meta.get("build_config") or {}), "pad": 5}
+    assert ds.pad == 5
+    ds.meta["frame_scale"] = "footprint:1.414"
+    with pytest.raises(ValueError, match="'extent' frame.*footprint:1.414"):
+        ds.stretched(np.arange(2), np.random.default_rng(0), 1.2)

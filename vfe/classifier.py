@@ -218,11 +218,14 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
                    "decay": ema, "steps": int(averaged.n_averaged), "val_accuracy": accuracy(val_idx, averaged.module),
                    "test_accuracy": accuracy(test_idx, averaged.module)}}
     outp = Path(out)
-    for name, net in (("model.pt", model), ("model_ema.pt", None if averaged is None else averaged.module)):
-        if net is not None:
-            save_checkpoint(outp / name, {"model": net.state_dict(), "model_config": cfg.to_dict(),
-                                          "kind": "softmax_classifier", "arch": arch, "input": input_kind,
-                                          "meta": {"classes": ds.classes, "grid": ds.grid}, "metrics": metrics})
+    head = {"model_config": cfg.to_dict(), "kind": "softmax_classifier", "arch": arch, "input": input_kind,
+            "meta": {"classes": ds.classes, "grid": ds.grid}}
+    save_checkpoint(outp / "model.pt", {**head, "model": model.state_dict(), "metrics": metrics})
+    if averaged is not None:  # its own scores at the top level of its metrics
+        save_checkpoint(outp / "model_ema.pt", {**head, "model": averaged.module.state_dict(),
+                                                "metrics": {**metrics, **metrics["ema"], "weights": "ema"}})
+    else:  # an average from an earlier run in this folder would not belong to this metrics.json
+        (outp / "model_ema.pt").unlink(missing_ok=True)
     write_json(outp / "metrics.json", metrics)
     return metrics
 

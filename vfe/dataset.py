@@ -183,6 +183,14 @@ class VoxelDataset:
         return str(self.meta.get("frame_scale") or "extent")
 
     @property
+    def pad(self) -> int:
+        """The grid frame's margin in voxels the file was built with (its ``build_config``; files without
+        one: :data:`vfe.voxel.DEFAULT_PAD`)."""
+        from vfe.voxel import DEFAULT_PAD
+
+        return int((self.meta.get("build_config") or {}).get("pad", self.meta.get("pad", DEFAULT_PAD)))
+
+    @property
     def translation_max(self) -> int:
         return int(self.meta.get("translation_max", 0))
 
@@ -216,11 +224,16 @@ class VoxelDataset:
         """Single views and (``shapes``) full shapes of samples ``idx``, each sample stretched by
         per-axis factors from :func:`vfe.voxel.stretch_factors` (``max_stretch``, drawn from ``rng``;
         s° and s^f by the same factors) before its translation (as :meth:`single_views`): training
-        augmentation for objects of other proportions. Returns (views, shapes or None)."""
-        from vfe.voxel import DEFAULT_PAD, stretch_factors, stretch_grids
+        augmentation for objects of other proportions. Returns (views, shapes or None). Only for
+        files in the ``extent`` frame, the one whose largest extent the stretch keeps and whose front
+        face (x = pad) it anchors to."""
+        from vfe.voxel import stretch_factors, stretch_grids
 
+        if self.frame_scale != "extent":
+            raise ValueError(f"stretched samples need a dataset in the 'extent' frame (the view's largest extent "
+                             f"fills the grid); this one was built with frame_scale {self.frame_scale!r}")
         idx = np.atleast_1d(np.asarray(idx))
-        pad = int(self.meta.get("pad", DEFAULT_PAD))
+        pad = self.pad
         views = unpack_grids(self.single_view[idx], self.grid)
         factors = stretch_factors(views, rng, max_stretch)
         views = self._translated(stretch_grids(views, factors, pad), idx, translation)

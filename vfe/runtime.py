@@ -123,10 +123,11 @@ def bf16_supported_on(device) -> bool:
 # of Conv3d / ConvTranspose3d returned wrong values (relative error ~1, or inf / NaN) for layers whose
 # output is 1³ or 2³ voxels, while the same layers' forward and input gradients were right (relative
 # error ~0.003, bf16's usual). The bundled networks end their encoders at 2³, so every bf16 training step
-# there had a corrupt gradient in the last encoder layers and the decoder's first one, and the tests' tiny
-# trainings reached NaN. Native bf16 flags therefore do not make every bf16 kernel right: a training run
-# under bf16 checks each of its convolutions once, on the shape it really sees, against fp32, and runs
-# the few that fail in fp32 (they are the smallest layers: a negligible share of a step's FLOPs).
+# there had a corrupt gradient in the layers at those sizes (in the bundled configuration one, the last
+# encoder convolution `encoder.convs.23`), and the tests' tiny trainings reached NaN. Native bf16 flags
+# therefore do not make every bf16 kernel right: a training run under bf16 checks each of its convolutions
+# once, on the shape it really sees, against fp32, and runs the few that fail in fp32 (they are the
+# smallest layers: a negligible share of a step's FLOPs).
 # ---------------------------------------------------------------------------------------------------
 
 #: a layer's bf16 output / weight gradient / input gradient may differ from fp32 by this relative L2
@@ -197,7 +198,11 @@ def bf16_grad_error(module, input_shape: tuple, channels_last: bool = False) -> 
 def _fp32_forward(forward, *args, **kwargs):
     import torch
 
-    if not torch.is_autocast_enabled("cpu"):
+    try:
+        on = torch.is_autocast_enabled("cpu")
+    except TypeError:  # torch < 2.4 takes no device argument
+        on = torch.is_autocast_cpu_enabled()
+    if not on:
         return forward(*args, **kwargs)
     with torch.autocast("cpu", enabled=False):
         args = tuple(a.float() if isinstance(a, torch.Tensor) and a.is_floating_point() else a for a in args)
