@@ -699,3 +699,27 @@ def test_stretch_reads_the_files_pad_and_refuses_other_frames(data_path):
     ds.meta["frame_scale"] = "footprint:1.414"
     with pytest.raises(ValueError, match="'extent' frame.*footprint:1.414"):
         ds.stretched(np.arange(2), np.random.default_rng(0), 1.2)
+
+
+def test_weight_average_is_saved_validated_and_resumes_exactly(data_path, tmp_path):
+    """train.ema: the trained weights ('train_model') are those of a run without it; 'model' (what
+    evaluation, bundling and init_from read) is their average, validated; a resumed run continues both
+    exactly; a resume with another decay is refused."""
+    extra = ("train.epochs=2", "train.ema=0.5")
+    full, part, plain = tmp_path / "full", tmp_path / "part", tmp_path / "plain"
+    train(_cfg(data_path, plain, "train.epochs=2"))
+    train(_cfg(data_path, full, *extra))
+    st, ref = load_checkpoint(full / "last.pt"), load_checkpoint(plain / "last.pt")["model"]
+    assert st["ema_steps"] == st["step"] == 12
+    assert all(torch.allclose(st["train_model"][k].float(), ref[k].float(), atol=1e-5) for k in ref)
+    assert any(not torch.allclose(st["model"][k].float(), ref[k].float(), atol=1e-4)
+               for k in ref if ref[k].is_floating_point())
+    vae, _ = load_model(full / "last.pt")  # the average loads as the model
+    assert torch.equal(vae.state_dict()["encoder.convs.0.weight"], st["model"]["encoder.convs.0.weight"])
+    train(_cfg(data_path, part, *extra, "train.max_steps=4"))
+    with pytest.raises(CheckpointError, match="train.ema: 0.5 there, 0.0 here"):
+        train(_cfg(data_path, part, "train.epochs=2"), resume=True)
+    train(_cfg(data_path, part, *extra), resume=True)
+    _assert_same_run(full, part)
+    a, b = load_checkpoint(full / "last.pt")["train_model"], load_checkpoint(part / "last.pt")["train_model"]
+    assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-5) for k in a)

@@ -19,7 +19,10 @@ What one run writes to ``train.out_dir``: ``config.yaml`` (the resolved config),
 epoch and when stopping; atomic), ``best.pt`` (best validation MLE accuracy), ``metrics.csv`` (every
 loss term every ``log_every`` steps, validation rows every epoch) and ``tb/`` (TensorBoard). A folder
 that already holds a run is refused unless the call continues it (``--resume``) or replaces it
-(``--overwrite``: the old run's files are removed first), so two runs' files never mix.
+(``--overwrite``: the old run's files are removed first), so two runs' files never mix. With
+``train.ema`` > 0 a checkpoint's ``model`` is the moving average of the weights (validated, bundled,
+read by ``vfe.evaluate`` and ``train.init_from``) and ``train_model`` the trained weights ``--resume``
+continues from.
 
 Non-finite values: a step whose loss terms or gradients are NaN or inf stops the run with
 :class:`NonFiniteError` (naming the step and the terms) before the optimizer applies it, and a
@@ -107,6 +110,10 @@ TRAIN_KEYS: dict[str, Key] = {
                          "of the epoch (n_c: its training samples), each class's samples tiled by repeated "
                          "permutations (epoch_order); 0 = every sample once (the plain permutation), 1 = equal "
                          "classes, as the nearly balanced ModelNet10 test split", lo=0, hi=1),
+    "ema": Key(0.0, float, "decay d in [0, 1) of an exponential moving average of the weights and BatchNorm "
+               "statistics, updated every step (torch.optim.swa_utils.AveragedModel): validation, best.pt and "
+               "the checkpoints' 'model' are the average, the trained weights are kept as 'train_model' "
+               "for --resume; 0 = off (the trained weights, as the paper)", lo=0, hi=1, hi_open=True),
     "seed": Key(0, int, "seeds the weights, the noise and the epoch permutations", lo=0),
     "time_budget_s": Key(None, float, "wall clock of this process; stop after the step that exceeds it, "
                          "saving a checkpoint (continue with --resume)", lo=0),
@@ -668,6 +675,11 @@ class _Trainer:
         opt_cls = torch.optim.AdamW if wd > 0 else torch.optim.Adam  # equal at wd = 0
         self.opt = opt_cls(self.model.parameters(), lr=float(self.tc["lr"]), betas=tuple(self.tc["betas"]),
                            weight_decay=wd)
+        # the average of the weights (train.ema): made from the plain model, before any bf16 check wraps layers
+        decay = float(self.tc.get("ema") or 0.0)
+        self.ema = (torch.optim.swa_utils.AveragedModel(
+            self.model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay), use_buffers=True)
+            if decay > 0 else None)
 
     def _check_resumed_split(self, path, old: dict) -> None:
         """Refuse to resume with another validation split (``data.val``, ``val_fraction``, ``val_seed``)
@@ -690,7 +702,8 @@ class _Trainer:
         if not old:
             return
         pairs = [("train.seed", int(old.get("seed", 0)), self.seed),
-                 ("train.class_balance", float(old.get("class_balance", 0.0)), float(self.tc["class_balance"]))]
+                 ("train.class_balance", float(old.get("class_balance", 0.0)), float(self.tc["class_balance"])),
+                 ("train.ema", float(old.get("ema") or 0.0), float(self.tc.get("ema") or 0.0))]
         diff = [f"{n}: {a!r} there, {b!r} here" for n, a, b in pairs if a != b]
         if diff:
             raise CheckpointError(f"checkpoint {path} was trained with another sample order ({'; '.join(diff)}); "
@@ -708,7 +721,15 @@ class _Trainer:
                                       f"not {self.cfg['loss']}")
             self._check_resumed_split(path, (state.get("config") or {}).get("data") or {})
             self._check_resumed_order(path, (state.get("config") or {}).get("train") or {})
-            self.model.load_state_dict(state["model"])
+            if self.ema is not None:  # 'model' is the average, 'train_model' the trained weights
+                if "train_model" not in state:
+                    raise CheckpointError(f"checkpoint {path} has no trained weights ('train_model') beside its "
+                                          f"average; cannot resume")
+                self.model.load_state_dict(state["train_model"])
+                self.ema.module.load_state_dict(state["model"])
+                self.ema.n_averaged.fill_(int(state.get("ema_steps", self.step)))
+            else:
+                self.model.load_state_dict(state["model"])
             if "optimizer" not in state:
                 raise CheckpointError(f"checkpoint {path} has no optimizer state; cannot resume")
             self.opt.load_state_dict(state["optimizer"])
@@ -878,6 +899,8 @@ class _Trainer:
         for group in self.opt.param_groups:
             group["lr"] = self.lr_at(self.step)
         self.opt.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.model)
         self.step += 1
         self.acc += torch.tensor(values, dtype=torch.float64)
         self.acc_n += 1
@@ -922,8 +945,8 @@ class _Trainer:
         """Validate, count the epoch done, checkpoint (``best.pt`` too when the accuracy improved)."""
         v = {}
         if len(self.val_idx):
-            v = validate(self.model, self.ds, self.val_idx, int(self.dc["val_batch_size"]), self.bf16,
-                         self.cl, self.dd)
+            v = validate(self.model if self.ema is None else self.ema.module, self.ds, self.val_idx,
+                         int(self.dc["val_batch_size"]), self.bf16, self.cl, self.dd)
         self.epoch += 1
         self.batch_done = 0
         if v:
@@ -944,7 +967,11 @@ class _Trainer:
         is not finite (the files keep the last finite state)."""
         rngs = self.dd.gather_rng()
         weights = self.model.state_dict()  # save_checkpoint stores CPU tensors (loads on any device)
-        bad = nonfinite_tensors(weights)
+        extra = {}
+        if self.ema is not None:  # what evaluation, bundling and init_from read is the average
+            extra = {"train_model": weights, "ema_steps": int(self.ema.n_averaged)}
+            weights = self.ema.module.state_dict()
+        bad = nonfinite_tensors(weights) + nonfinite_tensors(extra.get("train_model", {}))
         if self.dd.any(bool(bad)):
             shown = ", ".join(bad[:5]) + (f", ... ({len(bad)} in all)" if len(bad) > 5 else "")
             self._non_finite(self.step, [f"weights ({shown})"] if bad else ["weights (on another rank)"], "",
@@ -955,7 +982,7 @@ class _Trainer:
               "optimizer": self.opt.state_dict(), "epoch": epoch, "batch_in_epoch": batch, "step": self.step,
               "rng": rngs, "meta": dataset_summary(self.ds), "metrics": dict(self.last_metrics),
               "best_val_acc": self.best_acc, "world_size": self.dd.world, "total_batch": self.total_batch,
-              "split_fingerprint": self.fingerprint}
+              "split_fingerprint": self.fingerprint, **extra}
         save_checkpoint(self.out_dir / "last.pt", st)
         if best:
             save_checkpoint(self.out_dir / "best.pt", st)
