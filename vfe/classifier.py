@@ -130,6 +130,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     from tqdm import tqdm
 
     from vfe.runtime import bf16_supported, guard_bf16_convs
+    from vfe.train import weight_average
 
     if input_kind not in INPUTS:
         raise ValueError(f"input must be one of {INPUTS}, got {input_kind!r}")
@@ -148,9 +149,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
     cfg = VFEConfig.from_dict({**(model_overrides or {}), "grid": ds.grid, "n_classes": len(ds.classes)})
     model = build_classifier(arch, cfg)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    # made before the first step, so that it copies the plain model (the bf16 check below may wrap layers)
-    averaged = (torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(ema),
-                                                    use_buffers=True) if ema > 0 else None)
+    averaged = weight_average(model, ema)  # before the first step's bf16 check may wrap layers
     bf16 = bf16_supported()
     bf16_fp32_layers = None
     # train on the train split without the validation models (vfe.splits); val_fraction None: on all of it

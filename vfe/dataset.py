@@ -188,7 +188,7 @@ class VoxelDataset:
         one: :data:`vfe.voxel.DEFAULT_PAD`)."""
         from vfe.voxel import DEFAULT_PAD
 
-        return int((self.meta.get("build_config") or {}).get("pad", self.meta.get("pad", DEFAULT_PAD)))
+        return int((self.meta.get("build_config") or {}).get("pad", DEFAULT_PAD))
 
     @property
     def translation_max(self) -> int:

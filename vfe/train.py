@@ -420,6 +420,18 @@ def epoch_order(train_idx: np.ndarray, classes: np.ndarray, alpha: float, rng: n
     return rng.permutation(np.concatenate(parts))
 
 
+def weight_average(model: nn.Module, decay: float):
+    """The exponential moving average of ``model``'s weights and BatchNorm statistics (decay per step,
+    :class:`torch.optim.swa_utils.AveragedModel`; call ``update_parameters(model)`` after each optimizer
+    step), or None for ``decay`` 0. Used by ``train.ema`` and ``vfe.classifier --ema``; make it before a
+    bf16 check wraps layers (:func:`vfe.runtime.guard_bf16_convs`), so that it copies the plain model."""
+    if decay <= 0:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
+
 def lr_schedule(tc: dict, total_steps: int):
     """The learning rate as a function of the global step (0-based) for ``train.lr_schedule``."""
     lr, lr_min, kind = float(tc["lr"]), float(tc.get("lr_min") or 0.0), tc.get("lr_schedule") or "constant"
@@ -675,11 +687,7 @@ class _Trainer:
         opt_cls = torch.optim.AdamW if wd > 0 else torch.optim.Adam  # equal at wd = 0
         self.opt = opt_cls(self.model.parameters(), lr=float(self.tc["lr"]), betas=tuple(self.tc["betas"]),
                            weight_decay=wd)
-        # the average of the weights (train.ema): made from the plain model, before any bf16 check wraps layers
-        decay = float(self.tc.get("ema") or 0.0)
-        self.ema = (torch.optim.swa_utils.AveragedModel(
-            self.model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay), use_buffers=True)
-            if decay > 0 else None)
+        self.ema = weight_average(self.model, float(self.tc.get("ema") or 0.0))  # train.ema; None when off
 
     def _check_resumed_split(self, path, old: dict) -> None:
         """Refuse to resume with another validation split (``data.val``, ``val_fraction``, ``val_seed``)
@@ -702,12 +710,19 @@ class _Trainer:
         if not old:
             return
         pairs = [("train.seed", int(old.get("seed", 0)), self.seed),
-                 ("train.class_balance", float(old.get("class_balance", 0.0)), float(self.tc["class_balance"])),
-                 ("train.ema", float(old.get("ema") or 0.0), float(self.tc.get("ema") or 0.0))]
+                 ("train.class_balance", float(old.get("class_balance", 0.0)), float(self.tc["class_balance"]))]
         diff = [f"{n}: {a!r} there, {b!r} here" for n, a, b in pairs if a != b]
         if diff:
             raise CheckpointError(f"checkpoint {path} was trained with another sample order ({'; '.join(diff)}); "
                                   f"resume with its settings or start a new run")
+
+    def _check_resumed_average(self, path, old: dict) -> None:
+        """With ``train.ema`` the checkpoint's ``model`` is the average, not the trained weights: a resume
+        with another decay (or none) would continue from the wrong weights or average."""
+        ema_old, ema_new = float(old.get("ema") or 0.0), float(self.tc.get("ema") or 0.0)
+        if ema_old != ema_new:
+            raise CheckpointError(f"checkpoint {path} was trained with another weight average (train.ema: "
+                                  f"{ema_old!r} there, {ema_new!r} here); resume with its setting or start a new run")
 
     def _restore(self) -> dict | None:
         """Load the resume checkpoint (weights, optimizer, position, RNG) or the ``init_from``
@@ -721,6 +736,7 @@ class _Trainer:
                                       f"not {self.cfg['loss']}")
             self._check_resumed_split(path, (state.get("config") or {}).get("data") or {})
             self._check_resumed_order(path, (state.get("config") or {}).get("train") or {})
+            self._check_resumed_average(path, (state.get("config") or {}).get("train") or {})
             if self.ema is not None:  # 'model' is the average, 'train_model' the trained weights
                 if "train_model" not in state:
                     raise CheckpointError(f"checkpoint {path} has no trained weights ('train_model') beside its "
