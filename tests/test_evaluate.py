@@ -455,3 +455,31 @@ def test_classifier_ema_is_a_shadow_copy_of_the_same_training(tmp_path):
     assert all(torch.allclose(last[k].float(), e[k].float(), atol=1e-6) for k in last if k.endswith("weight"))
     with pytest.raises(ValueError, match="ema must be a decay"):
         train_classifier(str(data), "full", str(tmp_path / "x"), ema=1.0, **kw)
+
+
+def test_classifier_cutout_changes_training_and_is_recorded(tmp_path, capsys):
+    """--augment-cutout: the training views lose a patch (other weights than a run without it, the same
+    seed), the fraction is in metrics.json; a full-shape input and a fraction outside [0, 1) are refused."""
+    import json
+
+    import torch
+
+    from vfe.checkpoint import load_checkpoint
+    from vfe.classifier import main as classifier_main
+    from vfe.classifier import train_classifier
+
+    data = tmp_path / "syn.npz"
+    make_synthetic_dataset(n_classes=3, models_per_class=2, test_per_class=1, views=2).save(data)
+    kw = dict(epochs=1, batch_size=4, progress=False, arch="voxnet", val_fraction=None)
+    train_classifier(str(data), "single", str(tmp_path / "plain"), **kw)
+    m = train_classifier(str(data), "single", str(tmp_path / "cut"), augment_cutout=0.5, **kw)
+    assert m["augment_cutout"] == 0.5
+    assert json.loads((tmp_path / "cut" / "metrics.json").read_text())["augment_cutout"] == 0.5
+    a, b = (load_checkpoint(tmp_path / d / "model.pt")["model"] for d in ("plain", "cut"))
+    assert any(not torch.equal(a[k], b[k]) for k in a if a[k].is_floating_point())
+    with pytest.raises(ValueError, match="augment_cutout removes a patch of a single view"):
+        train_classifier(str(data), "full", str(tmp_path / "x"), augment_cutout=0.5, **kw)
+    with pytest.raises(SystemExit):
+        classifier_main(["--data", str(data), "--input", "single", "--out", str(tmp_path / "y"),
+                         "--augment-cutout", "1.0"])
+    assert "--augment-cutout must be in [0, 1) (0 = off), got 1.0" in capsys.readouterr().err

@@ -686,6 +686,38 @@ def test_stretch_augmentation_stretches_view_and_shape_alike(data_path, tmp_path
     assert s["step"] == 6
 
 
+def test_cutout_augmentation_hides_a_patch_of_the_view_only(data_path, tmp_path):
+    """train.augment_cutout: each training view s° loses voxels inside one (y, z) patch through every
+    depth, drawn from the batch's seeded generator after the translation and mirror; s^f, the labels
+    and the rest of the view are those of the batch without it."""
+    import numpy as np
+
+    from vfe.dataset import VoxelDataset
+    from vfe.train import to_batch
+
+    ds = VoxelDataset.load(data_path)
+    idx = np.arange(8)
+    x0, t0, l0 = to_batch(ds, idx, False, rng_key=[0, 1, 2], translate=True)
+    x1, t1, l1 = to_batch(ds, idx, False, rng_key=[0, 1, 2], translate=True, cutout=0.6)
+    x2, _, _ = to_batch(ds, idx, False, rng_key=[0, 1, 2], translate=True, cutout=0.6)
+    assert torch.equal(x1, x2) and torch.equal(t0, t1)
+    assert all(torch.equal(l0[k], l1[k]) for k in l0)
+    v0, v1 = x0[:, 0].numpy() > 0.5, x1[:, 0].numpy() > 0.5
+    assert not (v1 & ~v0).any() and (v0 & ~v1).any()  # only removed, and something is
+    for a, b in zip(v0, v1):
+        assert b.any()
+        gone = np.argwhere(a & ~b)
+        if not len(gone):
+            continue
+        y0, z0 = gone[:, 1:].min(0)
+        y1, z1 = gone[:, 1:].max(0)
+        assert not b[:, y0:y1 + 1, z0:z1 + 1].any()  # the patch is empty at every depth
+    s = train(_cfg(data_path, tmp_path / "run", "train.augment_cutout=0.5"))
+    assert s["step"] == 6
+    with pytest.raises(ValueError, match="augment_cutout"):
+        _cfg(data_path, tmp_path / "bad", "train.augment_cutout=1.0")
+
+
 def test_stretch_reads_the_files_pad_and_refuses_other_frames(data_path):
     """VoxelDataset.stretched anchors at the pad the file was built with (its build_config) and refuses a
     frame whose largest extent does not fill the grid (canonical, footprint)."""

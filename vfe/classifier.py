@@ -118,11 +118,14 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
                      lr: float = 1e-3, seed: int = 0, model_overrides: dict | None = None,
                      time_budget_s: float | None = None, progress: bool = True, arch: str = "vfe",
                      val_fraction: float | None = VAL_FRACTION, val_seed: int = VAL_SEED,
-                     val_split: str = "val", augment_stretch: float = 1.0, ema: float = 0.0) -> dict:
+                     val_split: str = "val", augment_stretch: float = 1.0, ema: float = 0.0,
+                     augment_cutout: float = 0.0) -> dict:
     """Train the baseline; writes ``out/model.pt`` and ``out/metrics.json``; returns the metrics.
     ``val_split``: "val" (vfe.splits' random draw) or "val_shift" (held-out shape clusters) is held
     out and scored as ``val_accuracy``; training uses the train split without it. ``augment_stretch``
-    m > 1 stretches each training sample per axis (:meth:`VoxelDataset.stretched`; 1 = off). ``ema`` d in
+    m > 1 stretches each training sample per axis (:meth:`VoxelDataset.stretched`; 1 = off);
+    ``augment_cutout`` f > 0 removes one image-space patch from each training single view
+    (:func:`vfe.voxel.cutout_grids`; single-view input only; 0 = off). ``ema`` d in
     (0, 1) also keeps an exponential moving average of the weights and BatchNorm statistics (decay d per
     step, :class:`torch.optim.swa_utils.AveragedModel`), written to ``out/model_ema.pt`` and scored under
     ``metrics["ema"]``; it is a shadow copy, so the trained weights (``model.pt``, ``val_accuracy``) are
@@ -140,6 +143,10 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
         raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
     if not 1.0 <= augment_stretch <= 1.4:
         raise ValueError(f"augment_stretch must be in [1, 1.4] (1 = off), got {augment_stretch!r}")
+    if not 0.0 <= augment_cutout < 1.0:
+        raise ValueError(f"augment_cutout must be in [0, 1) (0 = off), got {augment_cutout!r}")
+    if augment_cutout > 0 and input_kind != "single":
+        raise ValueError(f"augment_cutout removes a patch of a single view; input {input_kind!r} has none")
     if not 0.0 <= ema < 1.0:
         raise ValueError(f"ema must be a decay in [0, 1) (0 = off), got {ema!r}")
     if arch != "vfe" and model_overrides:
@@ -177,6 +184,11 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
                 x = torch.from_numpy(v if input_kind == "single" else f).float()[:, None]
             else:
                 x = _inputs(ds, idx, input_kind)
+            if augment_cutout > 0:  # its own generator: the stretch's draws stay those of a run without it
+                from vfe.voxel import cutout_grids
+
+                v = cutout_grids(x[:, 0].numpy() > 0.5, np.random.default_rng([seed, epoch, s, 31]), augment_cutout)
+                x = torch.from_numpy(v).float()[:, None]
             y = torch.from_numpy(ds.label_class[idx].astype(np.int64))
             if bf16 and bf16_fp32_layers is None:  # once: the layers this CPU's bf16 kernels get wrong
                 bf16_fp32_layers = guard_bf16_convs(model, lambda x=x: model(x))
@@ -205,7 +217,7 @@ def train_classifier(data: str, input_kind: str, out: str, epochs: int = 8, batc
         return float((clf.predict(grids) == ds.label_class[idx]).mean())
 
     metrics = {"input": input_kind, "arch": arch, "model_overrides": dict(model_overrides or {}),
-               "augment_stretch": augment_stretch,
+               "augment_stretch": augment_stretch, "augment_cutout": augment_cutout,
                "val_accuracy": accuracy(val_idx),
                "test_accuracy": accuracy(test_idx), "epochs": len(history), "history": history,
                "seconds": round(time.perf_counter() - t0, 1), "data": str(data), "train_samples": int(len(train_idx)),
@@ -267,6 +279,9 @@ def main(argv=None) -> int:
     ap.add_argument("--augment-stretch", type=float, default=1.0, metavar="M",
                     help="stretch each training sample per axis by factors log-uniform in [1/M, M], the view's "
                          "largest extent kept (vfe.voxel.stretch_factors); 1 = off (default)")
+    ap.add_argument("--augment-cutout", type=float, default=0.0, metavar="F",
+                    help="remove one image-space patch from each training single view, its sides up to F of the "
+                         "view's extent (vfe.voxel.cutout_grids: what an occluder hides); 0 = off (default)")
     ap.add_argument("--ema", type=float, default=0.0, metavar="D",
                     help="also keep an exponential moving average of the weights (decay D per step, e.g. 0.999), "
                          "saved as model_ema.pt and scored as metrics['ema']; 0 = off (default)")
@@ -276,6 +291,8 @@ def main(argv=None) -> int:
         ap.error(f"--ema must be a decay in [0, 1) (0 = off), got {args.ema}")
     if not 1.0 <= args.augment_stretch <= 1.4:
         ap.error(f"--augment-stretch must be in [1, 1.4] (1 = off), got {args.augment_stretch}")
+    if not 0.0 <= args.augment_cutout < 1.0:
+        ap.error(f"--augment-cutout must be in [0, 1) (0 = off), got {args.augment_cutout}")
     if args.threads is not None:
         if args.threads < 1:
             ap.error(f"--threads must be >= 1, got {args.threads}")
@@ -294,7 +311,7 @@ def main(argv=None) -> int:
     m = train_classifier(args.data, args.input, args.out, args.epochs, args.batch_size, args.lr, args.seed,
                          overrides, args.time_budget_s, progress=not args.no_progress, arch=args.arch,
                          val_fraction=args.val_fraction, val_seed=args.val_seed, val_split=args.val_split,
-                         augment_stretch=args.augment_stretch, ema=args.ema)
+                         augment_stretch=args.augment_stretch, ema=args.ema, augment_cutout=args.augment_cutout)
     print(json.dumps({k: v for k, v in m.items() if k != "history"}, indent=2))
     return 0
 

@@ -106,6 +106,10 @@ TRAIN_KEYS: dict[str, Key] = {
                            "stays (vfe.voxel.stretch_factors: objects of other proportions in the same "
                            "grid frame; an axis moves by at most m² against another); 1 = off, as the paper",
                            lo=1, hi=1.4),
+    "augment_cutout": Key(0.0, float, "f in [0, 1): remove one image-space patch from each training sample's "
+                          "single view s° (not from s^f), its sides up to f of the view's extent along y and z, "
+                          "through every depth (vfe.voxel.cutout_grids: what an occluder in front hides); "
+                          "0 = off, as the paper", lo=0, hi=1, hi_open=True),
     "class_balance": Key(0.0, float, "alpha of the epoch's class mix: class c fills a share ∝ n_c^(1-alpha) "
                          "of the epoch (n_c: its training samples), each class's samples tiled by repeated "
                          "permutations (epoch_order); 0 = every sample once (the plain permutation), 1 = equal "
@@ -350,7 +354,8 @@ def mirror_samples(views: np.ndarray, shapes: np.ndarray, labels: dict, flip: np
 
 
 def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: float = 0.0,
-             rng_key=None, translate: bool = False, translation=None, device=None, stretch: float = 1.0):
+             rng_key=None, translate: bool = False, translation=None, device=None, stretch: float = 1.0,
+             cutout: float = 0.0):
     """Tensors of samples ``idx``.
 
     With ``translate``, each sample gets a fresh translation label l^t drawn uniformly from
@@ -359,7 +364,9 @@ def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: flo
     instead (validation: the centre). With ``stretch`` m > 1 each sample's s° and s^f are stretched
     per axis (:meth:`VoxelDataset.stretched`, factors drawn from the same generator after the
     translation) before their translation. With ``mirror`` > 0 each sample is then mirrored
-    (:func:`mirror_samples`) with that probability, drawn from the same generator. ``device``: a
+    (:func:`mirror_samples`) with that probability, drawn from the same generator. With ``cutout`` f > 0
+    each single view s° (not s^f) then loses one image-space patch (:func:`vfe.voxel.cutout_grids`, sides up
+    to f of the view's extent), drawn from the same generator after the mirror. ``device``: a
     CUDA device gets the tensors through pinned memory, asynchronously."""
     idx = np.sort(idx)  # contiguous reads; the set, not the order, matters within a batch
     rng = np.random.default_rng(rng_key)
@@ -377,6 +384,10 @@ def to_batch(ds: VoxelDataset, idx: np.ndarray, channels_last: bool, mirror: flo
         flip = rng.random(len(idx)) < mirror
         views, shapes, labels = mirror_samples(views, shapes, labels, flip, ds.views,
                                                ds.translation_max)
+    if cutout > 0:
+        from vfe.voxel import cutout_grids
+
+        views = cutout_grids(views, rng, cutout)
     x = torch.from_numpy(np.ascontiguousarray(views)).unsqueeze(1).float()  # (n, 1, G, G, G)
     target = torch.from_numpy(np.ascontiguousarray(shapes)).unsqueeze(1)    # (n, 1, G, G, G) bool
     if channels_last:
@@ -878,7 +889,8 @@ class _Trainer:
             return to_batch(self.ds, perm[lo:lo + self.per_rank], self.cl, float(self.tc.get("augment_mirror") or 0.0),
                             [self.seed, self.epoch, k, self.dd.rank, 17],
                             translate=bool(self.tc.get("augment_translation")), device=self.dd.device,
-                            stretch=float(self.tc.get("augment_stretch") or 1.0))
+                            stretch=float(self.tc.get("augment_stretch") or 1.0),
+                            cutout=float(self.tc.get("augment_cutout") or 0.0))
 
         if self.dd.device.type != "cuda":
             return build(b)

@@ -466,6 +466,43 @@ def stretch_grids(grids: np.ndarray, factors: np.ndarray, pad: int = DEFAULT_PAD
     return out
 
 
+def cutout_grids(grids: np.ndarray, rng: np.random.Generator, max_frac: float) -> np.ndarray:
+    """Single views (n, G, G, G) bool with one image-space patch of each removed: what an occluder in
+    front of the object hides. The patch is a box in (y, z), the grid frame's image plane (x is the
+    viewing direction, :func:`frame_from_points`), through every depth x: the surface behind an occluder
+    is not seen at any depth. Its sides along y and z are drawn uniformly in [0, ``max_frac``] times the
+    view's occupied extent along that axis, its centre at a random occupied voxel's (y, z), so that it
+    removes part of the object and never all of it (``max_frac`` < 1; a view the patch would empty is kept
+    whole). ``max_frac`` 0 returns a copy. Training augmentation for the input only: the target s^f stays
+    the full shape, which is what the VAE is asked to infer from a view that sees less of it. Draws
+    three numbers per sample from ``rng`` (side y, side z, centre), empty views included, so the draws of
+    one sample do not depend on the others."""
+    if not 0.0 <= max_frac < 1.0:
+        raise ValueError(f"cutout max_frac must be in [0, 1) (0 = off), got {max_frac!r}")
+    grids = np.asarray(grids, dtype=bool)
+    if grids.ndim != 4:
+        raise ValueError(f"cutout_grids needs grids (n, G, G, G), got shape {grids.shape}")
+    out = grids.copy()
+    if max_frac == 0.0:
+        return out
+    u = rng.random((len(grids), 3))
+    for n in range(len(grids)):
+        occ = np.argwhere(grids[n])
+        if not len(occ):
+            continue
+        lo, hi = occ.min(0), occ.max(0)
+        cy, cz = occ[min(int(u[n, 2] * len(occ)), len(occ) - 1), 1:]
+        hy = 0.5 * u[n, 0] * max_frac * (hi[1] - lo[1] + 1)
+        hz = 0.5 * u[n, 1] * max_frac * (hi[2] - lo[2] + 1)
+        y0, y1 = int(np.floor(cy + 0.5 - hy)), int(np.ceil(cy + 0.5 + hy))
+        z0, z1 = int(np.floor(cz + 0.5 - hz)), int(np.ceil(cz + 0.5 + hz))
+        x = out[n]
+        x[:, max(y0, 0):y1, max(z0, 0):z1] = False
+        if not x.any():
+            out[n] = grids[n]
+    return out
+
+
 def add_voxel_noise(grid: np.ndarray, rng: np.random.Generator, drop: float = 0.15,
                     spawn: float = 0.05) -> np.ndarray:
     """The noisy copy of a single view: each occupied voxel is dropped with probability ``drop``
