@@ -143,3 +143,25 @@ def test_bf16_probe_measures_a_layer_without_changing_it():
     assert err >= 0.0 and all(torch.equal(conv.state_dict()[k], v) for k, v in before.items())
     if runtime.bf16_supported():
         assert err < 1.0  # a 4³ layer: bf16's usual ~0.003 on every CPU kind seen so far
+
+
+def test_bf16_probe_is_cached_per_thread_count(monkeypatch):
+    """One probe per layer, shape, layout and torch thread count: oneDNN may run another kernel at
+    another thread count, so a result measured at one is not reused at the other."""
+    import torch
+
+    calls = []
+    monkeypatch.setattr(runtime, "_BF16_PROBES", {})
+    monkeypatch.setattr(runtime, "_probe_bf16_grads", lambda b, shape, cl: calls.append(shape) or 0.001)
+    conv = torch.nn.Conv3d(2, 3, 3, padding=1)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        runtime.bf16_grad_error(conv, (2, 2, 4, 4, 4))
+        runtime.bf16_grad_error(conv, (2, 2, 4, 4, 4))
+        assert len(calls) == 1
+        torch.set_num_threads(2)
+        runtime.bf16_grad_error(conv, (2, 2, 4, 4, 4))
+        assert len(calls) == 2
+    finally:
+        torch.set_num_threads(threads)

@@ -176,18 +176,21 @@ def _probe_bf16_grads(module_bytes: bytes, input_shape: tuple, channels_last: bo
     return max(errs, default=0.0)
 
 
-_BF16_PROBES: dict[tuple, float] = {}  # (class, repr, input shape, layout) -> error: kernels, not weights, decide
+# (class, repr, input shape, layout, torch threads) -> error: kernels, not weights, decide, and oneDNN may
+# pick another kernel for another thread count
+_BF16_PROBES: dict[tuple, float] = {}
 
 
 def bf16_grad_error(module, input_shape: tuple, channels_last: bool = False) -> float:
     """:func:`_probe_bf16_grads` for a live module (its weights are copied, not changed), once per
-    process for each layer type, configuration, input shape and layout."""
+    process for each layer type, configuration, input shape, layout and torch thread count."""
     import io
 
     import torch
 
     shape = tuple(int(s) for s in input_shape)
-    key = (f"{type(module).__module__}.{type(module).__qualname__}", repr(module), shape, bool(channels_last))
+    key = (f"{type(module).__module__}.{type(module).__qualname__}", repr(module), shape, bool(channels_last),
+           torch.get_num_threads())
     if key not in _BF16_PROBES:
         buf = io.BytesIO()
         torch.save(module, buf)
