@@ -483,3 +483,7 @@ def test_classifier_cutout_changes_training_and_is_recorded(tmp_path, capsys):
         classifier_main(["--data", str(data), "--input", "single", "--out", str(tmp_path / "y"),
                          "--augment-cutout", "1.0"])
     assert "--augment-cutout must be in [0, 1) (0 = off), got 1.0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        classifier_main(["--data", str(data), "--input", "full", "--out", str(tmp_path / "z"),
+                         "--augment-cutout", "0.5"])
+    assert "--input full has none" in capsys.readouterr().err

@@ -374,32 +374,36 @@ def test_stretch_factors_keep_the_largest_extent_and_are_seeded():
 
 
 def test_cutout_grids_remove_one_image_patch_and_never_a_whole_view():
-    """vfe.voxel.cutout_grids: a (y, z) box through every depth x, at most max_frac of the view's
-    extent along each axis (plus the one voxel column it always takes), never the whole view; seeded;
+    """vfe.voxel.cutout_grids: a (y, z) box through every depth x, its side along each axis at most
+    max_frac of the view's extent along that axis (y and z differ here), never the whole view; seeded;
     max_frac 0 a copy; out-of-range fractions refused."""
     from vfe.voxel import cutout_grids
 
     rng = np.random.default_rng(0)
-    g = np.zeros((40, 16, 16, 16), bool)
-    g[:, 3:5, 2:14, 1:13] = True  # a slab seen from the front: extent 12 along y and z
+    g = np.zeros((60, 24, 24, 24), bool)
+    g[:, 3:5, 2:22, 4:12] = True  # a slab seen from the front: extent 20 along y, 8 along z
     g[-1] = False  # an empty view stays empty
     out = cutout_grids(g, np.random.default_rng(1), 0.5)
     assert np.array_equal(out, cutout_grids(g, np.random.default_rng(1), 0.5))
     assert not out[-1].any() and not (out & ~g).any()
     sizes = []
     for a, b in zip(g[:-1], out[:-1]):
+        assert b.any()
         gone = np.argwhere(a & ~b)
-        assert b.any() and len(gone)
+        if not len(gone):
+            continue
         (y0, z0), (y1, z1) = gone[:, 1:].min(0), gone[:, 1:].max(0)
         assert not b[:, y0:y1 + 1, z0:z1 + 1].any()
         assert set(gone[:, 0]) == {3, 4}  # every depth of the patch
+        assert len(gone) == 2 * (y1 - y0 + 1) * (z1 - z0 + 1)  # a full box
         sizes.append((y1 - y0 + 1, z1 - z0 + 1))
     sizes = np.array(sizes)
-    assert sizes.max() <= 0.5 * 12 + 2 and sizes.min() >= 1 and len(np.unique(sizes)) > 3
+    assert len(sizes) > 30 and (sizes[:, 0] <= 10).all() and (sizes[:, 1] <= 4).all()
+    assert sizes[:, 0].max() > 6 and len(np.unique(sizes[:, 0])) > 4
     assert np.array_equal(cutout_grids(g, rng, 0.0), g)
     tiny = np.zeros((1, 8, 8, 8), bool)
-    tiny[0, 2, 4, 4] = True  # one voxel: a patch would empty it, so it is kept
-    assert np.array_equal(cutout_grids(tiny, rng, 0.9), tiny)
+    tiny[0, 2, 4:6, 4:6] = True  # 2 × 2: a patch is at most 1 × 1 of it
+    assert all(cutout_grids(tiny, np.random.default_rng(k), 0.99).any() for k in range(20))
     for bad in (-0.1, 1.0):
         with pytest.raises(ValueError, match="max_frac"):
             cutout_grids(g, rng, bad)

@@ -281,7 +281,8 @@ def main(argv=None) -> int:
                          "largest extent kept (vfe.voxel.stretch_factors); 1 = off (default)")
     ap.add_argument("--augment-cutout", type=float, default=0.0, metavar="F",
                     help="remove one image-space patch from each training single view, its sides up to F of the "
-                         "view's extent (vfe.voxel.cutout_grids: what an occluder hides); 0 = off (default)")
+                         "view's extent (vfe.voxel.cutout_grids: approximates what an occluder hides); 0 = off "
+                         "(default); single-view input only")
     ap.add_argument("--ema", type=float, default=0.0, metavar="D",
                     help="also keep an exponential moving average of the weights (decay D per step, e.g. 0.999), "
                          "saved as model_ema.pt and scored as metrics['ema']; 0 = off (default)")
@@ -293,6 +294,8 @@ def main(argv=None) -> int:
         ap.error(f"--augment-stretch must be in [1, 1.4] (1 = off), got {args.augment_stretch}")
     if not 0.0 <= args.augment_cutout < 1.0:
         ap.error(f"--augment-cutout must be in [0, 1) (0 = off), got {args.augment_cutout}")
+    if args.augment_cutout > 0 and args.input != "single":
+        ap.error(f"--augment-cutout removes a patch of a single view; --input {args.input} has none")
     if args.threads is not None:
         if args.threads < 1:
             ap.error(f"--threads must be >= 1, got {args.threads}")

@@ -108,8 +108,8 @@ TRAIN_KEYS: dict[str, Key] = {
                            lo=1, hi=1.4),
     "augment_cutout": Key(0.0, float, "f in [0, 1): remove one image-space patch from each training sample's "
                           "single view s° (not from s^f), its sides up to f of the view's extent along y and z, "
-                          "through every depth (vfe.voxel.cutout_grids: what an occluder in front hides); "
-                          "0 = off, as the paper", lo=0, hi=1, hi_open=True),
+                          "through every depth (vfe.voxel.cutout_grids: approximates what an occluder in front "
+                          "hides; the view's frame is kept); 0 = off, as the paper", lo=0, hi=1, hi_open=True),
     "class_balance": Key(0.0, float, "alpha of the epoch's class mix: class c fills a share ∝ n_c^(1-alpha) "
                          "of the epoch (n_c: its training samples), each class's samples tiled by repeated "
                          "permutations (epoch_order); 0 = every sample once (the plain permutation), 1 = equal "

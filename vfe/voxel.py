@@ -467,16 +467,20 @@ def stretch_grids(grids: np.ndarray, factors: np.ndarray, pad: int = DEFAULT_PAD
 
 
 def cutout_grids(grids: np.ndarray, rng: np.random.Generator, max_frac: float) -> np.ndarray:
-    """Single views (n, G, G, G) bool with one image-space patch of each removed: what an occluder in
-    front of the object hides. The patch is a box in (y, z), the grid frame's image plane (x is the
-    viewing direction, :func:`frame_from_points`), through every depth x: the surface behind an occluder
-    is not seen at any depth. Its sides along y and z are drawn uniformly in [0, ``max_frac``] times the
-    view's occupied extent along that axis, its centre at a random occupied voxel's (y, z), so that it
-    removes part of the object and never all of it (``max_frac`` < 1; a view the patch would empty is kept
-    whole). ``max_frac`` 0 returns a copy. Training augmentation for the input only: the target s^f stays
-    the full shape, which is what the VAE is asked to infer from a view that sees less of it. Draws
-    three numbers per sample from ``rng`` (side y, side z, centre), empty views included, so the draws of
-    one sample do not depend on the others."""
+    """Single views (n, G, G, G) bool with one image-space patch of each removed: an approximation of
+    what an occluder in front of the object hides. The patch is a box in (y, z), the grid frame's stand-in
+    for the image plane (x is the viewing direction, :func:`frame_from_points`; perspective and camera
+    pitch are ignored), through every depth x: the surface behind an occluder is not seen at any depth.
+    The view's frame is not recomputed from what stays visible (a robot's would be). Its sides along y
+    and z are ``floor(u · max_frac · extent)`` voxels (u uniform in [0, 1) per axis; extent: the view's
+    occupied extent along that axis), so at most ``max_frac`` of the extent and possibly 0 (nothing
+    removed); it is placed about a random occupied voxel's (y, z). It never removes the whole view: a side
+    shorter than the extent cannot cover both of the view's ends. ``max_frac`` 0 returns a copy and draws
+    nothing; otherwise
+    three numbers per sample are drawn from ``rng`` (side y, side z, centre), empty views included, so
+    the draws of one sample do not depend on the others. Training augmentation for the input only: the
+    target s^f stays the full shape, which is what the VAE is asked to infer from a view that sees less
+    of it."""
     if not 0.0 <= max_frac < 1.0:
         raise ValueError(f"cutout max_frac must be in [0, 1) (0 = off), got {max_frac!r}")
     grids = np.asarray(grids, dtype=bool)
@@ -490,16 +494,14 @@ def cutout_grids(grids: np.ndarray, rng: np.random.Generator, max_frac: float) -
         occ = np.argwhere(grids[n])
         if not len(occ):
             continue
-        lo, hi = occ.min(0), occ.max(0)
+        ext = occ.max(0) - occ.min(0) + 1
         cy, cz = occ[min(int(u[n, 2] * len(occ)), len(occ) - 1), 1:]
-        hy = 0.5 * u[n, 0] * max_frac * (hi[1] - lo[1] + 1)
-        hz = 0.5 * u[n, 1] * max_frac * (hi[2] - lo[2] + 1)
-        y0, y1 = int(np.floor(cy + 0.5 - hy)), int(np.ceil(cy + 0.5 + hy))
-        z0, z1 = int(np.floor(cz + 0.5 - hz)), int(np.ceil(cz + 0.5 + hz))
+        sy, sz = int(u[n, 0] * max_frac * ext[1]), int(u[n, 1] * max_frac * ext[2])
+        if sy == 0 or sz == 0:
+            continue
+        y0, z0 = cy - sy // 2, cz - sz // 2
         x = out[n]
-        x[:, max(y0, 0):y1, max(z0, 0):z1] = False
-        if not x.any():
-            out[n] = grids[n]
+        x[:, max(y0, 0):y0 + sy, max(z0, 0):z0 + sz] = False
     return out
 
 
