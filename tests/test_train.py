@@ -755,3 +755,28 @@ def test_weight_average_is_saved_validated_and_resumes_exactly(data_path, tmp_pa
     _assert_same_run(full, part)
     a, b = load_checkpoint(full / "last.pt")["train_model"], load_checkpoint(part / "last.pt")["train_model"]
     assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-5) for k in a)
+
+
+def test_trained_weights_copy_scores_the_run_without_its_average(data_path, tmp_path):
+    """scripts/trained_weights.py (vfe.checkpoint.trained_weights_checkpoint): the copy's model is the
+    run's trained weights, it loads and evaluates like any checkpoint, cannot resume, and a checkpoint
+    without an average is refused with a message naming it."""
+    from vfe.checkpoint import trained_weights_checkpoint
+
+    run = tmp_path / "ema"
+    train(_cfg(data_path, run, "train.epochs=1", "train.ema=0.5"))
+    out = trained_weights_checkpoint(run / "last.pt", tmp_path / "trained.pt")
+    st, copy = load_checkpoint(run / "last.pt"), load_checkpoint(out)
+    assert all(torch.equal(copy["model"][k], st["train_model"][k]) for k in st["train_model"])
+    assert not all(torch.equal(copy["model"][k], st["model"][k]) for k in st["model"])
+    assert "optimizer" not in copy and "train_model" not in copy and "train_model of" in copy["weights_source"]
+    vae, _ = load_model(out)
+    assert torch.equal(vae.state_dict()["encoder.convs.0.weight"], st["train_model"]["encoder.convs.0.weight"])
+    with pytest.raises(CheckpointError, match="no trained weights"):
+        train(_cfg(data_path, tmp_path / "resumed", "train.epochs=1", "train.ema=0.5"), resume=str(out))
+    plain = tmp_path / "plain"
+    train(_cfg(data_path, plain, "train.max_steps=2"))
+    r = subprocess.run([sys.executable, "scripts/trained_weights.py", str(plain / "last.pt"), str(tmp_path / "x.pt")],
+                       capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 2 and "plain/last.pt has no trained weights" in r.stderr
+    assert not (tmp_path / "x.pt").exists()

@@ -239,3 +239,24 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
     except RuntimeError as err:
         raise CheckpointError(f"checkpoint {path}: weights do not fit its model_config: {err}") from err
     return model.to(device).eval(), state
+
+
+def trained_weights_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+    """Write to ``dst`` (atomically) a copy of the ``train.ema`` checkpoint ``src`` whose ``model`` is the
+    *trained* weights (``train_model``) instead of their moving average, so that ``vfe.evaluate`` and
+    ``scripts/bundle_checkpoint.py`` can score the two weight sets of one run against each other. The copy
+    holds no optimizer state and no RNG (it evaluates; it does not resume) and records where it came from
+    in ``weights_source``."""
+    src, dst = Path(src), Path(dst)
+    state = load_checkpoint(src)
+    if "train_model" not in state:
+        raise CheckpointError(f"checkpoint {src} has no trained weights ('train_model'): it was not written "
+                              f"by a run with train.ema > 0, so its 'model' already is the trained weights")
+    if src.resolve() == dst.resolve():
+        raise ValueError(f"trained_weights_checkpoint: dst {dst} is the source checkpoint; write a new file")
+    out = {k: v for k, v in state.items()
+           if k not in ("format", "model", "model_sha256", "train_model", "optimizer", "rng", "ema_steps")}
+    out["model"] = state["train_model"]
+    out["weights_source"] = f"train_model of {src} (the trained weights, not the train.ema average)"
+    check_weights(src, {"model": out["model"]})
+    return save_checkpoint(dst, out)
