@@ -757,6 +757,31 @@ def test_weight_average_is_saved_validated_and_resumes_exactly(data_path, tmp_pa
     assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-5) for k in a)
 
 
+def test_weight_average_has_batch_norm_statistics_of_its_own_weights(data_path, tmp_path):
+    """train.ema saves its average with BatchNorm statistics recomputed for the averaged weights (not an
+    average of the statistics, which turned session 29's VAE average into a one-class model early in its
+    run); scripts/refresh_ema_bn.py (vfe.train.refresh_checkpoint_batch_norm) gives an older checkpoint's
+    average the same statistics."""
+    from vfe.train import refresh_checkpoint_batch_norm
+
+    run = tmp_path / "ema"
+    train(_cfg(data_path, run, "train.epochs=1", "train.ema=0.5"))
+    st = load_checkpoint(run / "last.pt")
+    stats = [k for k in st["model"] if k.endswith(("running_mean", "running_var"))]
+    assert stats
+    old = {k: v for k, v in st.items() if k not in ("format", "model_sha256")}
+    old["model"] = {k: v * 3 + 1 if k in stats else v for k, v in st["model"].items()}  # statistics not its own
+    save_checkpoint(tmp_path / "old.pt", old)
+    new = load_checkpoint(refresh_checkpoint_batch_norm(tmp_path / "old.pt", tmp_path / "new.pt"))["model"]
+    for k in stats:
+        assert torch.allclose(new[k], st["model"][k], atol=1e-5), k
+    assert all(torch.equal(new[k], st["model"][k]) for k in st["model"] if k not in stats and "num_batches" not in k)
+    plain = tmp_path / "plain"
+    train(_cfg(data_path, plain, "train.max_steps=2"))
+    with pytest.raises(CheckpointError, match="not a train.ema run"):
+        refresh_checkpoint_batch_norm(plain / "last.pt", tmp_path / "x.pt")
+
+
 def test_trained_weights_copy_scores_the_run_without_its_average(data_path, tmp_path):
     """scripts/trained_weights.py (vfe.checkpoint.trained_weights_checkpoint): the copy's model is the
     run's trained weights, it loads and evaluates like any checkpoint, cannot resume, and a checkpoint

@@ -431,16 +431,79 @@ def epoch_order(train_idx: np.ndarray, classes: np.ndarray, alpha: float, rng: n
     return rng.permutation(np.concatenate(parts))
 
 
-def weight_average(model: nn.Module, decay: float):
+def weight_average(model: nn.Module, decay: float, use_buffers: bool = True):
     """The exponential moving average of ``model``'s weights and BatchNorm statistics (decay per step,
     :class:`torch.optim.swa_utils.AveragedModel`; call ``update_parameters(model)`` after each optimizer
     step), or None for ``decay`` 0. Used by ``train.ema`` and ``vfe.classifier --ema``; make it before a
-    bf16 check wraps layers (:func:`vfe.runtime.guard_bf16_convs`), so that it copies the plain model."""
+    bf16 check wraps layers (:func:`vfe.runtime.guard_bf16_convs`), so that it copies the plain model.
+    ``use_buffers``: average the BatchNorm statistics too (``vfe.classifier --ema``, as its screens were
+    measured); ``train.ema`` passes False and gives the average statistics of its own
+    (:func:`refresh_batch_norm`) before each validation and save."""
     if decay <= 0:
         return None
     from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=use_buffers)
+
+
+#: batches of the training split on which ``train.ema``'s average gets its own BatchNorm statistics
+EMA_BN_BATCHES = 32
+
+
+def ema_bn_batches(ds: VoxelDataset, train_idx: np.ndarray, batch: int, tc: dict, seed: int,
+                   channels_last: bool = False, device=None) -> list:
+    """The :data:`EMA_BN_BATCHES` input batches on which ``train.ema``'s average gets its BatchNorm
+    statistics: training-split samples drawn with a fixed key (the same on every rank, on ``--resume``
+    and for :func:`refresh_checkpoint_batch_norm`), augmented as the ``train`` section ``tc`` augments
+    training batches."""
+    rng = np.random.default_rng([seed, 29])
+    idx = rng.choice(train_idx, min(len(train_idx), EMA_BN_BATCHES * batch), replace=False)
+    return [to_batch(ds, idx[lo:lo + batch], channels_last, float(tc.get("augment_mirror") or 0.0), [seed, 29, lo],
+                     translate=bool(tc.get("augment_translation")), device=device,
+                     stretch=float(tc.get("augment_stretch") or 1.0), cutout=float(tc.get("augment_cutout") or 0.0))[0]
+            for lo in range(0, len(idx) - batch + 1, batch)]
+
+
+def refresh_batch_norm(model: nn.Module, batches, seed: int = 0) -> None:
+    """Recompute every BatchNorm layer's running statistics of ``model`` (an average of weights) from
+    ``batches`` (input tensors), as SWA prescribes (:func:`torch.optim.swa_utils.update_bn`: a
+    cumulative average over the batches, train mode, no gradients). An average of the BatchNorm
+    *statistics* along the trajectory is not the statistics of the averaged weights: with lr 1e-3 the
+    VAE's weights move far within the average's ~1,000-step horizon, and its averaged statistics turned
+    the averaged model into one that predicts a single class (session 29: 23 % MLE on ``val_shift`` at
+    epoch 2 against 81 % once refreshed). Train mode samples z and dropout masks: they are drawn from
+    ``seed`` (the same statistics in a run and from a saved checkpoint), and torch's RNG is restored
+    afterwards, so a run's training stream is unchanged."""
+    from torch.optim.swa_utils import update_bn
+
+    cuda = [p.device for p in model.parameters() if p.device.type == "cuda"][:1]
+    with torch.random.fork_rng(devices=cuda):  # fp32: a few seconds, and no bf16 kernel to guard
+        torch.manual_seed(seed)
+        update_bn(batches, model)
+
+
+def refresh_checkpoint_batch_norm(src: str | os.PathLike, dst: str | os.PathLike,
+                                  data: str | os.PathLike | None = None) -> Path:
+    """Write to ``dst`` a copy of the ``train.ema`` checkpoint ``src`` whose average has BatchNorm
+    statistics of its own weights, on the batches a run of this version uses (:func:`ema_bn_batches`);
+    for checkpoints written before session 29, whose averages carry averaged statistics. ``data``: the
+    dataset file (default: the checkpoint config's ``data.path``). Returns ``dst``."""
+    state = load_checkpoint(src)
+    cfg = state.get("config") or {}
+    tc, dc = cfg.get("train") or {}, cfg.get("data") or {}
+    if "train_model" not in state or not float(tc.get("ema") or 0.0) > 0:
+        raise CheckpointError(f"checkpoint {src} is not a train.ema run's (no 'train_model'): nothing to refresh")
+    ds = VoxelDataset.load(data or dc["path"])
+    seed = int(tc.get("seed", 0))
+    train_idx, _ = split_indices(ds, dc, seed)
+    model = VFE(VFEConfig.from_dict(state["model_config"]))
+    model.load_state_dict(state["model"])
+    per_rank = int(state.get("total_batch", tc.get("batch_size", 32))) // int(state.get("world_size", 1))
+    refresh_batch_norm(model, ema_bn_batches(ds, train_idx, per_rank, tc, seed), seed)
+    out = {k: v for k, v in state.items() if k not in ("format", "model", "model_sha256")}
+    out["model"] = model.state_dict()
+    out["bn_refreshed"] = f"BatchNorm statistics of the average recomputed from {src} (vfe.train.refresh_batch_norm)"
+    return save_checkpoint(dst, out)
 
 
 def lr_schedule(tc: dict, total_steps: int):
@@ -698,7 +761,9 @@ class _Trainer:
         opt_cls = torch.optim.AdamW if wd > 0 else torch.optim.Adam  # equal at wd = 0
         self.opt = opt_cls(self.model.parameters(), lr=float(self.tc["lr"]), betas=tuple(self.tc["betas"]),
                            weight_decay=wd)
-        self.ema = weight_average(self.model, float(self.tc.get("ema") or 0.0))  # train.ema; None when off
+        # train.ema; None when off. Its BatchNorm statistics are its own (_averaged), not averaged
+        self.ema = weight_average(self.model, float(self.tc.get("ema") or 0.0), use_buffers=False)
+        self._ema_bn_step = None
 
     def _check_resumed_split(self, path, old: dict) -> None:
         """Refuse to resume with another validation split (``data.val``, ``val_fraction``, ``val_seed``)
@@ -973,7 +1038,7 @@ class _Trainer:
         """Validate, count the epoch done, checkpoint (``best.pt`` too when the accuracy improved)."""
         v = {}
         if len(self.val_idx):
-            v = validate(self.model if self.ema is None else self.ema.module, self.ds, self.val_idx,
+            v = validate(self.model if self.ema is None else self._averaged(), self.ds, self.val_idx,
                          int(self.dc["val_batch_size"]), self.bf16, self.cl, self.dd)
         self.epoch += 1
         self.batch_done = 0
@@ -990,6 +1055,15 @@ class _Trainer:
             self.best_acc = v["val_acc"]
         self._save(self.epoch, 0, best=is_best)
 
+    def _averaged(self) -> nn.Module:
+        """``train.ema``'s average with BatchNorm statistics of its own weights (:func:`refresh_batch_norm`
+        on :func:`ema_bn_batches`), once per step."""
+        if self._ema_bn_step != self.step:
+            refresh_batch_norm(self.ema.module, ema_bn_batches(self.ds, self.train_idx, self.per_rank, self.tc,
+                                                               self.seed, self.cl, self.dd.device), self.seed)
+            self._ema_bn_step = self.step
+        return self.ema.module
+
     def _save(self, epoch: int, batch: int, best: bool = False) -> None:
         """``last.pt`` (and ``best.pt``) of rank 0; refused with :class:`NonFiniteError` when a weight
         is not finite (the files keep the last finite state)."""
@@ -998,7 +1072,7 @@ class _Trainer:
         extra = {}
         if self.ema is not None:  # what evaluation, bundling and init_from read is the average
             extra = {"train_model": weights, "ema_steps": int(self.ema.n_averaged)}
-            weights = self.ema.module.state_dict()
+            weights = self._averaged().state_dict()
         bad = nonfinite_tensors(weights) + nonfinite_tensors(extra.get("train_model", {}))
         if self.dd.any(bool(bad)):
             shown = ", ".join(bad[:5]) + (f", ... ({len(bad)} in all)" if len(bad) > 5 else "")
