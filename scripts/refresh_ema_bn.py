@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         print(refresh_checkpoint_batch_norm(args.src, args.dst, args.data))
-    except (CheckpointError, FileNotFoundError, ValueError) as err:
+    except (CheckpointError, OSError, ValueError, KeyError, RuntimeError) as err:  # one line, not a traceback
         ap.error(str(err))
     return 0
 

@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         out = trained_weights_checkpoint(args.src, args.dst)
-    except (CheckpointError, FileNotFoundError, ValueError) as err:
+    except (CheckpointError, OSError, ValueError, KeyError, RuntimeError) as err:  # one line, not a traceback
         ap.error(str(err))
     print(out)
     return 0

@@ -780,6 +780,8 @@ def test_weight_average_has_batch_norm_statistics_of_its_own_weights(data_path, 
     train(_cfg(data_path, plain, "train.max_steps=2"))
     with pytest.raises(CheckpointError, match="not a train.ema run"):
         refresh_checkpoint_batch_norm(plain / "last.pt", tmp_path / "x.pt")
+    with pytest.raises(ValueError, match="is the source checkpoint"):
+        refresh_checkpoint_batch_norm(tmp_path / "old.pt", tmp_path / "old.pt")
 
 
 def test_trained_weights_copy_scores_the_run_without_its_average(data_path, tmp_path):
@@ -793,7 +795,8 @@ def test_trained_weights_copy_scores_the_run_without_its_average(data_path, tmp_
     out = trained_weights_checkpoint(run / "last.pt", tmp_path / "trained.pt")
     st, copy = load_checkpoint(run / "last.pt"), load_checkpoint(out)
     assert all(torch.equal(copy["model"][k], st["train_model"][k]) for k in st["train_model"])
-    assert not all(torch.equal(copy["model"][k], st["model"][k]) for k in st["model"])
+    weights = [k for k in st["model"] if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert not all(torch.equal(copy["model"][k], st["model"][k]) for k in weights)  # not the average's
     assert "optimizer" not in copy and "train_model" not in copy and "train_model of" in copy["weights_source"]
     vae, _ = load_model(out)
     assert torch.equal(vae.state_dict()["encoder.convs.0.weight"], st["train_model"]["encoder.convs.0.weight"])

@@ -255,7 +255,8 @@ def trained_weights_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -
     if src.resolve() == dst.resolve():
         raise ValueError(f"trained_weights_checkpoint: dst {dst} is the source checkpoint; write a new file")
     out = {k: v for k, v in state.items()
-           if k not in ("format", "model", "model_sha256", "train_model", "optimizer", "rng", "ema_steps")}
+           if k not in ("format", "model", "model_sha256", "train_model", "optimizer", "rng", "ema_steps",
+                        "metrics", "best_val_acc", "bn_refreshed")}  # those described the average
     out["model"] = state["train_model"]
     out["weights_source"] = f"train_model of {src} (the trained weights, not the train.ema average)"
     check_weights(src, {"model": out["model"]})

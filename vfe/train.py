@@ -432,7 +432,7 @@ def epoch_order(train_idx: np.ndarray, classes: np.ndarray, alpha: float, rng: n
 
 
 def weight_average(model: nn.Module, decay: float, use_buffers: bool = True):
-    """The exponential moving average of ``model``'s weights and BatchNorm statistics (decay per step,
+    """The exponential moving average of ``model``'s weights (decay per step,
     :class:`torch.optim.swa_utils.AveragedModel`; call ``update_parameters(model)`` after each optimizer
     step), or None for ``decay`` 0. Used by ``train.ema`` and ``vfe.classifier --ema``; make it before a
     bf16 check wraps layers (:func:`vfe.runtime.guard_bf16_convs`), so that it copies the plain model.
@@ -472,8 +472,9 @@ def refresh_batch_norm(model: nn.Module, batches, seed: int = 0) -> None:
     VAE's weights move far within the average's ~1,000-step horizon, and its averaged statistics turned
     the averaged model into one that predicts a single class (session 29: 23 % MLE on ``val_shift`` at
     epoch 2 against 81 % once refreshed). Train mode samples z and dropout masks: they are drawn from
-    ``seed`` (the same statistics in a run and from a saved checkpoint), and torch's RNG is restored
-    afterwards, so a run's training stream is unchanged."""
+    ``seed`` (on CPU the same statistics in a run and from its saved checkpoint; a CUDA run draws from the
+    GPU's generator, so there they agree in distribution only), and torch's RNG is restored afterwards
+    (the model's device's; one device per rank), so a run's training stream is unchanged."""
     from torch.optim.swa_utils import update_bn
 
     cuda = [p.device for p in model.parameters() if p.device.type == "cuda"][:1]
@@ -492,10 +493,19 @@ def refresh_checkpoint_batch_norm(src: str | os.PathLike, dst: str | os.PathLike
     cfg = state.get("config") or {}
     tc, dc = cfg.get("train") or {}, cfg.get("data") or {}
     if "train_model" not in state or not float(tc.get("ema") or 0.0) > 0:
-        raise CheckpointError(f"checkpoint {src} is not a train.ema run's (no 'train_model'): nothing to refresh")
+        raise CheckpointError(f"checkpoint {src} is not a train.ema run's (train.ema {tc.get('ema')!r}, "
+                              f"'train_model' {'present' if 'train_model' in state else 'absent'}): nothing to refresh")
+    if Path(src).resolve() == Path(dst).resolve():
+        raise ValueError(f"refresh_checkpoint_batch_norm: dst {dst} is the source checkpoint; write a new file")
+    if not (data or dc.get("path")):
+        raise ValueError(f"checkpoint {src} names no data.path; pass the dataset file (--data)")
     ds = VoxelDataset.load(data or dc["path"])
     seed = int(tc.get("seed", 0))
-    train_idx, _ = split_indices(ds, dc, seed)
+    train_idx, val_idx = split_indices(ds, dc, seed)
+    found, fp = state.get("split_fingerprint"), split_fingerprint(ds, train_idx, val_idx)
+    if found is not None and found != fp:
+        raise CheckpointError(f"dataset {data or dc['path']} does not give the samples checkpoint {src} was trained "
+                              f"on (split fingerprint {found} there, {fp} here): pass the run's own data file")
     model = VFE(VFEConfig.from_dict(state["model_config"]))
     model.load_state_dict(state["model"])
     per_rank = int(state.get("total_batch", tc.get("batch_size", 32))) // int(state.get("world_size", 1))

@@ -474,7 +474,8 @@ def cutout_grids(grids: np.ndarray, rng: np.random.Generator, max_frac: float) -
     The view's frame is not recomputed from what stays visible (a robot's would be). Its sides along y
     and z are ``floor(u · max_frac · extent)`` voxels (u uniform in [0, 1) per axis; extent: the view's
     occupied extent along that axis), so at most ``max_frac`` of the extent and possibly 0 (nothing
-    removed); it is placed about a random occupied voxel's (y, z). It never removes the whole view: a side
+    removed); it is placed about a random occupied voxel's (y, z) (so an image column with more occupied
+    depths is picked more often, as the surface's area weights it). It never removes the whole view: a side
     shorter than the extent cannot cover both of the view's ends. ``max_frac`` 0 returns a copy and draws
     nothing; otherwise
     three numbers per sample are drawn from ``rng`` (side y, side z, centre), empty views included, so
