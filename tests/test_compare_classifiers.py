@@ -42,3 +42,43 @@ def test_a_model_that_held_nothing_out_or_another_draw_is_refused(tmp_path, caps
             compare_classifiers.main(["--data", str(tmp_path / "none.npz"), "--split", "val",
                                       "--a", str(a), "--b", str(b)])
         assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_ensemble_probe_of_two_seeds_and_of_one_model_twice(tmp_path, capsys):
+    """scripts/ensemble_probe.py: a model ensembled with itself scores as the model (its errors all shared);
+    two seeds' accuracies are each model's own (as predict() scores them); a model trained on the split,
+    or a single model, is refused."""
+    import numpy as np
+
+    import ensemble_probe
+    from vfe.classifier import load_classifier, train_classifier
+    from _synthetic import make_synthetic_dataset
+    from vfe.dataset import VoxelDataset
+    from vfe.protocol import centre_translation, test_samples
+
+    data = tmp_path / "syn.npz"
+    make_synthetic_dataset(n_classes=3, models_per_class=4, test_per_class=1, views=2).save(data)
+    kw = dict(epochs=1, batch_size=4, progress=False, arch="voxnet", val_fraction=0.25, val_split="val")
+    for s in (0, 1):
+        train_classifier(str(data), "single", str(tmp_path / f"s{s}"), seed=s, **kw)
+    a, b = tmp_path / "s0" / "model.pt", tmp_path / "s1" / "model.pt"
+    out = tmp_path / "ens.json"
+    assert ensemble_probe.main(["--data", str(data), "--split", "val", str(a), str(a), "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    acc = res["accuracy"][str(a)]
+    assert res["ensemble_accuracy"] == acc and res["all_wrong_share"] == res["any_wrong_share"] == 1 - acc
+    assert res["ensemble_vs_best"]["samples_that_differ"] == 0
+    capsys.readouterr()
+    assert ensemble_probe.main(["--data", str(data), "--split", "val", str(a), str(b)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    ds = VoxelDataset.load(data)
+    idx = test_samples(ds, "val", val_fraction=0.25, val_seed=0)
+    grids = ds.single_views(idx, np.full(len(idx), centre_translation(ds)))
+    for m in (a, b):
+        assert res["accuracy"][str(m)] == float((load_classifier(m).predict(grids) == ds.label_class[idx]).mean())
+    assert res["all_wrong_share"] <= res["any_wrong_share"]
+    for argv, message in (([str(a), str(b)], "held out 'val', not --split 'val_shift'"),
+                          ([str(a)], "give at least two model files")):
+        with pytest.raises(SystemExit) as exc:
+            ensemble_probe.main(["--data", str(data), "--split", "val_shift", *argv])
+        assert exc.value.code == 2 and message in capsys.readouterr().err
