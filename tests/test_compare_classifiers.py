@@ -48,11 +48,11 @@ def test_ensemble_probe_of_two_seeds_and_of_one_model_twice(tmp_path, capsys):
     """scripts/ensemble_probe.py: a model ensembled with itself scores as the model (its errors all shared);
     two seeds' accuracies are each model's own (as predict() scores them); a model trained on the split,
     or a single model, is refused."""
-    import numpy as np
-
     import ensemble_probe
-    from vfe.classifier import load_classifier, train_classifier
+    import numpy as np
     from _synthetic import make_synthetic_dataset
+
+    from vfe.classifier import load_classifier, train_classifier
     from vfe.dataset import VoxelDataset
     from vfe.protocol import centre_translation, test_samples
 
