@@ -38,11 +38,27 @@ def probabilities(clf, grids: np.ndarray, batch: int = 256) -> np.ndarray:
     return np.concatenate(out)
 
 
+def evaluation_predictions(path: Path, idx: np.ndarray) -> np.ndarray | None:
+    """The MLE class per sample of ``idx`` from a ``vfe.evaluate`` metrics.json (``predictions``:
+    ``sample``, ``mle``); None where the file is not one or lacks a sample of ``idx``."""
+    import json
+
+    try:
+        pred = json.loads(path.read_text())["predictions"]
+        by_sample = dict(zip(pred["sample"], pred["mle"]))
+        return np.array([by_sample[int(i)] for i in idx])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True)
     ap.add_argument("--split", default="val_shift", choices=("val", "val_shift", "test"))
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--evaluation", type=Path, action="append", default=[],
+                    help="a vfe.evaluate metrics.json on the same split (its per-view MLE predictions): counted "
+                         "in the shared-error shares and paired with the best classifier, not ensembled")
     ap.add_argument("models", nargs="+", type=Path, help="two or more vfe.classifier model files")
     args = ap.parse_args(argv)
     if len(args.models) < 2:
@@ -75,11 +91,20 @@ def main(argv: list[str] | None = None) -> int:
         hits[str(path)] = p.argmax(1) == truth
     ens = np.mean(probs, axis=0).argmax(1) == truth
     best = max(hits, key=lambda k: hits[k].mean())
+    paired_evals = {}
+    for path in args.evaluation:
+        pred = evaluation_predictions(path, idx)
+        if pred is None:
+            ap.error(f"--evaluation {path}: not a vfe.evaluate metrics.json with predictions for every "
+                     f"{args.split!r} sample of {args.data}")
+        hits[str(path)] = pred == truth
+        paired_evals[str(path)] = paired_hits(hits[str(path)], hits[best], objects)
     res = {"split": args.split, "samples": int(len(idx)), "objects": int(len(np.unique(objects))),
            "accuracy": {k: float(v.mean()) for k, v in hits.items()}, "ensemble_accuracy": float(ens.mean()),
            "all_wrong_share": float(np.mean(~np.any(np.stack(list(hits.values())), axis=0))),
            "any_wrong_share": float(np.mean(~np.all(np.stack(list(hits.values())), axis=0))),
-           "ensemble_vs_best": {"best": best, **paired_hits(ens, hits[best], objects)}}
+           "ensemble_vs_best": {"best": best, **paired_hits(ens, hits[best], objects)},
+           "evaluations_vs_best": paired_evals}
     report_json(res, args.out)
     return 0
 
