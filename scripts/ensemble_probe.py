@@ -38,13 +38,17 @@ def probabilities(clf, grids: np.ndarray, batch: int = 256) -> np.ndarray:
     return np.concatenate(out)
 
 
-def evaluation_predictions(path: Path, idx: np.ndarray) -> np.ndarray | None:
-    """The MLE class per sample of ``idx`` from a ``vfe.evaluate`` metrics.json (``predictions``:
-    ``sample``, ``mle``); None where the file is not one or lacks a sample of ``idx``."""
+def evaluation_predictions(path: Path, idx: np.ndarray, split: str) -> np.ndarray | None:
+    """The MLE class per sample of ``idx`` from a ``vfe.evaluate`` metrics.json of ``split``
+    (``predictions``: ``sample``, ``mle``); None where the file is not one, is of another split or lacks a
+    sample of ``idx``."""
     import json
 
     try:
-        pred = json.loads(path.read_text())["predictions"]
+        metrics = json.loads(path.read_text())
+        if metrics.get("split", split) != split:
+            return None
+        pred = metrics["predictions"]
         by_sample = dict(zip(pred["sample"], pred["mle"]))
         return np.array([by_sample[int(i)] for i in idx])
     except (OSError, ValueError, KeyError, TypeError):
@@ -93,10 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     best = max(hits, key=lambda k: hits[k].mean())
     paired_evals = {}
     for path in args.evaluation:
-        pred = evaluation_predictions(path, idx)
+        pred = evaluation_predictions(path, idx, args.split)
         if pred is None:
-            ap.error(f"--evaluation {path}: not a vfe.evaluate metrics.json with predictions for every "
-                     f"{args.split!r} sample of {args.data}")
+            ap.error(f"--evaluation {path}: not a vfe.evaluate metrics.json of --split {args.split!r} with "
+                     f"predictions for every sample of {args.data}")
         hits[str(path)] = pred == truth
         paired_evals[str(path)] = paired_hits(hits[str(path)], hits[best], objects)
     res = {"split": args.split, "samples": int(len(idx)), "objects": int(len(np.unique(objects))),

@@ -80,15 +80,18 @@ def test_ensemble_probe_of_two_seeds_and_of_one_model_twice(tmp_path, capsys):
     # --evaluation: a vfe.evaluate metrics.json's per-view predictions join the shares (here a's own)
     ev = tmp_path / "metrics.json"
     pred = load_classifier(a).predict(grids)
-    ev.write_text(json.dumps({"predictions": {"sample": [int(i) for i in idx], "mle": [int(c) for c in pred]}}))
+    ev.write_text(json.dumps({"split": "val", "predictions": {"sample": [int(i) for i in idx],
+                                                               "mle": [int(c) for c in pred]}}))
     assert ensemble_probe.main(["--data", str(data), "--split", "val", "--evaluation", str(ev), str(a), str(b)]) == 0
     res2 = json.loads(capsys.readouterr().out)
     assert res2["accuracy"][str(ev)] == res["accuracy"][str(a)]
     assert res2["all_wrong_share"] == res["all_wrong_share"] and res2["any_wrong_share"] == res["any_wrong_share"]
-    ev.write_text(json.dumps({"predictions": {"sample": [int(i) for i in idx[1:]], "mle": [int(c) for c in pred[1:]]}}))
-    with pytest.raises(SystemExit) as exc:
-        ensemble_probe.main(["--data", str(data), "--split", "val", "--evaluation", str(ev), str(a), str(b)])
-    assert exc.value.code == 2 and "predictions for every 'val' sample" in capsys.readouterr().err
+    for bad in ({"predictions": {"sample": [int(i) for i in idx[1:]], "mle": [int(c) for c in pred[1:]]}},
+                {"split": "test", "predictions": {"sample": [int(i) for i in idx], "mle": [int(c) for c in pred]}}):
+        ev.write_text(json.dumps(bad))
+        with pytest.raises(SystemExit) as exc:
+            ensemble_probe.main(["--data", str(data), "--split", "val", "--evaluation", str(ev), str(a), str(b)])
+        assert exc.value.code == 2 and "of --split 'val' with predictions for every sample" in capsys.readouterr().err
     for argv, message in (([str(a), str(b)], "held out 'val', not --split 'val_shift'"),
                           ([str(a)], "give at least two model files")):
         with pytest.raises(SystemExit) as exc:
