@@ -29,15 +29,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compare_classifiers import held_out  # noqa: E402  (a sibling script: what a model.pt held out)
 
 
-@torch.inference_mode()
-def probabilities(clf, grids: np.ndarray, batch: int = 256) -> np.ndarray:
-    out = []
-    for i in range(0, len(grids), batch):
-        x = torch.from_numpy(grids[i:i + batch]).float()[:, None]
-        out.append(torch.softmax(clf.model(x).float(), 1).numpy())
-    return np.concatenate(out)
-
-
 def evaluation_predictions(path: Path, idx: np.ndarray, split: str) -> np.ndarray | None:
     """The MLE class per sample of ``idx`` from a ``vfe.evaluate`` metrics.json of ``split``
     (``predictions``: ``sample``, ``mle``); None where the file is not one, is of another split or lacks a
@@ -90,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         clf = load_classifier(path)
         if clf.input != "single":
             ap.error(f"{path}: a {clf.input!r}-input classifier; this probes single-view ones")
-        p = probabilities(clf, grids)
+        p = clf.probabilities(grids)
         probs.append(p)
         hits[str(path)] = p.argmax(1) == truth
     ens = np.mean(probs, axis=0).argmax(1) == truth

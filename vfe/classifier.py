@@ -97,7 +97,8 @@ class LoadedClassifier:
         self.device = torch.device(device)
 
     @torch.inference_mode()
-    def predict(self, grids, batch: int = 256) -> np.ndarray:
+    def probabilities(self, grids, batch: int = 256) -> np.ndarray:
+        """(N, C) softmax class probabilities of (N, G, G, G) grids."""
         g = self.model.grid
         arr = np.asarray(grids)
         if arr.ndim != 4 or arr.shape[1:] != (g, g, g):
@@ -105,8 +106,12 @@ class LoadedClassifier:
         out = []
         for i in range(0, len(arr), batch):
             x = torch.from_numpy(arr[i:i + batch]).float()[:, None].to(self.device)
-            out.append(self.model(x).argmax(1).cpu().numpy())
-        return np.concatenate(out) if out else np.zeros(0, np.int64)
+            out.append(torch.softmax(self.model(x).float(), 1).cpu().numpy())
+        return np.concatenate(out) if out else np.zeros((0, len(self.classes)), np.float32)
+
+    def predict(self, grids, batch: int = 256) -> np.ndarray:
+        """(N,) the most probable class of each grid."""
+        return self.probabilities(grids, batch).argmax(1)
 
 
 def _inputs(ds: VoxelDataset, idx: np.ndarray, kind: str) -> torch.Tensor:
